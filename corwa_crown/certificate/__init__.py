@@ -1,0 +1,1 @@
+"""corwa_crown.certificate"""
