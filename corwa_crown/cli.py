@@ -1,0 +1,34 @@
+"""The ``corwa`` command line.  Each sub-command lives in ``corwa_crown/commands``."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import List, Optional
+
+from .commands import REGISTRY
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="corwa",
+        description="Certified multi-agent control: neural Co-RWA certificates proven with "
+                    "CROWN bounds and input-domain branch-and-bound.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (help_text, add_args, _run) in REGISTRY.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(p)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    _help, _add, run = REGISTRY[args.command]
+    return int(run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,17 @@
+"""Sub-commands of ``corwa``: name -> (help, add_arguments(parser), run(args) -> exit code).
+
+A command registers itself here; cli.py only builds the parser from this table.
+"""
+from __future__ import annotations
+
+from typing import Callable, Dict, Tuple
+
+Command = Tuple[str, Callable, Callable]
+REGISTRY: Dict[str, Command] = {}
+
+
+def register(name: str, help_text: str, add_args: Callable, run: Callable) -> None:
+    REGISTRY[name] = (help_text, add_args, run)
+
+
+from . import verify_cmd, batch_cmd, demo_cmd  # noqa: E402,F401  (registration side effect)

@@ -1,0 +1,50 @@
+"""``corwa batch instances.csv``: a resumable VNN-COMP batch job."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import register
+from .verify_cmd import EXIT_ERROR, add_verify_options
+
+
+def _add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("instances", help="VNN-COMP instances.csv (onnx,vnnlib,timeout per line)")
+    p.add_argument("--root", default=None,
+                   help="folder the csv's paths are relative to (default: the csv's folder)")
+    p.add_argument("--results", default="results.csv",
+                   help="results CSV, appended and flushed per instance; rows already there are "
+                        "skipped, so re-running resumes (default results.csv)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="worker processes, one instance each (default 2)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per worker (default: cores / workers)")
+    p.add_argument("--cex-dir", default=None,
+                   help="write each instance's VNN-COMP result file here (counterexamples for sat)")
+    p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verify_options(p)
+
+
+def _run(args) -> int:
+    from ..verify.batch import InstancesError, run_batch
+    inst = Path(args.instances)
+    root = Path(args.root) if args.root else inst.parent
+    opts = {"branching": args.branching, "method": args.method, "batch_size": args.batch_size}
+    try:
+        summary = run_batch(inst, root, Path(args.results), workers=args.workers,
+                            threads=args.threads, cex_dir=args.cex_dir,
+                            show_progress=not args.no_progress, options=opts)
+    except InstancesError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.summary_json:
+        Path(args.summary_json).write_text(text + "\n")
+    return 0
+
+
+register("batch", "verify every instance of a VNN-COMP instances.csv (resumable)", _add, _run)

@@ -1,0 +1,65 @@
+"""``corwa verify NET.onnx SPEC.vnnlib``: one VNN-COMP instance."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import register
+
+EXIT_ERROR = 2
+
+
+def add_verify_options(p: argparse.ArgumentParser) -> None:
+    """Search options shared by ``verify`` and ``batch``."""
+    p.add_argument("--branching", choices=["smart", "widest", "mixed"], default="smart",
+                   help="split rule: smart = dimension where |CROWN coefficient| x width most "
+                        "raises the worst bound (default); widest = widest dimension")
+    p.add_argument("--method", choices=["crown", "ibp", "crown+ibp", "alpha-crown"], default="crown",
+                   help="bound method for the float32 search (default crown)")
+    p.add_argument("--batch-size", type=int, default=512, help="boxes per bound call (default 512)")
+
+
+def config_from_args(args):
+    from ..verify.api import VerifyConfig
+    from ..verify.bab import BabConfig
+    return VerifyConfig(bab=BabConfig(batch_size=args.batch_size, branching=args.branching,
+                                      method=args.method),
+                        threads=getattr(args, "threads", None))
+
+
+def _add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("onnx", help="network (ONNX)")
+    p.add_argument("vnnlib", help="property (VNN-LIB; asserts the violation)")
+    p.add_argument("--timeout", type=float, default=116.0, help="seconds, start-up included (default 116)")
+    p.add_argument("--result-file", default=None,
+                   help="write the VNN-COMP result (verdict line, counterexample for sat) here")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_verify_options(p)
+
+
+def _run(args) -> int:
+    from tqdm import tqdm
+    from ..verify.api import Verifier
+    from ..verify.instance import verify_files
+
+    bar = tqdm(total=1.0, desc="certified volume", unit="", disable=args.no_progress,
+               bar_format="{desc}: {percentage:5.1f}% |{bar}| {postfix}", file=sys.stderr)
+
+    def progress(frac, boxes):
+        bar.n = min(frac, 1.0)
+        bar.set_postfix_str(f"{boxes} boxes", refresh=False)
+        bar.refresh()
+
+    res = verify_files(args.onnx, args.vnnlib, args.timeout,
+                       verifier=Verifier(config_from_args(args)),
+                       result_file=args.result_file, progress=progress)
+    bar.close()
+    print(res.summary())
+    if res.verdict == "error":
+        print(f"error: {res.message}", file=sys.stderr)
+        return EXIT_ERROR
+    return 0
+
+
+register("verify", "verify one ONNX network against one VNN-LIB property", _add, _run)

@@ -1,0 +1,195 @@
+"""``verify(model, spec, timeout)``: the in-memory entry point of the verifier.
+
+Sequence: cheap probes and PGD on every case box (most violations are found
+here), then branch-and-bound per case.  ``unsat`` needs every case certified
+with float64-confirmed bounds; ``sat`` needs a violation reproduced by the
+confirmer (onnxruntime on the ONNX file, or the module in float64).
+"""
+from __future__ import annotations
+
+import copy
+from collections import OrderedDict
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, Optional, Union
+
+import numpy as np
+import torch
+
+from ..spec.spec import Spec, SpecError
+from .attack import corner_and_centre_points, pgd_minimize
+from .bab import BabConfig, CaseSearch
+from .confirm import Confirmer
+from .objective import CaseRows
+from .result import SAT, TIMEOUT, UNKNOWN, UNSAT, VerifyResult
+
+
+@dataclass
+class VerifyConfig:
+    """Settings of one verification run; ``bab`` holds the search settings."""
+
+    bab: BabConfig = field(default_factory=BabConfig)
+    attack_restarts: int = 64      # initial PGD per case box
+    attack_steps: int = 50
+    threads: Optional[int] = None  # torch intra-op threads; None leaves torch's setting
+    device: str = "cpu"
+
+
+class _Lazy:
+    """Builds a bounder on first use (the float64 one is often never needed)."""
+
+    def __init__(self, make: Callable[[], object]):
+        self._make, self._obj = make, None
+
+    def bound(self, *a, **k):
+        if self._obj is None:
+            self._obj = self._make()
+        return self._obj.bound(*a, **k)
+
+
+class Verifier:
+    """Holds loaded models and their bounders so that a batch job reuses them.
+
+    One instance per process; not thread-safe.
+    """
+
+    def __init__(self, config: Optional[VerifyConfig] = None):
+        self.config = config or VerifyConfig()
+        self._models: "OrderedDict[str, tuple]" = OrderedDict()
+        self.max_cached = 16  # networks kept loaded (a batch reuses each for many specs)
+
+    # -- model preparation -------------------------------------------------------
+    def _prepare(self, model: Union[torch.nn.Module, str, Path], n_in: int,
+                 loaded: Optional[torch.nn.Module] = None):
+        key = str(Path(model).resolve()) if isinstance(model, (str, Path)) else f"module:{id(model)}"
+        if key in self._models and not key.startswith("module:"):
+            self._models.move_to_end(key)
+            return self._models[key]
+        from .lirpa_adapter import CrownBounder
+        if isinstance(model, (str, Path)):
+            from ..spec.onnx_load import load_onnx
+            m32 = loaded if loaded is not None else load_onnx(str(model))
+            onnx_path = str(model)
+        else:
+            m32 = copy.deepcopy(model)
+            onnx_path = None
+        if onnx_path is not None and getattr(m32, "n_in", n_in) != n_in:
+            raise SpecError(f"the spec has {n_in} inputs but {onnx_path} takes {m32.n_in}")
+        m32 = m32.to(torch.float32).eval()
+        for p in m32.parameters():
+            p.requires_grad_(False)
+        dev = self.config.device
+        b32 = CrownBounder(m32, n_in, device=dev, dtype=torch.float32)
+        b64 = _Lazy(lambda: CrownBounder(m32, n_in, device=dev, dtype=torch.float64))
+        conf = Confirmer(m32 if onnx_path is None else m32, onnx_path=onnx_path)
+        entry = (m32, b32, b64, conf)
+        if onnx_path is not None:
+            self._models[key] = entry
+            while len(self._models) > self.max_cached:
+                self._models.popitem(last=False)
+        return entry
+
+    def model_for(self, onnx_path: Union[str, Path]) -> torch.nn.Module:
+        """The loaded (and cached) float32 module of an ONNX file; has n_in, n_out."""
+        key = str(Path(onnx_path).resolve())
+        if key not in self._models:
+            from ..spec.onnx_load import load_onnx
+            m = load_onnx(str(onnx_path))
+            self._prepare(onnx_path, m.n_in, loaded=m)
+        return self._models[key][0]
+
+    # -- the run -------------------------------------------------------------------
+    def verify(self, model: Union[torch.nn.Module, str, Path], spec: Spec, timeout: float = 60.0,
+               progress: Optional[Callable[[float, int], None]] = None) -> VerifyResult:
+        """Verify ``spec`` on ``model`` (torch module mapping (N, n_in) -> (N, n_out), or
+        an ONNX path).  Raises SpecError/OnnxError for unusable input."""
+        t0 = time.monotonic()
+        deadline = t0 + float(timeout)
+        cfg = self.config
+        if cfg.threads:
+            torch.set_num_threads(int(cfg.threads))
+        m32, b32, b64, conf = self._prepare(model, spec.n_in)
+        if getattr(m32, "n_in", spec.n_in) != spec.n_in:
+            raise SpecError(f"the spec has {spec.n_in} inputs but the network takes {m32.n_in}")
+        with torch.no_grad():
+            y = m32(torch.zeros(1, spec.n_in))
+        if y.dim() != 2 or y.shape[1] != spec.n_out:
+            raise SpecError(f"spec has {spec.n_out} outputs but the model gives shape {tuple(y.shape)}")
+        settings = {"method": cfg.bab.method, "branching": cfg.bab.branching,
+                    "batch_size": cfg.bab.batch_size, "threads": torch.get_num_threads(),
+                    "confirmed_by": conf.name}
+
+        def result(verdict, boxes, frac, cex=(), msg="", mlb=None):
+            return VerifyResult(verdict=verdict, time_s=time.monotonic() - t0, boxes=boxes,
+                                certified_fraction=frac, counterexamples=list(cex),
+                                message=msg, min_lower_bound=mlb, settings=settings)
+
+        # 1. falsification on the whole case boxes
+        for case in spec.cases:
+            rows = CaseRows.from_case(case)
+            C, d, _ = rows.torch(torch.float32)
+            lo = torch.as_tensor(case.lower, dtype=torch.float32).unsqueeze(0)
+            hi = torch.as_tensor(case.upper, dtype=torch.float32).unsqueeze(0)
+
+            def obj(x, rows=rows, C=C, d=d):
+                return rows.reduce(m32(x) @ C.T - d)
+
+            pts = corner_and_centre_points(lo, hi).reshape(-1, spec.n_in)
+            xs, _ = pgd_minimize(obj, lo, hi, steps=cfg.attack_steps,
+                                 restarts=cfg.attack_restarts, seed=cfg.bab.seed,
+                                 early_stop_below=0.0)
+            cand = torch.cat([pts, xs])
+            with torch.no_grad():
+                f = obj(cand)
+            cand = cand[f <= 1e-6 * (1 + f.abs())]
+            if cand.shape[0]:
+                found = conf.confirm(case, cand.double().numpy())
+                if found:
+                    return result(SAT, 0, 0.0, found, "counterexample found by falsification")
+            if time.monotonic() > deadline:
+                return result(TIMEOUT, 0, 0.0, msg="timeout during falsification")
+
+        # 2. branch-and-bound, case by case
+        vols = []
+        for case in spec.cases:
+            w = case.upper - case.lower
+            vols.append(float(np.prod(w[w > 0])) if (w > 0).any() else 1.0)
+        total_vol = sum(vols)
+        boxes, certified, open_msg, mlb = 0, 0.0, "", None
+        any_unknown = False
+        for k, case in enumerate(spec.cases):
+            done_before = certified
+
+            def prog(frac, nb, base=done_before, k=k):
+                if progress is not None:
+                    progress(base + frac * vols[k] / total_vol, boxes + nb)
+
+            search = CaseSearch(case, m32, b32, b64, conf, cfg.bab, deadline, prog)
+            out = search.run()
+            boxes += out.boxes
+            certified += out.certified_volume * vols[k] / total_vol
+            if out.min_lower_bound is not None:
+                mlb = out.min_lower_bound if mlb is None else min(mlb, out.min_lower_bound)
+            if out.verdict == SAT:
+                return result(SAT, boxes, certified, out.counterexamples,
+                              f"counterexample in case {k}", mlb)
+            if out.verdict == TIMEOUT:
+                return result(TIMEOUT, boxes, certified, msg=f"timeout in case {k}", mlb=mlb)
+            if out.verdict == UNKNOWN:
+                any_unknown = True
+                open_msg = f"case {k}: {out.message}"
+        if any_unknown:
+            return result(UNKNOWN, boxes, certified, msg=open_msg, mlb=mlb)
+        return result(UNSAT, boxes, 1.0, mlb=mlb)
+
+
+def verify(model: Union[torch.nn.Module, str, Path], spec: Spec, timeout: float = 60.0,
+           config: Optional[VerifyConfig] = None,
+           progress: Optional[Callable[[float, int], None]] = None) -> VerifyResult:
+    """Verify that no input in ``spec``'s boxes gives a violating output.
+
+    model: torch module mapping (N, n_in) -> (N, n_out), or a path to an ONNX file.
+    Returns a :class:`VerifyResult`; ``unsat`` means certified.
+    """
+    return Verifier(config).verify(model, spec, timeout=timeout, progress=progress)

@@ -1,0 +1,196 @@
+"""Resumable batch verification of a VNN-COMP ``instances.csv``.
+
+Every finished instance is appended to the results CSV and flushed (fsync)
+before the next result is taken, so a killed job loses at most the instances
+in flight; re-running the same command skips rows already present.  A torn
+last line (the process died mid-write) is cut off on resume.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import multiprocessing as mp
+import os
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Iterable, List, Optional, Tuple
+
+from .result import ERROR, VERDICTS
+
+RESULT_COLUMNS = ["onnx", "vnnlib", "result", "time_s", "boxes", "certified_fraction",
+                  "message", "counterexample_file"]
+
+
+class InstancesError(ValueError):
+    """An instances.csv that cannot be used at all (missing, empty, malformed)."""
+
+
+@dataclass
+class Instance:
+    onnx: str        # as written in instances.csv (relative to the root)
+    vnnlib: str
+    timeout: float
+    line: int        # 1-based line in instances.csv, for messages
+
+    @property
+    def key(self) -> Tuple[str, str]:
+        return (self.onnx, self.vnnlib)
+
+
+def read_instances(path: Path) -> List[Instance]:
+    """Parse instances.csv rows ``onnx,vnnlib,timeout`` (no header, as in VNN-COMP)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InstancesError(f"{path}: no such file")
+    out: List[Instance] = []
+    with open(path, newline="") as fh:
+        for i, row in enumerate(csv.reader(fh), start=1):
+            if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
+                continue
+            if len(row) < 3:
+                raise InstancesError(f"{path}:{i}: expected 'onnx,vnnlib,timeout', got {row!r}")
+            try:
+                timeout = float(row[2])
+            except ValueError:
+                if i == 1:  # tolerate a header line
+                    continue
+                raise InstancesError(f"{path}:{i}: timeout {row[2]!r} is not a number") from None
+            if not timeout > 0:
+                raise InstancesError(f"{path}:{i}: timeout must be positive, got {row[2]!r}")
+            out.append(Instance(row[0].strip(), row[1].strip(), timeout, i))
+    if not out:
+        raise InstancesError(f"{path}: no instances")
+    return out
+
+
+def load_done(results: Path) -> Dict[Tuple[str, str], dict]:
+    """Rows already in the results file, by (onnx, vnnlib); repairs a torn last line."""
+    results = Path(results)
+    if not results.exists() or results.stat().st_size == 0:
+        return {}
+    raw = results.read_bytes()
+    if not raw.endswith(b"\n"):
+        # The writer died mid-row: drop the partial row so it is redone.
+        raw = raw[: raw.rfind(b"\n") + 1]
+        with open(results, "r+b") as fh:
+            fh.truncate(len(raw))
+    done = {}
+    reader = csv.DictReader(io.StringIO(raw.decode()))
+    for row in reader:
+        if row.get("result") in VERDICTS and row.get("onnx") is not None:
+            done[(row["onnx"], row["vnnlib"])] = row
+    return done
+
+
+def _worker_init(threads: int, options: Optional[dict] = None) -> None:
+    """Per-process set-up: thread count and one Verifier that caches networks."""
+    import torch
+    torch.set_num_threads(threads)
+    global _VERIFIER
+    from .api import Verifier, VerifyConfig
+    from .bab import BabConfig
+    _VERIFIER = Verifier(VerifyConfig(bab=BabConfig(**(options or {}))))
+
+
+_VERIFIER = None
+
+
+def run_instance(inst: Instance, root: str, cex_dir: Optional[str]) -> dict:
+    """Verify one instance; never raises (errors become an ``error`` row)."""
+    from .instance import verify_files
+    global _VERIFIER
+    if _VERIFIER is None:
+        from .api import Verifier
+        _VERIFIER = Verifier()
+    onnx_path = os.path.join(root, inst.onnx)
+    spec_path = os.path.join(root, inst.vnnlib)
+    cex_file = None
+    if cex_dir:
+        stem = f"{Path(inst.onnx).stem}__{Path(inst.vnnlib).stem}.counterexample"
+        cex_file = os.path.join(cex_dir, stem)
+    rec = verify_files(onnx_path, spec_path, inst.timeout, verifier=_VERIFIER, result_file=cex_file)
+    return {"onnx": inst.onnx, "vnnlib": inst.vnnlib, "result": rec.verdict,
+            "time_s": f"{rec.time_s:.3f}", "boxes": rec.boxes,
+            "certified_fraction": f"{rec.certified_fraction:.6f}",
+            "message": rec.message.replace("\n", " ")[:500],
+            "counterexample_file": cex_file if (cex_file and rec.verdict == "sat") else ""}
+
+
+def _star(args):
+    return run_instance(*args)
+
+
+def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
+              threads: Optional[int] = None, cex_dir: Optional[Path] = None,
+              show_progress: bool = True, options: Optional[dict] = None) -> dict:
+    """Run every instance not yet in ``results``; returns the summary of the whole file.
+
+    options: BabConfig fields (branching, method, batch_size, ...) for every instance.
+    """
+    from tqdm import tqdm
+    insts = read_instances(instances_csv)
+    root = Path(root)
+    results = Path(results)
+    results.parent.mkdir(parents=True, exist_ok=True)
+    if cex_dir is not None:
+        Path(cex_dir).mkdir(parents=True, exist_ok=True)
+    done = load_done(results)
+    seen, todo = set(done), []
+    for inst in insts:
+        if inst.key not in seen:
+            seen.add(inst.key)
+            todo.append(inst)
+    workers = max(1, int(workers))
+    ncores = os.cpu_count() or 1
+    threads = threads or max(1, ncores // workers)
+    new_file = not results.exists() or results.stat().st_size == 0
+    t0 = time.monotonic()
+    with open(results, "a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
+        if new_file:
+            w.writeheader()
+            fh.flush()
+        args = [(inst, str(root), str(cex_dir) if cex_dir else None) for inst in todo]
+        bar = tqdm(total=len(todo), desc="instances", unit="inst", disable=not show_progress)
+        if workers == 1:
+            _worker_init(threads, options)
+            it: Iterable[dict] = map(_star, args)
+            pool = None
+        else:
+            ctx = mp.get_context("spawn")  # torch and fork do not mix well
+            pool = ctx.Pool(workers, initializer=_worker_init, initargs=(threads, options))
+            it = pool.imap_unordered(_star, args)
+        try:
+            for row in it:
+                w.writerow(row)
+                fh.flush()
+                os.fsync(fh.fileno())
+                bar.update(1)
+                bar.set_postfix_str(f"{row['result']} {Path(row['onnx']).stem}")
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.terminate()
+    summary = summarize(results)
+    summary["wall_s_this_run"] = round(time.monotonic() - t0, 3)
+    summary["workers"], summary["threads_per_worker"] = workers, threads
+    summary["skipped_already_done"] = len(insts) - len(todo)
+    return summary
+
+
+def summarize(results: Path) -> dict:
+    """Counts per verdict, total and median time over the rows of a results CSV."""
+    rows = list(load_done(results).values())
+    counts = {v: 0 for v in VERDICTS}
+    times = []
+    for r in rows:
+        counts[r["result"]] = counts.get(r["result"], 0) + 1
+        try:
+            times.append(float(r["time_s"]))
+        except (TypeError, ValueError):
+            pass
+    return {"instances": len(rows), "counts": counts,
+            "total_time_s": round(sum(times), 3),
+            "median_time_s": round(statistics.median(times), 3) if times else None}

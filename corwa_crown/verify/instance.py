@@ -1,0 +1,63 @@
+"""One VNN-COMP instance from files: ONNX + VNN-LIB in, a result file out.
+
+The clock starts before anything is read, as in VNN-COMP.  Any failure to read
+or convert the inputs becomes an ``error`` verdict with the reason; it never
+raises, so a batch job can go on.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Optional
+
+from .result import ERROR, SAT, VerifyResult
+
+
+def format_result_file(res: VerifyResult) -> str:
+    """VNN-COMP result text: the verdict line, then for sat ``((X_0 v) ... (Y_0 v))``."""
+    lines = [res.verdict]
+    cex = res.counterexample
+    if res.verdict == SAT and cex is not None:
+        parts = [f"(X_{i} {float(v)!r})" for i, v in enumerate(cex.x)]
+        parts += [f"(Y_{j} {float(v)!r})" for j, v in enumerate(cex.y)]
+        lines.append("(" + "\n".join(parts) + ")")
+    return "\n".join(lines) + "\n"
+
+
+def write_result_file(res: VerifyResult, path: str) -> None:
+    """Write atomically (temp file + rename) so readers never see half a result."""
+    p = Path(path)
+    if p.parent and not p.parent.exists():
+        p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(format_result_file(res))
+    os.replace(tmp, p)
+
+
+def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None,
+                 result_file: Optional[str] = None, progress=None) -> VerifyResult:
+    """Verify one (ONNX, VNN-LIB) pair; errors become an ``error`` result."""
+    t0 = time.monotonic()
+    try:
+        from ..spec.onnx_load import load_onnx  # noqa: F401  (import errors surface here)
+        from ..spec.vnnlib import read_vnnlib
+        from .api import Verifier
+        verifier = verifier or Verifier()
+        if not os.path.isfile(onnx_path):
+            raise FileNotFoundError(f"{onnx_path}: no such ONNX file")
+        if not os.path.isfile(vnnlib_path):
+            raise FileNotFoundError(f"{vnnlib_path}: no such VNN-LIB file")
+        model = verifier.model_for(onnx_path)
+        spec = read_vnnlib(vnnlib_path, n_in=model.n_in, n_out=model.n_out)
+        remaining = max(0.0, float(timeout) - (time.monotonic() - t0))
+        res = verifier.verify(onnx_path, spec, timeout=remaining, progress=progress)
+        res.time_s = time.monotonic() - t0
+    except Exception as exc:  # noqa: BLE001 - every failure must become a result row
+        msg = str(exc) or type(exc).__name__
+        if not isinstance(exc, (ValueError, FileNotFoundError, OSError)):
+            msg = f"{type(exc).__name__}: {msg}"
+        res = VerifyResult(verdict=ERROR, time_s=time.monotonic() - t0, message=msg)
+    if result_file:
+        write_result_file(res, result_file)
+    return res

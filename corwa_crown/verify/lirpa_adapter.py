@@ -1,0 +1,465 @@
+"""Compatibility and soundness patches for auto_LiRPA 0.3 running beside torch 2.13 / numpy 2.
+
+auto_LiRPA 0.3 targets torch < 1.13 and numpy 1; on this stack it does not even import, and
+two of its interval rules are unsound.  Every fix lives here, is idempotent, is guarded so it
+does nothing where the installed library no longer needs it, and is identified by the letter
+used in shared/notes/auto_lirpa-0.3-on-torch-2.13.md:
+
+  A  torch.onnx.symbolic_helper._set_opset_version removed      (import fails)
+  B  numpy.lib.arraysetops removed in numpy 2                     (import fails)
+  C  torch._C.Node.__getitem__ removed                            (graph parsing fails)
+  D  torch._six removed in torch 2.0                              (constants, indexing, ...)
+  E  nn.Module._named_members gained ``remove_duplicate``         (CROWN through Slice/Mul/Div)
+  F  conv_mode 'patches' default crashes on relu(a - b)           (see default_bound_opts)
+  I  BoundDiv interval [xL/yU, xU/yL] is wrong when xL < 0; c/y bounded as y/c   (UNSOUND)
+  J  BoundReciprocal assumes y > 0 without checking, casts to float32            (UNSOUND)
+  L  BoundSoftplus has no linear relaxation                       (CROWN fails)
+  M  appdirs missing (auto_LiRPA imports it for one data-dir path; --no-deps install)
+
+Nothing in site-packages is edited: shims go into sys.modules / module attributes, and
+methods of auto_LiRPA classes are replaced after import.  Patches can be switched off (for
+the tests that show each one is needed) with ``apply_patches(skip={...})`` or the environment
+variable ``CORWA_LIRPA_SKIP_PATCHES="A,I"``; both only matter before auto_LiRPA is imported,
+i.e. in a fresh process.
+
+Only this module and lirpa_adapter.py import auto_LiRPA.
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import inspect
+import os
+import sys
+import types
+from dataclasses import dataclass
+from typing import Dict, Iterable, Optional, Tuple
+
+import torch
+
+from corwa_crown.verify.lirpa_ops import quotient_interval, softplus_relaxation
+
+ALL_PATCHES = frozenset("ABCDEFIJLM")
+SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
+
+_applied: set[str] = set()
+_skipped: set[str] = set()
+_imported = False
+
+
+class LirpaUnsupported(NotImplementedError):
+    """An operator/configuration for which we refuse to produce a bound (rather than a wrong one)."""
+
+
+def skipped_patches() -> frozenset[str]:
+    """Patch ids switched off in this process (from apply_patches(skip=...) or the env var)."""
+    return frozenset(_skipped)
+
+
+def applied_patches() -> frozenset[str]:
+    """Patch ids that actually changed something in this process."""
+    return frozenset(_applied)
+
+
+def _env_skip() -> set[str]:
+    raw = os.environ.get(SKIP_ENV, "")
+    ids = {s.strip().upper() for s in raw.split(",") if s.strip()}
+    bad = ids - ALL_PATCHES
+    if bad:
+        raise ValueError(f"{SKIP_ENV}={raw!r}: unknown patch ids {sorted(bad)}; known: {sorted(ALL_PATCHES)}")
+    return ids
+
+
+# --------------------------------------------------------------------------- pre-import patches
+def _patch_A() -> bool:
+    import torch.onnx.symbolic_helper as sh
+    if hasattr(sh, "_set_opset_version"):
+        return False
+    try:  # torch >= 2.9 layout
+        from torch.onnx._internal.torchscript_exporter._globals import GLOBALS
+    except ImportError:  # pragma: no cover - older 2.x layout
+        from torch.onnx._globals import GLOBALS
+
+    def _set_opset_version(opset_version: int) -> None:
+        # What the removed helper did: parse_graph relies on symbolic functions for opset 12.
+        GLOBALS.export_onnx_opset_version = opset_version
+
+    sh._set_opset_version = _set_opset_version
+    return True
+
+
+def _patch_B() -> bool:
+    try:
+        import numpy.lib.arraysetops  # noqa: F401
+        return False
+    except ImportError:
+        pass
+    import numpy as np
+    shim = types.ModuleType("numpy.lib.arraysetops")
+    shim.isin = np.isin  # auto_LiRPA only uses isin from it
+    sys.modules["numpy.lib.arraysetops"] = shim
+    return True
+
+
+def _patch_C() -> bool:
+    if hasattr(torch._C.Node, "__getitem__"):
+        return False
+    from torch.onnx.symbolic_helper import _node_get
+    # parse_graph reads node attributes as n[k]; _node_get is the same polymorphic getter.
+    torch._C.Node.__getitem__ = lambda self, key: _node_get(self, key)
+    return True
+
+
+def _patch_D() -> bool:
+    if "torch._six" in sys.modules or hasattr(torch, "_six"):
+        return False
+    shim = types.ModuleType("torch._six")
+    shim.string_classes = (str, bytes)  # the only name auto_LiRPA uses from torch._six
+    sys.modules["torch._six"] = shim
+    torch._six = shim
+    return True
+
+
+def _patch_M() -> bool:
+    try:
+        import appdirs  # noqa: F401
+        return False
+    except ImportError:
+        pass
+    shim = types.ModuleType("appdirs")
+
+    def user_data_dir(appname: str | None = None, *args, **kwargs) -> str:
+        # auto_LiRPA.utils only asks for user_data_dir('auto_LiRPA'); XDG default location.
+        base = os.environ.get("XDG_DATA_HOME") or os.path.expanduser("~/.local/share")
+        return os.path.join(base, appname) if appname else base
+
+    shim.user_data_dir = user_data_dir
+    sys.modules["appdirs"] = shim
+    return True
+
+
+# -------------------------------------------------------------------------- post-import patches
+def _patch_E() -> bool:
+    from auto_LiRPA.bound_general import BoundedModule
+    orig = BoundedModule._named_members
+    if "remove_duplicate" in inspect.signature(orig).parameters:
+        return False
+
+    def _named_members(self, get_members_fn, prefix="", recurse=True, remove_duplicate=True):
+        # torch >= 2.0 named_parameters() passes remove_duplicate; the override only ever
+        # de-duplicates, which is what remove_duplicate=True asks for anyway.
+        return orig(self, get_members_fn, prefix, recurse)
+
+    BoundedModule._named_members = _named_members
+    return True
+
+
+def _is_const(node) -> bool:
+    from auto_LiRPA.bound_ops import BoundBuffers, BoundConstant, BoundParams
+    return isinstance(node, (BoundConstant, BoundBuffers)) or (
+        isinstance(node, BoundParams) and node.perturbation is None)
+
+
+def _patch_I() -> bool:
+    from auto_LiRPA.operators.bivariate import BoundDiv
+    from auto_LiRPA.operators.nonlinear import BoundSqrt
+    if getattr(BoundDiv, "_corwa_patched", False):
+        return False
+    orig_forward = BoundDiv.forward
+    orig_backward = BoundDiv.bound_backward
+
+    def forward(self, x, y):
+        if isinstance(self.inputs[1], BoundSqrt):
+            # 0.3 silently evaluates any x / sqrt(.) as a layer-norm pattern.
+            raise LirpaUnsupported(
+                "x / sqrt(.) is mis-handled by auto_LiRPA 0.3 (evaluated as a layer-norm "
+                "pattern); write x * torch.reciprocal(torch.sqrt(.)) instead")
+        return orig_forward(self, x, y)
+
+    def _check_den(self) -> None:
+        if _is_const(self.inputs[0]) and not _is_const(self.inputs[1]):
+            # 0.3 bounds const / y as y / const (bound_backward_constant divides by the
+            # numerator's value): refuse rather than return a wrong bound.
+            raise LirpaUnsupported(
+                "const / perturbed division is bounded wrongly by auto_LiRPA 0.3; write it as "
+                "const * torch.reciprocal(y) with y bounded away from 0")
+
+    def interval_propagate(self, *v):
+        (xl, xu), (yl, yu) = v[0], v[1]
+        try:  # corner quotients: sound for any sign of x (and of y, if y avoids 0)
+            return quotient_interval(xl, xu, yl, yu)
+        except ValueError as e:
+            raise LirpaUnsupported(str(e)) from None
+
+    def bound_backward(self, last_lA, last_uA, x, y):
+        _check_den(self)
+        if self.is_constant_op and torch.any(torch.as_tensor(y.value) == 0):
+            raise LirpaUnsupported("division by a constant that is 0")
+        # Both-perturbed case goes through BoundReciprocal.bound_relax, which patch J guards.
+        return orig_backward(self, last_lA, last_uA, x, y)
+
+    def bound_forward(self, dim_in, x, y):
+        raise LirpaUnsupported("forward-mode bounds through Div are not checked; use CROWN/IBP")
+
+    BoundDiv.forward = forward
+    BoundDiv.interval_propagate = interval_propagate
+    BoundDiv.bound_backward = bound_backward
+    BoundDiv.bound_forward = bound_forward
+    BoundDiv._corwa_patched = True
+    return True
+
+
+def _patch_J() -> bool:
+    from auto_LiRPA.operators.nonlinear import BoundReciprocal
+    if getattr(BoundReciprocal, "_corwa_patched", False):
+        return False
+
+    def _require_positive(lower: torch.Tensor, what: str) -> None:
+        if not bool(torch.all(lower > 0)):
+            raise LirpaUnsupported(
+                f"{what}: reciprocal/division needs a denominator with lower bound > 0; got "
+                f"min lower bound {float(lower.min()):.3g}")
+
+    def bound_relax(self, x):
+        _require_positive(x.lower, "CROWN")
+        l, u = x.lower, x.upper
+        # 1/y is convex on y > 0: tangent at the midpoint lies below, chord lies above.
+        m = (l + u) / 2
+        self.add_linear_relaxation(mask=None, type="lower", k=-1 / (m * m), x0=m, y0=1.0 / m)
+        self.add_linear_relaxation(mask=None, type="upper", k=-1.0 / (l * u), x0=l, y0=1.0 / l)
+
+    def interval_propagate(self, *v):
+        lo, hi = v[0][0], v[0][1]  # no .float(): keep float64 bounds in float64
+        _require_positive(lo, "IBP")
+        return torch.reciprocal(hi), torch.reciprocal(lo)
+
+    BoundReciprocal.bound_relax = bound_relax
+    BoundReciprocal.interval_propagate = interval_propagate
+    BoundReciprocal._corwa_patched = True
+    return True
+
+
+def _patch_L() -> bool:
+    from auto_LiRPA.operators.activation import BoundActivation, BoundSoftplus
+    if BoundSoftplus.bound_relax is not BoundActivation.bound_relax:
+        return False  # a future version has its own relaxation
+
+    def bound_relax(self, x):
+        k_l, b_l, k_u, b_u = softplus_relaxation(x.lower, x.upper)
+        # x0=0, y0=b so that the offset is b (add_linear_relaxation uses b = y0 - k*x0).
+        self.add_linear_relaxation(mask=None, type="lower", k=k_l, x0=torch.zeros_like(b_l), y0=b_l)
+        self.add_linear_relaxation(mask=None, type="upper", k=k_u, x0=torch.zeros_like(b_u), y0=b_u)
+
+    BoundSoftplus.bound_relax = bound_relax
+    return True
+
+
+_PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
+_POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "L": _patch_L}
+
+
+def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
+    """Apply all patches (except ``skip`` and those named in $CORWA_LIRPA_SKIP_PATCHES), then
+    import auto_LiRPA.  Idempotent.  Returns the set of patch ids applied in this process.
+
+    skip only has an effect on the first call in a process (auto_LiRPA is imported once).
+    """
+    global _imported
+    if _imported:
+        return frozenset(_applied)
+    sk = {s.upper() for s in (skip or ())} | _env_skip()
+    bad = sk - ALL_PATCHES
+    if bad:
+        raise ValueError(f"apply_patches(skip=...): unknown patch ids {sorted(bad)}")
+    _skipped.update(sk)
+    for pid, fn in _PRE.items():
+        if pid not in sk and fn():
+            _applied.add(pid)
+    import auto_LiRPA  # noqa: F401  (may raise if a needed pre-import patch was skipped)
+    _imported = True
+    for pid, fn in _POST.items():
+        if pid not in sk and fn():
+            _applied.add(pid)
+    if "F" not in sk:
+        _applied.add("F")
+    return frozenset(_applied)
+
+
+def default_bound_opts() -> dict:
+    """bound_opts every BoundedModule of ours starts from (patch F and alpha-CROWN settings)."""
+    opts: dict = {
+        # The notes: sparse alpha layouts fail on condition modules with a ReLU policy.
+        "sparse_spec_alpha": False,
+        "sparse_features_alpha": False,
+    }
+    if "F" not in _skipped:
+        opts["conv_mode"] = "matrix"  # 'patches' (0.3 default) crashes on relu(a - b)
+    return opts
+
+
+# ============================================================================== the bounder
+apply_patches()  # at import, before anything below touches auto_LiRPA
+
+from auto_LiRPA import BoundedModule, BoundedTensor  # noqa: E402
+from auto_LiRPA.perturbations import PerturbationLpNorm  # noqa: E402
+
+METHODS = ("ibp", "crown", "crown+ibp", "alpha-crown")
+
+
+@contextlib.contextmanager
+def _default_dtype(dtype: torch.dtype):
+    """auto_LiRPA creates tensors with the default dtype (e.g. the Tanh/Sigmoid tangent tables
+    and relaxation buffers).  For float64 bounding these must be float64 too, both to avoid
+    dtype clashes and so that the tangent tables are checked in float64 arithmetic."""
+    old = torch.get_default_dtype()
+    if dtype == old or not dtype.is_floating_point:
+        yield
+        return
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(old)
+
+
+@dataclass
+class BoundResult:
+    """Bounds for N boxes and m specification rows.
+
+    lower: (N, m) sound lower bound of (C @ f(x)) over each box.
+    A:     (N, m, n_in) CROWN linear coefficients wrt the model input (need_A, CROWN-type
+           methods), so that C f(x) >= A x + bias for every x in the box.
+    bias:  (N, m), see A.
+    """
+    lower: torch.Tensor
+    A: Optional[torch.Tensor] = None
+    bias: Optional[torch.Tensor] = None
+
+
+class CrownBounder:
+    """CROWN / IBP lower bounds of a fixed model over batches of input boxes.
+
+    model maps (N, n_in) -> (N, n_out).  A deep copy in ``dtype`` is wrapped once in an
+    auto_LiRPA BoundedModule (built from a batch-1 example); bound() then accepts any N.
+    """
+
+    def __init__(self, model: torch.nn.Module, n_in: int, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, bound_opts: dict | None = None):
+        if not isinstance(n_in, int) or n_in < 1:
+            raise ValueError(f"CrownBounder: n_in must be a positive int, got {n_in!r}")
+        self.n_in = n_in
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.model = copy.deepcopy(model).to(device=self.device, dtype=dtype).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        example = torch.zeros(1, n_in, device=self.device, dtype=dtype)
+        with torch.no_grad():
+            out = self.model(example)
+        if out.dim() != 2 or out.shape[0] != 1:
+            raise ValueError(f"CrownBounder: model must map (N, {n_in}) -> (N, n_out); "
+                             f"got output shape {tuple(out.shape)} for a (1, {n_in}) input")
+        self.n_out: int = int(out.shape[1])
+        opts = default_bound_opts()
+        opts.update(bound_opts or {})
+        self.bound_opts = opts
+        with _default_dtype(dtype):
+            self.lirpa = BoundedModule(self.model, example, bound_opts=opts,
+                                       device=self.device, custom_ops=custom_ops())
+        self.lirpa.eval()
+        self._input_name = self.lirpa.input_name[0]
+        self._output_name = self.lirpa.output_name[0]
+        # G/H: alpha-CROWN only has something to optimise with ReLU/Tanh/Sigmoid-like nodes.
+        self.has_optimizable = len(self.lirpa.optimizable_activations) > 0
+
+    # ---------------------------------------------------------------- helpers
+    def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        if lo.dim() != 2 or lo.shape != hi.shape or lo.shape[1] != self.n_in:
+            raise ValueError(f"CrownBounder: lo, hi must both be (N, {self.n_in}); "
+                             f"got {tuple(lo.shape)} and {tuple(hi.shape)}")
+        lo = lo.to(device=self.device, dtype=self.dtype)
+        hi = hi.to(device=self.device, dtype=self.dtype)
+        if not bool(torch.all(lo <= hi)):
+            bad = int((lo > hi).any(dim=1).nonzero()[0])
+            raise ValueError(f"CrownBounder: box {bad} has lo > hi")
+        return lo, hi
+
+    def _check_C(self, C: Optional[torch.Tensor], N: int) -> Optional[torch.Tensor]:
+        if C is None:
+            return None
+        C = C.to(device=self.device, dtype=self.dtype)
+        if C.dim() == 2:
+            C = C.unsqueeze(0).expand(N, *C.shape)
+        if C.dim() != 3 or C.shape[0] != N or C.shape[2] != self.n_out:
+            raise ValueError(f"CrownBounder: C must be (m, {self.n_out}) or (N={N}, m, "
+                             f"{self.n_out}); got {tuple(C.shape)}")
+        return C
+
+    def _bounded_input(self, lo: torch.Tensor, hi: torch.Tensor):
+        ptb = PerturbationLpNorm(norm=float("inf"), x_L=lo, x_U=hi)
+        return BoundedTensor((lo + hi) / 2, ptb)
+
+    # ---------------------------------------------------------------- public
+    def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
+        lo, hi = self._check_box(lo, hi)
+        with torch.no_grad(), _default_dtype(self.dtype):
+            lb, ub = self.lirpa.compute_bounds(x=(self._bounded_input(lo, hi),), method="IBP",
+                                               bound_lower=True, bound_upper=True)
+        return lb, ub
+
+    def bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
+              method: str = "crown", need_A: bool = False) -> BoundResult:
+        with _default_dtype(self.dtype):
+            return self._bound(lo, hi, C, method, need_A)
+
+    def _bound(self, lo: torch.Tensor, hi: torch.Tensor, C: Optional[torch.Tensor],
+               method: str, need_A: bool) -> BoundResult:
+        """Sound lower bounds of C @ f(x) over the boxes [lo, hi] (see BoundResult).
+
+        lo, hi: (N, n_in); C: (N, m, n_out), (m, n_out) or None (identity, m = n_out).
+        method: "ibp", "crown", "crown+ibp" (elementwise max of both) or "alpha-crown"
+        (falls back to CROWN when the graph has nothing alpha can optimise).
+        need_A: also return the CROWN linear lower bound A x + bias (not for "ibp").
+        """
+        if method not in METHODS:
+            raise ValueError(f"CrownBounder.bound: method must be one of {METHODS}, got {method!r}")
+        if need_A and method == "ibp":
+            raise ValueError("CrownBounder.bound: need_A needs a CROWN-type method, not 'ibp'")
+        lo, hi = self._check_box(lo, hi)
+        N = lo.shape[0]
+        Cm = self._check_C(C, N)
+        x = self._bounded_input(lo, hi)
+        if method == "ibp":
+            with torch.no_grad():
+                lb, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
+            return BoundResult(lower=lb.detach())
+        lirpa_method = "CROWN"
+        if method == "alpha-crown" and self.has_optimizable:
+            lirpa_method = "alpha-CROWN"
+        kwargs: Dict = dict(x=(x,), C=Cm, method=lirpa_method, bound_upper=False)
+        if need_A:
+            kwargs.update(return_A=True,
+                          needed_A_dict={self._output_name: [self._input_name]})
+        if lirpa_method == "CROWN":
+            with torch.no_grad():
+                ret = self.lirpa.compute_bounds(**kwargs)
+        else:  # alpha-CROWN optimises with autograd
+            ret = self.lirpa.compute_bounds(**kwargs)
+        lb = ret[0].detach()
+        A = bias = None
+        if need_A:
+            rec = ret[2][self._output_name][self._input_name]
+            A = rec["lA"].reshape(N, lb.shape[1], self.n_in).detach()
+            bias = rec["lbias"]
+            bias = torch.zeros_like(lb) if bias is None else bias.reshape(N, -1).detach()
+        if method == "crown+ibp":
+            with torch.no_grad():
+                lb_ibp, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
+            lb = torch.maximum(lb, lb_ibp.detach())
+        return BoundResult(lower=lb, A=A, bias=bias)
+
+
+def custom_ops() -> dict:
+    """Custom bound classes passed to every BoundedModule (ONNX op name -> Bound class)."""
+    return {}
