@@ -39,6 +39,7 @@ class BabConfig:
     attack_boxes: int = 64
     attack_steps: int = 20
     attack_restarts: int = 4
+    aspect_guard: float = 16.0     # smart rule: split the relatively widest dim once it is this much wider
     min_width: float = 1e-7        # boxes narrower than this in every dimension are not split
     confirm_float64: bool = True   # re-bound provisionally certified boxes in float64
     float64_margin: float = 1e-9   # float64 lower bounds must exceed this to count
@@ -80,6 +81,8 @@ class CaseSearch:
         self.C32, self.d32, _ = self.rows.torch(torch.float32)
         self.C64, self.d64, _ = self.rows.torch(torch.float64)
         self.case_w = torch.as_tensor(case.upper - case.lower, dtype=torch.float64)
+        # zero-width dimensions never need splitting: give them an infinite scale
+        self.rel_scale = torch.where(self.case_w > 0, self.case_w, torch.full_like(self.case_w, torch.inf))
         self.boxes = 0
         self.certified = 0.0
         self.cex: List[Counterexample] = []
@@ -132,6 +135,14 @@ class CaseSearch:
         score = self.rows.reduce_split(est)
         score = torch.where(w > self.cfg.min_width, score, torch.full_like(score, -torch.inf))
         smart = torch.argmax(score, dim=1)
+        # |A| w is blind to dimensions that loosen the relaxation without showing in
+        # the lower bound's slope (e.g. a dead-ReLU direction): such a dimension would
+        # never be split and the box would never shrink.  Cap the aspect ratio of
+        # boxes relative to the case box so every dimension eventually shrinks.
+        rel = w.to(torch.float64) / self.rel_scale
+        idx = torch.arange(w.shape[0])
+        too_flat = rel.max(dim=1).values > self.cfg.aspect_guard * rel[idx, smart]
+        smart = torch.where(too_flat, rel.argmax(dim=1), smart)
         if self.cfg.branching == "mixed":
             # Alternate with the widest rule on every other batch; guards against
             # pathological cases where |A| w keeps choosing a dimension that
@@ -168,7 +179,7 @@ class CaseSearch:
         strict = Frontier(n, torch.float64, max_boxes=cfg.max_frontier)
         main.push(lo0, hi0, torch.ones(1, dtype=torch.float64))
         pending_lo, pending_hi, pending_vol = [], [], []
-        need_A = cfg.branching != "widest"
+        need_A = cfg.branching != "widest" and cfg.method != "ibp"
         while len(main) or len(strict) or pending_lo:
             if time.monotonic() > self.deadline:
                 return self._outcome(TIMEOUT, "timeout")
