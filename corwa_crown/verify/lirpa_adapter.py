@@ -14,6 +14,8 @@ used in shared/notes/auto_lirpa-0.3-on-torch-2.13.md:
   I  BoundDiv interval [xL/yU, xU/yL] is wrong when xL < 0; c/y bounded as y/c   (UNSOUND)
   J  BoundReciprocal assumes y > 0 without checking, casts to float32            (UNSOUND)
   L  BoundSoftplus has no linear relaxation                       (CROWN fails)
+  G  CROWN on a graph without parameters fails (get_sparse_C reads parameters()[0].dtype)
+  H  alpha-CROWN on a graph without optimisable activations fails  (see CrownBounder)
   M  appdirs missing (auto_LiRPA imports it for one data-dir path; --no-deps install)
 
 Nothing in site-packages is edited: shims go into sys.modules / module attributes, and
@@ -39,7 +41,7 @@ import torch
 
 from corwa_crown.verify.lirpa_ops import quotient_interval, softplus_relaxation
 
-ALL_PATCHES = frozenset("ABCDEFIJLM")
+ALL_PATCHES = frozenset("ABCDEFGHIJLM")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -280,8 +282,7 @@ def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
     for pid, fn in _POST.items():
         if pid not in sk and fn():
             _applied.add(pid)
-    if "F" not in sk:
-        _applied.add("F")
+    _applied.update({"F", "G", "H"} - sk)  # applied by default_bound_opts / CrownBounder
     return frozenset(_applied)
 
 
@@ -320,6 +321,12 @@ def _default_dtype(dtype: torch.dtype):
         yield
     finally:
         torch.set_default_dtype(old)
+
+
+def _no_nan(lb: torch.Tensor) -> torch.Tensor:
+    """A NaN lower bound compares False with everything, so `lb < 0` would read as proven.
+    Replace it by -inf (no information)."""
+    return torch.where(torch.isnan(lb), torch.full_like(lb, -float("inf")), lb)
 
 
 @dataclass
@@ -367,10 +374,17 @@ class CrownBounder:
             self.lirpa = BoundedModule(self.model, example, bound_opts=opts,
                                        device=self.device, custom_ops=custom_ops())
         self.lirpa.eval()
+        if "G" not in _skipped and not any(True for _ in self.lirpa.parameters()):
+            # G: auto_LiRPA reads list(self.parameters())[0].dtype when building sparse
+            # specification matrices; give parameter-free graphs an unused anchor parameter.
+            self.lirpa.register_parameter(
+                "corwa_dtype_anchor",
+                torch.nn.Parameter(torch.zeros((), device=self.device, dtype=dtype),
+                                   requires_grad=False))
         self._input_name = self.lirpa.input_name[0]
         self._output_name = self.lirpa.output_name[0]
         # G/H: alpha-CROWN only has something to optimise with ReLU/Tanh/Sigmoid-like nodes.
-        self.has_optimizable = len(self.lirpa.optimizable_activations) > 0
+        self.has_optimizable = ("H" in _skipped) or len(self.lirpa.optimizable_activations) > 0
 
     # ---------------------------------------------------------------- helpers
     def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -406,7 +420,7 @@ class CrownBounder:
         with torch.no_grad(), _default_dtype(self.dtype):
             lb, ub = self.lirpa.compute_bounds(x=(self._bounded_input(lo, hi),), method="IBP",
                                                bound_lower=True, bound_upper=True)
-        return lb, ub
+        return _no_nan(lb), -_no_nan(-ub)
 
     def bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
               method: str = "crown", need_A: bool = False) -> BoundResult:
@@ -433,7 +447,7 @@ class CrownBounder:
         if method == "ibp":
             with torch.no_grad():
                 lb, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
-            return BoundResult(lower=lb.detach())
+            return BoundResult(lower=_no_nan(lb.detach()))
         lirpa_method = "CROWN"
         if method == "alpha-crown" and self.has_optimizable:
             lirpa_method = "alpha-CROWN"
@@ -456,8 +470,8 @@ class CrownBounder:
         if method == "crown+ibp":
             with torch.no_grad():
                 lb_ibp, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
-            lb = torch.maximum(lb, lb_ibp.detach())
-        return BoundResult(lower=lb, A=A, bias=bias)
+            lb = torch.maximum(lb, _no_nan(lb_ibp.detach()))
+        return BoundResult(lower=_no_nan(lb), A=A, bias=bias)
 
 
 def custom_ops() -> dict:
