@@ -1,0 +1,27 @@
+"""corwa-crown: certified multi-agent control with CROWN-verified neural certificates.
+
+Public API (importing this package does not import auto_LiRPA; the verifier loads it
+on first use):
+
+    Spec, Case, Term, SpecError          verification specifications (spec.spec)
+    read_vnnlib, write_vnnlib, VnnlibError   VNN-LIB 1.0 (VNN-COMP subset)
+    load_onnx, export_onnx, OnnxError    ONNX <-> torch modules the verifier bounds
+    verify, Verifier, VerifyConfig, BabConfig, VerifyResult, Counterexample
+"""
+from .spec.spec import Case, Spec, SpecError, Term
+from .spec.vnnlib import VnnlibError, parse_vnnlib, read_vnnlib, write_vnnlib
+from .spec.onnx_error import OnnxError
+from .spec.onnx_load import load_onnx
+from .spec.onnx_export import export_onnx
+from .verify.api import Verifier, VerifyConfig, verify
+from .verify.bab import BabConfig
+from .verify.result import Counterexample, VerifyResult
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Case", "Spec", "SpecError", "Term",
+    "VnnlibError", "parse_vnnlib", "read_vnnlib", "write_vnnlib",
+    "OnnxError", "load_onnx", "export_onnx",
+    "Verifier", "VerifyConfig", "verify", "BabConfig", "Counterexample", "VerifyResult",
+]
