@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from typing import List, Optional
 
 from .commands import REGISTRY
@@ -21,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    # torch 2.13 warns about torch.jit APIs that auto_LiRPA 0.3 uses internally; the
+    # warning says nothing about the user's input, so keep it off the terminal.
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.command:

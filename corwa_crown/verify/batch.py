@@ -86,7 +86,9 @@ def load_done(results: Path) -> Dict[Tuple[str, str], dict]:
 
 def _worker_init(threads: int, options: Optional[dict] = None) -> None:
     """Per-process set-up: thread count and one Verifier that caches networks."""
+    import warnings
     import torch
+    warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from auto_LiRPA
     torch.set_num_threads(threads)
     global _VERIFIER
     from .api import Verifier, VerifyConfig
