@@ -1,0 +1,422 @@
+"""ONNX -> torch conversion (corwa_crown.spec.onnx_load) against onnxruntime.
+
+Synthetic graphs are built with onnx.helper in tmp_path, one per operator family; each
+is loaded (which already compares with onnxruntime) and compared again here on fresh,
+wider inputs in float32 and float64.  CROWN bounds of converted modules are checked
+against dense sampling (the bound must never exceed the sampled minimum).
+"""
+from __future__ import annotations
+
+import copy
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper, numpy_helper
+
+from corwa_crown.spec.onnx_load import OnnxError, OnnxModule, check_against_onnxruntime, load_onnx
+from corwa_crown.spec.ort import run_onnx
+
+REPO = Path(__file__).resolve().parents[1]
+_CANDIDATES = [REPO.parent / "shared", REPO / "shared"]
+SHARED = next((p for p in _CANDIDATES if (p / "benchmarks" / "acasxu" / "onnx").is_dir()), None)
+ACAS = sorted((SHARED / "benchmarks" / "acasxu" / "onnx").glob("*.onnx")) if SHARED else []
+needs_acas = pytest.mark.skipif(not ACAS, reason="ACAS Xu benchmark not found beside the repo "
+                                                  f"(looked in {[str(p) for p in _CANDIDATES]})")
+
+RNG = np.random.default_rng(7)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+# ------------------------------------------------------------------ graph helpers
+
+def arr(*shape, scale=1.0):
+    return (RNG.standard_normal(shape) * scale).astype(np.float32)
+
+
+def ints(*v):
+    return np.asarray(v, dtype=np.int64)
+
+
+def save_model(tmp_path, name, nodes, in_shape, inits=None, opset=17, old_style=False,
+               extra_inputs=(), outputs=("y",), in_type=TensorProto.FLOAT, check=True):
+    """Write a one-input graph; inits maps initializer name -> array."""
+    inits = inits or {}
+    inp = [helper.make_tensor_value_info("x", in_type, in_shape), *extra_inputs]
+    protos = [numpy_helper.from_array(np.asarray(v), name=k) for k, v in inits.items()]
+    if old_style:  # initializers listed among the graph inputs, as in ACAS Xu
+        inp += [helper.make_tensor_value_info(k, helper.np_dtype_to_tensor_dtype(
+            np.asarray(v).dtype), list(np.asarray(v).shape)) for k, v in inits.items()]
+    outs = [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in outputs]
+    graph = helper.make_graph(nodes, name, inp, outs, initializer=protos)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+    model.ir_version = 8
+    if check:  # also fills in the output shapes, which the checker requires
+        model = onnx.shape_inference.infer_shapes(model, strict_mode=True)
+        onnx.checker.check_model(model)
+    path = tmp_path / f"{name}.onnx"
+    onnx.save(model, str(path))
+    return path
+
+
+def assert_agrees(path, scale=2.0, n=300, **load_kw) -> OnnxModule:
+    m = load_onnx(path, **load_kw)
+    x = RNG.uniform(-scale, scale, size=(n, m.n_in))
+    ref = run_onnx(path, x)
+    assert ref.shape == (n, m.n_out)
+    assert np.ptp(ref, axis=0).max() > 0, "test graph should depend on its input"
+    for dt in (torch.float32, torch.float64):
+        with torch.no_grad():
+            y = copy.deepcopy(m).to(dt)(torch.as_tensor(x, dtype=dt))
+        assert y.dtype == dt and y.shape == (n, m.n_out)
+        tol = 1e-5 * max(1.0, float(np.abs(ref).max()))
+        np.testing.assert_allclose(y.double().numpy(), ref, rtol=0, atol=tol)
+    return m
+
+
+def node(op, ins, outs, name=None, **attrs):
+    return helper.make_node(op, ins, [outs] if isinstance(outs, str) else outs,
+                            name=name or f"{op}_{outs}", **attrs)
+
+
+# ------------------------------------------------------------------ ACAS Xu
+
+@needs_acas
+@pytest.mark.parametrize("k", [0, 17, 44])
+def test_acasxu_loads_and_agrees(k):
+    path = ACAS[k % len(ACAS)]
+    load_onnx(path)  # warm-up: first onnx/onnxruntime use
+    t0 = time.perf_counter()
+    m = load_onnx(path)
+    t_load = time.perf_counter() - t0
+    assert t_load < 0.5, f"load with check took {t_load:.3f} s"
+    assert (m.n_in, m.n_out) == (5, 5)
+    assert m.input_name == "input" and m.input_shape == (-1, 1, 1, 5) and m.file_batch == 1
+    assert list(m.parameters()) == [] and len(m.constants()) > 0
+    x = RNG.uniform(-0.6, 0.6, size=(1000, 5))
+    xt = torch.as_tensor(x, dtype=torch.float32)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        y = m(xt)
+    assert time.perf_counter() - t0 < 0.2
+    ref = run_onnx(path, x)
+    np.testing.assert_allclose(y.double().numpy(), ref, rtol=0,
+                               atol=1e-5 * max(1.0, np.abs(ref).max()))
+
+
+@needs_acas
+def test_acasxu_float64_and_gradients_reach_only_the_input():
+    m = load_onnx(ACAS[0], dtype=torch.float64)
+    assert all(t.dtype == torch.float64 for t in m.constants().values())
+    x = torch.zeros(3, 5, dtype=torch.float64, requires_grad=True)
+    m(x).sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    assert not any(t.requires_grad for t in m.constants().values())
+
+
+# ------------------------------------------------------------------ operators
+
+def test_gemm_transB_alpha_beta(tmp_path):
+    nodes = [node("Gemm", ["x", "W1", "b1"], "h", alpha=0.7, beta=1.3, transB=1),
+             node("Relu", ["h"], "r"),
+             node("Gemm", ["r", "W2", "b2"], "y")]
+    p = save_model(tmp_path, "gemm", nodes, ["N", 4],
+                   {"W1": arr(6, 4), "b1": arr(6), "W2": arr(6, 3), "b2": arr(1, 3)})
+    m = assert_agrees(p)
+    assert m.file_batch is None and m.input_shape == (-1, 4)
+
+
+def test_gemm_with_scalar_bias_and_batch_bias(tmp_path):
+    nodes = [node("Gemm", ["x", "W1", "c"], "h", transB=1),
+             node("Tanh", ["h"], "t"),
+             node("Gemm", ["t", "W2"], "g"),
+             node("Gemm", ["g", "W3", "t"], "y", beta=0.5)]  # C is a batch tensor
+    p = save_model(tmp_path, "gemm2", nodes, [1, 4],
+                   {"W1": arr(5, 4), "c": np.float32(0.3), "W2": arr(5, 5), "W3": arr(5, 5)})
+    assert_agrees(p)
+
+
+def test_matmul_add_sub_mul_div(tmp_path):
+    nodes = [node("MatMul", ["x", "W"], "h"),
+             node("Add", ["h", "b"], "h1"),
+             node("Sub", ["c", "h1"], "h2"),       # constant minus tensor
+             node("Mul", ["h2", "k"], "h3"),
+             node("Div", ["h3", "d"], "h4"),       # by a constant
+             node("Abs", ["h4"], "a"),
+             node("Add", ["a", "one"], "den"),
+             node("Div", ["h4", "den"], "h5"),     # by a tensor
+             node("Sub", ["h5", "h1"], "h6"),      # two batch tensors
+             node("Mul", ["h6", "h4"], "y")]
+    p = save_model(tmp_path, "arith", nodes, ["N", 3],
+                   {"W": arr(3, 4), "b": arr(4), "c": arr(1, 4), "k": arr(4),
+                    "d": np.float32(2.5), "one": np.float32(1.0)})
+    assert_agrees(p)
+
+
+@pytest.mark.parametrize("op,attrs", [("Relu", {}), ("LeakyRelu", {"alpha": 0.2}),
+                                      ("LeakyRelu", {}), ("Tanh", {}), ("Sigmoid", {}),
+                                      ("Softplus", {}), ("Sin", {}), ("Cos", {}), ("Exp", {}),
+                                      ("Abs", {}), ("Neg", {})])
+def test_unary(tmp_path, op, attrs):
+    nodes = [node("MatMul", ["x", "W"], "h"), node("Add", ["h", "b"], "h1"),
+             node(op, ["h1"], "y", **attrs)]
+    p = save_model(tmp_path, op, nodes, ["N", 3], {"W": arr(3, 4), "b": arr(4)})
+    assert_agrees(p)
+
+
+def test_slice_steps_negative_indices_and_concat(tmp_path):
+    big = np.iinfo(np.int64).max
+    nodes = [node("Slice", ["x", "s1", "e1", "a1", "st1"], "p1"),     # 1:-1:2
+             node("Slice", ["x", "s2", "e2", "a1", "st2"], "p2"),     # ::-3 from the end
+             node("Slice", ["x", "s3", "e3"], "p3"),                  # no axes/steps
+             node("Concat", ["p1", "p2", "p3", "p1"], "y", axis=-1)]
+    p = save_model(tmp_path, "slice", nodes, ["N", 10],
+                   {"s1": ints(1), "e1": ints(-1), "a1": ints(1), "st1": ints(2),
+                    "s2": ints(-1), "e2": ints(-big - 1), "st2": ints(-3),
+                    "s3": ints(0, 7), "e3": ints(big, 100)})
+    m = assert_agrees(p)
+    assert m.n_out == 4 + 4 + 3 + 4
+
+
+def test_slice_multi_axis_3d_and_constant_inputs(tmp_path):
+    nodes = [node("Constant", [], "s", value=numpy_helper.from_array(ints(1, -2), "s")),
+             node("Constant", [], "e", value=numpy_helper.from_array(ints(4, -5), "e")),
+             node("Constant", [], "ax", value=numpy_helper.from_array(ints(-1, 1), "ax")),
+             node("Constant", [], "st", value=numpy_helper.from_array(ints(2, -1), "st")),
+             node("Slice", ["x", "s", "e", "ax", "st"], "y")]
+    p = save_model(tmp_path, "slice3d", nodes, ["N", 4, 6])
+    m = assert_agrees(p)
+    assert m.n_out == 3 * 2  # axis 1 (size 4): 2, 1, 0; axis 2 (size 6): 1, 3
+
+
+def test_slice_opset9_attributes(tmp_path):
+    nodes = [node("Slice", ["x"], "p", starts=[0, 1], ends=[1, 5], axes=[0, 1]),
+             node("Slice", ["p"], "y", starts=[-3], ends=[10], axes=[1])]
+    p = save_model(tmp_path, "slice9", nodes, [1, 6], opset=9)
+    m = assert_agrees(p)
+    assert m.n_out == 3
+
+
+def test_gather_scalar_duplicates_negative_and_2d(tmp_path):
+    nodes = [node("Gather", ["x", "i0"], "g0", axis=1),
+             node("Gather", ["x", "i1"], "g1", axis=-1),
+             node("Gather", ["x", "i2"], "g2", axis=1),
+             node("Flatten", ["g2"], "f2"),
+             node("Unsqueeze", ["g0", "ax"], "u0"),
+             node("Concat", ["u0", "g1", "f2"], "y", axis=1)]
+    p = save_model(tmp_path, "gather", nodes, ["N", 5],
+                   {"i0": np.asarray(3, dtype=np.int64), "i1": ints(2, -1, 2, 0),
+                    "i2": np.asarray([[0, 1], [4, 4]], dtype=np.int64), "ax": ints(1)})
+    m = assert_agrees(p)
+    assert m.n_out == 1 + 4 + 4
+
+
+def test_reshape_zero_minus_one_transpose_flatten(tmp_path):
+    nodes = [node("Reshape", ["x", "sh1"], "r1"),             # [0, -1, 4]: (N, 6, 4)
+             node("Transpose", ["r1"], "t", perm=[0, 2, 1]),   # (N, 4, 6)
+             node("Reshape", ["t", "sh2"], "r2"),             # [1, 4, 3, 2] (batch 1 in file)
+             node("Reshape", ["r2", "sh3"], "r3"),            # [1, 1, 24]
+             node("Flatten", ["r3"], "f", axis=2),             # (N, 24): dims before axis 2 are N, 1
+             node("Tanh", ["f"], "y")]
+    p = save_model(tmp_path, "reshape", nodes, [1, 2, 3, 4],
+                   {"sh1": ints(0, -1, 4), "sh2": ints(1, 4, 3, 2), "sh3": ints(1, 1, 24)}, old_style=True)
+    m = assert_agrees(p)
+    assert m.input_shape == (-1, 2, 3, 4) and m.n_in == 24 and m.n_out == 24
+
+
+def test_squeeze_unsqueeze_attribute_and_input_forms(tmp_path):
+    for opset in (11, 13):
+        if opset == 11:
+            nodes = [node("Squeeze", ["x"], "s", axes=[1]),
+                     node("Unsqueeze", ["s"], "u", axes=[2, -1]),
+                     node("Squeeze", ["u"], "y")]
+            inits = {}
+        else:
+            nodes = [node("Squeeze", ["x", "a1"], "s"),
+                     node("Unsqueeze", ["s", "a2"], "u"),
+                     node("Squeeze", ["u"], "y")]
+            inits = {"a1": ints(1), "a2": ints(2, -1)}
+        # batch 1 in the file: onnxruntime's Squeeze without axes then drops it too
+        p = save_model(tmp_path, f"squeeze{opset}", nodes, [1, 1, 5], inits, opset=opset)
+        m = assert_agrees(p)
+        assert m.n_out == 5
+
+
+def test_clip_min_max(tmp_path):
+    nodes = [node("Clip", ["x", "lo", "hi"], "c1"),
+             node("Clip", ["x", "lo"], "c2"),
+             node("Clip", ["x", "", "hi"], "c3"),
+             node("Min", ["x", "v", "c2"], "m1"),
+             node("Max", ["x", "half"], "m2"),
+             node("Max", ["c3"], "m3"),
+             node("Concat", ["c1", "c2", "c3", "m1", "m2", "m3"], "y", axis=1)]
+    p = save_model(tmp_path, "clip", nodes, ["N", 4],
+                   {"lo": np.float32(-0.5), "hi": np.float32(0.8), "v": arr(4),
+                    "half": np.float32(0.25)})
+    assert_agrees(p, scale=1.5)
+    nodes = [node("Clip", ["x"], "c", min=-0.3, max=0.4), node("Clip", ["c"], "y", min=0.0)]
+    p = save_model(tmp_path, "clip9", nodes, ["N", 4], opset=9)
+    assert_agrees(p, scale=1.0)
+
+
+def test_reduce_sum_mean(tmp_path):
+    nodes = [node("ReduceSum", ["x", "ax"], "s", keepdims=0),      # (N, 3)
+             node("ReduceMean", ["x"], "m", axes=[1, -1], keepdims=1),  # (N, 1, 1)
+             node("Flatten", ["m"], "mf"),
+             node("Concat", ["s", "mf"], "y", axis=1)]
+    p = save_model(tmp_path, "reduce", nodes, ["N", 3, 4], {"ax": ints(2)}, opset=17)
+    m = assert_agrees(p)
+    assert m.n_out == 4
+
+
+def test_cast_identity_constant_and_constant_concat(tmp_path):
+    nodes = [node("Constant", [], "k", value_floats=[0.5, -2.0, 3.0]),
+             node("Cast", ["x"], "xc", to=TensorProto.FLOAT),
+             node("Identity", ["xc"], "xi"),
+             node("Mul", ["xi", "k"], "h"),
+             node("Concat", ["h", "cst"], "y", axis=1)]
+    p = save_model(tmp_path, "cast", nodes, [1, 3], {"cst": arr(1, 2)})
+    m = assert_agrees(p)
+    assert m.n_out == 5
+
+
+def test_shape_gather_concat_reshape_chain(tmp_path):
+    # What torch.onnx.export writes for x.view(x.size(0), -1).
+    nodes = [node("Shape", ["x"], "sh"),
+             node("Gather", ["sh", "zero"], "n", axis=0),
+             node("Unsqueeze", ["n", "ax0"], "n1"),
+             node("Concat", ["n1", "minus1"], "target", axis=0),
+             node("Reshape", ["x", "target"], "y")]
+    p = save_model(tmp_path, "shapechain", nodes, ["N", 2, 3],
+                   {"zero": np.asarray(0, dtype=np.int64), "ax0": ints(0), "minus1": ints(-1)})
+    m = assert_agrees(p)
+    assert m.n_out == 6
+
+
+# ------------------------------------------------------------------ errors
+
+def test_missing_and_non_onnx_files(tmp_path):
+    with pytest.raises(OnnxError, match="nope.onnx: file not found"):
+        load_onnx(tmp_path / "nope.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x00\xff this is not protobuf \x12\x34" * 10)
+    with pytest.raises(OnnxError, match="bad.onnx: not an ONNX file"):
+        load_onnx(bad)
+    empty = tmp_path / "empty.onnx"
+    empty.write_bytes(b"")
+    with pytest.raises(OnnxError, match="empty.onnx: not an ONNX file"):
+        load_onnx(empty)
+
+
+def test_unsupported_operators_all_listed(tmp_path):
+    nodes = [node("Conv", ["x", "w"], "c", name="conv1"),
+             helper.make_node("LSTM", ["c", "w", "w"], ["l"]),
+             node("Relu", ["l"], "r"),
+             node("Erf", ["r"], "y", name="erf_7")]
+    p = save_model(tmp_path, "unsup", nodes, [1, 1, 4, 4], {"w": arr(1, 1, 3, 3)}, check=False)
+    with pytest.raises(OnnxError) as ei:
+        load_onnx(p)
+    msg = str(ei.value)
+    assert msg.startswith(str(p)) and "unsupported operator(s)" in msg
+    assert "Conv (node 'conv1')" in msg and "LSTM" in msg and "Erf (node 'erf_7')" in msg
+    assert "Relu" not in msg
+
+
+def test_two_inputs_or_two_outputs(tmp_path):
+    x2 = helper.make_tensor_value_info("x2", TensorProto.FLOAT, ["N", 3])
+    p = save_model(tmp_path, "two_in", [node("Add", ["x", "x2"], "y")], ["N", 3],
+                   extra_inputs=[x2])
+    with pytest.raises(OnnxError, match=r"two_in.onnx: expected exactly one graph input.*x2"):
+        load_onnx(p)
+    p = save_model(tmp_path, "two_out", [node("Relu", ["x"], "y"), node("Tanh", ["x"], "z")],
+                   ["N", 3], outputs=("y", "z"))
+    with pytest.raises(OnnxError, match=r"two_out.onnx: expected exactly one graph output"):
+        load_onnx(p)
+
+
+def test_nan_or_inf_in_initializer_or_constant(tmp_path):
+    w = arr(3, 3)
+    w[1, 2] = np.nan
+    p = save_model(tmp_path, "nan", [node("MatMul", ["x", "W_bad"], "y")], ["N", 3],
+                   {"W_bad": w})
+    with pytest.raises(OnnxError, match=r"nan.onnx: initializer 'W_bad' contains NaN or Inf"):
+        load_onnx(p)
+    nodes = [node("Constant", [], "kinf", value=numpy_helper.from_array(
+        np.asarray([1.0, np.inf, 0.0], dtype=np.float32), "kinf")),
+        node("Mul", ["x", "kinf"], "y")]
+    p = save_model(tmp_path, "inf", nodes, ["N", 3])
+    with pytest.raises(OnnxError, match=r"inf.onnx: constant 'kinf' contains NaN or Inf"):
+        load_onnx(p)
+
+
+def test_unresolvable_shapes(tmp_path):
+    p = save_model(tmp_path, "dyn", [node("Relu", ["x"], "y")], ["N", "M"])
+    with pytest.raises(OnnxError, match=r"dyn.onnx: input 'x' dimension 1 is 'M'"):
+        load_onnx(p)
+    p = save_model(tmp_path, "rank1", [node("Relu", ["x"], "y")], [5])
+    with pytest.raises(OnnxError, match=r"rank1.onnx: input 'x' has rank 1"):
+        load_onnx(p)
+
+
+@pytest.mark.parametrize("case,nodes,inits,pattern", [
+    ("mixreshape", [node("Reshape", ["x", "s"], "y", name="rs")], {"s": ints(-1)},
+     r"node 'rs' \(Reshape\): .*batch"),
+    ("mixreshape2", [node("Reshape", ["x", "s"], "y", name="rs")], {"s": ints(3, -1)},
+     r"node 'rs' \(Reshape\): .*batch"),
+    ("transpose", [node("Transpose", ["x"], "y", name="tr")], {},
+     r"node 'tr' \(Transpose\): permutation \[1, 0\] moves the batch"),
+    ("gather0", [node("Gather", ["x", "i"], "y", name="g", axis=0)], {"i": ints(0)},
+     r"node 'g' \(Gather\): gathers along the batch"),
+    ("reduceall", [node("ReduceSum", ["x"], "y", name="rsum")], {},
+     r"node 'rsum' \(ReduceSum\): reducing over all axes"),
+    ("slicebatch", [node("Slice", ["x", "s", "e", "a"], "y", name="sl")],
+     {"s": ints(1), "e": ints(3), "a": ints(0)}, r"node 'sl' \(Slice\): slices the batch"),
+    ("dynindex", [node("Cast", ["x"], "xi", to=TensorProto.INT64),
+                  node("Gather", ["x", "xi"], "y", name="gd", axis=1)], {},
+     r"node 'Cast_xi' \(Cast\): casts the network input to a non-float type"),
+])
+def test_batch_mixing_graphs_are_refused(tmp_path, case, nodes, inits, pattern):
+    p = save_model(tmp_path, case, nodes, ["N", 6], inits, check=False)
+    with pytest.raises(OnnxError, match=rf"{case}.onnx: " + pattern):
+        load_onnx(p)
+
+
+def test_forward_rejects_wrong_input_shape(tmp_path):
+    p = save_model(tmp_path, "fw", [node("Relu", ["x"], "y")], ["N", 3])
+    m = load_onnx(p)
+    with pytest.raises(ValueError, match=r"expected input \(N, 3\)"):
+        m(torch.zeros(2, 4))
+
+
+def test_check_catches_a_wrong_module(tmp_path):
+    p = save_model(tmp_path, "wrong", [node("MatMul", ["x", "W"], "h"),
+                                       node("Tanh", ["h"], "y")], ["N", 3], {"W": arr(3, 2)})
+    m = load_onnx(p, check=False)
+    assert check_against_onnxruntime(m, p) < 1e-5
+    name, w = next(iter(m.constants().items()))
+    m._consts[name] = w * 1.001  # a converter bug of 0.1%
+    with pytest.raises(OnnxError, match=r"wrong.onnx: converted module .* differs from "
+                                        r"onnxruntime"):
+        check_against_onnxruntime(m, p)
+
+
+def test_copy_pickle_and_dtype_moves(tmp_path):
+    p = save_model(tmp_path, "pk", [node("Gemm", ["x", "W", "b"], "h", transB=1),
+                                    node("Softplus", ["h"], "y")], ["N", 3],
+                   {"W": arr(4, 3), "b": arr(4)})
+    m = load_onnx(p)
+    x = torch.rand(5, 3)
+    y = m(x)
+    m2 = pickle.loads(pickle.dumps(m))
+    torch.testing.assert_close(m2(x), y, rtol=0, atol=0)
+    m3 = copy.deepcopy(m).double()
+    assert m3(x.double()).dtype == torch.float64
+    assert m(x).dtype == torch.float32  # the original was not changed
