@@ -399,6 +399,27 @@ def test_nested_formulas_match_direct_evaluation():
     assert seen.min() > 10      # the formulas exercise both outcomes
 
 
+def test_repeated_bounds_take_the_tightest():
+    box = BOX + "\n(assert (<= X_0 0.5))\n(assert (>= X_0 0.25))\n(assert (<= X_1 2.0))\n(assert (>= X_1 -3.0))"
+    c = parse_vnnlib(_doc(box=box)).cases[0]
+    assert np.array_equal(c.lower, [0.25, -1.0]) and np.array_equal(c.upper, [0.5, 1.0])
+
+
+def test_crlf_gzip_and_path_types(tmp_path):
+    import gzip
+    text = _doc("(assert (>= Y_1 (- 0.5)))")
+    plain = parse_vnnlib(text)
+    _assert_spec_equal(parse_vnnlib(text.replace("\n", "\r\n")), plain)
+    gz = tmp_path / "p.vnnlib.gz"
+    with gzip.open(gz, "wt") as f:
+        f.write(text)
+    _assert_spec_equal(read_vnnlib(gz), plain)
+    (tmp_path / "p.vnnlib").write_text(text)
+    _assert_spec_equal(read_vnnlib(str(tmp_path / "p.vnnlib")), plain)
+    assert np.array_equal(plain.cases[0].terms[0].A, [[1.0, -1.0], [0.0, -1.0]])
+    assert np.array_equal(plain.cases[0].terms[0].b, [0.0, 0.5])
+
+
 def test_comments_and_ignored_commands():
     text = "; header\n" + _doc("(check-sat) ; trailing comment\n(get-model)\n(exit)")
     _assert_spec_equal(parse_vnnlib(text), parse_vnnlib(_doc()))

@@ -1,10 +1,8 @@
 """Reader and writer for the VNN-LIB 1.0 subset used by VNN-COMP.
 
-A VNN-LIB file describes the *violation* of a property over a network with
-inputs ``X_0..X_{n_in-1}`` and outputs ``Y_0..Y_{n_out-1}``: the conjunction of
-all ``(assert ...)`` commands.  :func:`parse_vnnlib` turns it into a
-:class:`~corwa_crown.spec.spec.Spec` (a disjunction of input boxes, each with a
-disjunction of output conjunctions ``A y <= b``).
+A VNN-LIB file states the *violation* of a property of a network with inputs
+``X_0..X_{n_in-1}`` and outputs ``Y_0..Y_{n_out-1}`` as the conjunction of its
+``(assert ...)`` commands; :func:`parse_vnnlib` turns it into a :class:`Spec`.
 
 Supported language
   * comments ``; ...``; ``(declare-const X_i Real)`` / ``(declare-const Y_j Real)``
@@ -23,7 +21,9 @@ Semantics and the choices made
   * Every input atom must be a bound on a single ``X_i``; each input disjunct must
     bound every ``X_i`` from both sides (a finite box).  An empty box (lower >
     upper) is reported as an error rather than silently dropped.
-  * Atoms mixing ``X`` and ``Y`` are rejected.
+  * Atoms mixing ``X`` and ``Y`` are rejected.  More than :data:`MAX_TERMS` DNF terms
+    is an error; input-bearing and output-only disjunctions are multiplied
+    separately so the common VNN-COMP shapes stay linear in the file size.
   * Numbers are parsed to the nearest float64.  Expressions are folded exactly in
     rational arithmetic and rounded once to nearest; an input bound obtained by
     dividing by a coefficient other than +-1 is rounded outward (box only grows).
@@ -31,9 +31,8 @@ Semantics and the choices made
     appearance kept); a case's terms are ordered input-disjunct major, output
     disjunct minor, which reproduces the order of a file written by
     :func:`format_vnnlib`.
-  * The DNF is built per assert; input-bearing disjunctions and output-only ones
-    are multiplied separately so the common VNN-COMP shapes stay linear.  More
-    than :data:`MAX_TERMS` terms is an error.
+  * The writer prints each float as the shortest decimal that reads back to the
+    same float64, in plain positional notation (no exponent, as strict SMT-LIB).
 """
 from __future__ import annotations
 
@@ -97,43 +96,6 @@ class _Node:
         self.items: List[Union[str, "_Node"]] = []
         self.offsets: List[int] = []
         self.pos = pos
-
-
-def _add_float(a: float, b: float) -> Optional[float]:
-    """a + b if the float sum is exact (TwoSum error is zero), else None."""
-    s = a + b
-    if not math.isfinite(s):
-        return None
-    bb = s - a
-    return s if (a - (s - bb)) + (b - bb) == 0.0 else None
-
-
-def _mul_exact(a: float, b: float) -> Optional[float]:
-    """a * b when trivially exact (a factor is 0 or +-1), else None."""
-    if a in (1.0, -1.0, 0.0) or b in (1.0, -1.0, 0.0):
-        return a * b
-    return None
-
-
-def _add_exact(p: Tuple[Dict[_Var, float], float], q: Tuple[Dict[_Var, float], float],
-               sign: float = 1.0) -> Optional[Tuple[Dict[_Var, float], float]]:
-    """Linear form p + sign*q in floats, or None if any coefficient sum would round."""
-    coefs = dict(p[0])
-    for var, a in q[0].items():
-        if var in coefs:
-            s = _add_float(coefs[var], sign * a)
-            if s is None:
-                return None
-            coefs[var] = s
-        else:
-            coefs[var] = sign * a
-    const = _add_float(p[1], sign * q[1])
-    return None if const is None else (coefs, const)
-
-
-def _sub_exact(p: Tuple[Dict[_Var, float], float],
-               q: Tuple[Dict[_Var, float], float]) -> Optional[Tuple[Dict[_Var, float], float]]:
-    return _add_exact(p, q, -1.0)
 
 
 class _Reader:
@@ -343,7 +305,7 @@ class _Reader:
             uc, vc = isinstance(lu, float), isinstance(lv, float)
             if not uc and vc:
                 if lu[0]:
-                    return self.add(1, ((lu[1],), (1.0,), lv), pos)
+                    return self.add(1, ((lu[1],), (1.0,), lv + 0.0), pos)   # + 0.0: no -0.0
                 return self.add(0, (lu[1], True, lv), pos)
             if uc and not vc:
                 if lv[0]:
@@ -351,13 +313,7 @@ class _Reader:
                 return self.add(0, (lv[1], False, lu), pos)
             if not uc and not vc and lu[0] and lv[0]:
                 return self.add(1, ((lu[1], lv[1]), (1.0, -1.0), 0.0), pos)
-        fu = self.linf(u, upos)
-        fv = self.linf(v, vpos) if fu is not None else None
-        if fu is not None and fv is not None:
-            diff = _sub_exact(fu, fv)
-            if diff is not None:
-                return self.from_linear(diff[0], diff[1], pos)
-        # Some float step would round: fold the whole atom exactly instead.
+        # General linear atom: fold exactly in rationals, round once at the end.
         cu, ku = self.lin(u, upos)
         cv, kv = self.lin(v, vpos)
         coefs = dict(cu)
@@ -365,9 +321,8 @@ class _Reader:
             coefs[var] = coefs.get(var, Fraction(0)) - c
         return self.from_linear(coefs, ku - kv, pos)
 
-    def from_linear(self, coefs: Dict[_Var, Union[float, Fraction]], const: Union[float, Fraction],
-                    pos: int) -> int:
-        """Atom id of ``sum coefs*var + const <= 0`` (exact float or Fraction values)."""
+    def from_linear(self, coefs: Dict[_Var, Fraction], const: Fraction, pos: int) -> int:
+        """Atom id of ``sum coefs*var + const <= 0``."""
         ins = sorted(i for o, i in coefs if not o)
         outs = sorted(i for o, i in coefs if o)
         if ins and outs:
@@ -380,10 +335,10 @@ class _Reader:
                 if len(ins) > 1:
                     raise self.error(f"input constraint over X_{ins[0]} and X_{ins[1]} is not a simple "
                                      "bound on one input (not supported: the input set must be a box)", pos)
-                c = Fraction(coefs[(False, ins[0])])
+                c = coefs[(False, ins[0])]
                 if c == 0:
                     raise self.error(f"input constraint has a zero coefficient on X_{ins[0]}", pos)
-                q = -Fraction(const) / c
+                q = -const / c
                 f = float(q)
                 # Round outward so that the box contains the stated set.
                 if c > 0 and Fraction(f) < q:
@@ -420,53 +375,6 @@ class _Reader:
         if tok in _CMP or tok in ("and", "or", "+", "-", "*", "/"):
             raise self.error(f"operator {tok!r} used as a value", pos)
         raise self.error(f"unknown symbol {tok!r}", pos)
-
-    def linf(self, item: Union[str, _Node], pos: int) -> Optional[Tuple[Dict[_Var, float], float]]:
-        """Linear form in float arithmetic, or None if a step might round (or is invalid).
-
-        Only steps that are provably exact are taken (sums checked with TwoSum, products
-        by +-1 or 0), so the result equals the rational one; ``lin`` handles the rest and
-        reports errors.
-        """
-        if isinstance(item, str):
-            v = self.leaf(item, pos)
-            return ({}, v) if isinstance(v, float) else ({v: 1.0}, 0.0)
-        if len(item.items) < 2 or item.items[0] not in ("+", "-", "*"):
-            return None
-        head = item.items[0]
-        args = []
-        for a, p in zip(item.items[1:], item.offsets[1:]):
-            r = self.linf(a, p)
-            if r is None:
-                return None
-            args.append(r)
-        if head == "-" and len(args) == 1:
-            return {var: -a for var, a in args[0][0].items()}, -args[0][1]
-        if head == "*":
-            nonconst = [r for r in args if r[0]]
-            if len(nonconst) > 1:
-                return None
-            scale = 1.0
-            for c, k in args:
-                if not c:
-                    scale = _mul_exact(scale, k)
-                    if scale is None:
-                        return None
-            coefs, const = nonconst[0] if nonconst else ({}, 1.0)
-            out: Dict[_Var, float] = {}
-            for var, a in coefs.items():
-                m = _mul_exact(a, scale)
-                if m is None:
-                    return None
-                out[var] = m
-            const = _mul_exact(const, scale)
-            return None if const is None else (out, const)
-        acc: Optional[Tuple[Dict[_Var, float], float]] = args[0]
-        for r in args[1:]:
-            acc = _add_exact(acc, r) if head == "+" else _sub_exact(acc, r)
-            if acc is None:
-                return None
-        return acc
 
     def lin(self, item: Union[str, _Node], pos: int) -> _Lin:
         """Exact linear form of an arithmetic expression."""
@@ -583,14 +491,10 @@ class _Reader:
             head = common_out + po
             g[2].extend(head + o for o in outs)
         cache: Dict[Tuple[int, ...], Term] = {}   # identical conjunctions share one Term
-        cases = []
-        for lo, hi, term_ids in groups.values():
-            terms = []
-            for ids in term_ids:
-                if ids not in cache:
-                    cache[ids] = self.term(ids)
-                terms.append(cache[ids])
-            cases.append(Case(lo, hi, terms))
+        for ids in (ids for _, _, tl in groups.values() for ids in tl):
+            if ids not in cache:
+                cache[ids] = self.term(ids)
+        cases = [Case(lo, hi, [cache[ids] for ids in tl]) for lo, hi, tl in groups.values()]
         return Spec(self.n_in, self.n_out, cases, source=self.source)
 
 
@@ -665,11 +569,8 @@ def _term_rows(t: Term) -> List[str]:
 
 
 def _box_atoms(c: Case) -> List[str]:
-    out = []
-    for i, (lo, hi) in enumerate(zip(c.lower, c.upper)):
-        out.append(f"(<= X_{i} {_num(hi)})")
-        out.append(f"(>= X_{i} {_num(lo)})")
-    return out
+    return [a for i, (lo, hi) in enumerate(zip(c.lower, c.upper))
+            for a in (f"(<= X_{i} {_num(hi)})", f"(>= X_{i} {_num(lo)})")]
 
 
 def _or_block(conjs: List[List[str]]) -> List[str]:
@@ -677,9 +578,8 @@ def _or_block(conjs: List[List[str]]) -> List[str]:
 
 
 def _same_terms(a: List[Term], b: List[Term]) -> bool:
-    return len(a) == len(b) and all(
-        s.A.shape == t.A.shape and np.array_equal(s.A, t.A) and np.array_equal(s.b, t.b)
-        for s, t in zip(a, b))
+    return len(a) == len(b) and all(np.array_equal(s.A, t.A) and np.array_equal(s.b, t.b)
+                                    for s, t in zip(a, b))
 
 
 def format_vnnlib(spec: Spec, comment: Optional[str] = None) -> str:
@@ -704,9 +604,7 @@ def format_vnnlib(spec: Spec, comment: Optional[str] = None) -> str:
 
     cases = spec.cases
     if len(cases) == 1:
-        for atom in _box_atoms(cases[0]):
-            lines.append(f"(assert {atom})")
-        lines.append("")
+        lines += [f"(assert {atom})" for atom in _box_atoms(cases[0])] + [""]
         lines += output(cases[0].terms)
     elif all(_same_terms(cases[0].terms, c.terms) for c in cases[1:]):
         lines += _or_block([_box_atoms(c) for c in cases]) + [""]
