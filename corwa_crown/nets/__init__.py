@@ -1,1 +1,11 @@
-"""corwa_crown.nets"""
+"""Certificate networks: V (positive definite), h, pi (bounded), couplings (Metzler)."""
+from .barrier import BarrierNet, HeadwayPrior
+from .coupling import CouplingMatrix, NonnegVector, chain_edges
+from .factory import CertificateNets, NetsConfig, build_nets, build_platoon_nets, coupling_edges, local_box
+from .lyapunov import LyapunovNet
+from .mlp import MLP, Normalize
+from .policy import BoundedPolicy, imitate
+
+__all__ = ["BarrierNet", "HeadwayPrior", "CouplingMatrix", "NonnegVector", "chain_edges", "CertificateNets",
+           "NetsConfig", "build_nets", "build_platoon_nets", "coupling_edges", "local_box", "LyapunovNet",
+           "MLP", "Normalize", "BoundedPolicy", "imitate"]

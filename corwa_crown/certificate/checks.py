@@ -1,0 +1,129 @@
+"""Numerical checks of the certificate's matrix/vector side conditions.
+
+Each check returns a dict of named booleans and numbers plus "ok" (all required
+booleans true).  Everything is float64 numpy; tolerances are explicit.
+"""
+from __future__ import annotations
+
+from typing import Iterable, Optional, Sequence, Tuple
+
+import numpy as np
+
+
+def _arr(M) -> np.ndarray:
+    try:
+        import torch
+
+        if isinstance(M, torch.Tensor):
+            M = M.detach().double().cpu().numpy()
+    except ImportError:  # pragma: no cover
+        pass
+    return np.asarray(M, dtype=np.float64)
+
+
+def hurwitz_certificate(M: np.ndarray) -> Tuple[bool, Optional[np.ndarray]]:
+    """For Metzler M: solve M p = -1; M is Hurwitz iff that p exists and p > 0
+    (then M p < 0 with p > 0 certifies it).  Returns (hurwitz, p)."""
+    M = _arr(M)
+    try:
+        p = np.linalg.solve(M, -np.ones(M.shape[0]))
+    except np.linalg.LinAlgError:
+        return False, None
+    ok = bool(np.all(np.isfinite(p)) and np.all(p > 0) and np.all(M @ p < 0))
+    return ok, p
+
+
+def check_coupling(M, dt: float, edges: Optional[Iterable[Tuple[int, int]]] = None,
+                   require_hurwitz: bool = True, tol: float = 0.0) -> dict:
+    """Properties of a coupling matrix M (q, q) for the discrete-time comparison argument.
+
+    metzler: off-diagonals >= -tol.  order_preserving: I + dt*M >= -tol elementwise.
+    pattern_ok: non-zero off-diagonals only on ``edges`` (if given).
+    hurwitz: by a positive vector p with M p < 0 (valid for Metzler M), cross-checked
+    with eigenvalues (spectral_abscissa).  lower_triangular / diag_max: the cheap
+    structural test (triangular Metzler: Hurwitz iff diag < 0).
+    rho_discrete: spectral radius of I + dt*M (< 1 iff the comparison system contracts).
+    """
+    M = _arr(M)
+    q = M.shape[0]
+    if M.shape != (q, q):
+        raise ValueError(f"coupling matrix must be square, got {M.shape}")
+    off = M[~np.eye(q, dtype=bool)]
+    P = np.eye(q) + dt * M
+    eig = np.linalg.eigvals(M)
+    out = {
+        "metzler": bool(off.size == 0 or off.min() >= -tol),
+        "min_offdiag": float(off.min()) if off.size else 0.0,
+        "order_preserving": bool(P.min() >= -tol),
+        "min_I_plus_dtM": float(P.min()),
+        "lower_triangular": bool(np.allclose(np.triu(M, 1), 0.0)),
+        "diag_max": float(np.diag(M).max()),
+        "spectral_abscissa": float(eig.real.max()),
+        "rho_discrete": float(np.abs(np.linalg.eigvals(P)).max()),
+    }
+    hw, p = hurwitz_certificate(M)
+    out["hurwitz"] = bool(hw and out["metzler"])
+    out["hurwitz_p"] = None if p is None else p.tolist()
+    if edges is not None:
+        allowed = np.zeros((q, q), dtype=bool)
+        for i, j in edges:
+            allowed[i, j] = True
+        stray = (~allowed) & (~np.eye(q, dtype=bool)) & (np.abs(M) > tol)
+        out["pattern_ok"] = bool(not stray.any())
+    need = ["metzler", "order_preserving"] + (["hurwitz"] if require_hurwitz else []) + \
+        (["pattern_ok"] if edges is not None else [])
+    out["ok"] = bool(all(out[k] for k in need))
+    return out
+
+
+def goal_levels(Lambda, delta) -> np.ndarray:
+    """c = (-Lambda)^{-1} delta: where the comparison system z+ = (I+dt Λ) z + dt δ
+    settles.  c >= 0 for Metzler Hurwitz Λ and δ >= 0."""
+    L, d = _arr(Lambda), _arr(delta).reshape(-1)
+    return np.linalg.solve(-L, d)
+
+
+def check_levels(Lambda, delta, b, tol: float = 0.0) -> dict:
+    """Domain levels b: need b >= 0 and Λ b + δ <= 0 (then {V <= b} is invariant
+    wherever the Lyapunov condition holds); implies b >= c."""
+    L, d, b = _arr(Lambda), _arr(delta).reshape(-1), _arr(b).reshape(-1)
+    r = L @ b + d
+    c = goal_levels(L, d)
+    out = {
+        "delta_nonneg": bool(d.min() >= -tol),
+        "b_nonneg": bool(b.min() >= -tol),
+        "residual_max": float(r.max()),
+        "levels_invariant": bool(r.max() <= tol),
+        "c": c.tolist(),
+        "b_ge_c": bool(np.all(b >= c - max(tol, 1e-12) * (1 + np.abs(c)))),
+    }
+    out["ok"] = bool(out["delta_nonneg"] and out["b_nonneg"] and out["levels_invariant"])
+    return out
+
+
+def steps_to_goal(Lambda, delta, b, dt: float, goal_margin: Sequence[float] | float,
+                  max_steps: int = 10 ** 6) -> Optional[int]:
+    """Smallest K with (I + dt Λ)^K (b - c) <= goal_margin: after K steps every
+    trajectory starting in {V <= b} has V <= c + goal_margin (so lies in the goal
+    if the goal query was proven with that much slack).  None if not reached."""
+    L, d, b = _arr(Lambda), _arr(delta).reshape(-1), _arr(b).reshape(-1)
+    c = goal_levels(L, d)
+    m = np.broadcast_to(np.asarray(goal_margin, dtype=np.float64), c.shape)
+    if np.any(m <= 0):
+        raise ValueError("goal_margin must be > 0")
+    P = np.eye(L.shape[0]) + dt * L
+    z = b - c
+    for k in range(max_steps + 1):
+        if np.all(z <= m):
+            return k
+        z = P @ z
+    return None
+
+
+def check_all(Lambda, Upsilon, delta, b, dt: float, edges=None) -> dict:
+    """Every side condition of docs/theory.md's theorem in one dict (key 'ok')."""
+    out = {"Lambda": check_coupling(Lambda, dt, edges, require_hurwitz=True),
+           "Upsilon": check_coupling(Upsilon, dt, edges, require_hurwitz=False),
+           "levels": check_levels(Lambda, delta, b)}
+    out["ok"] = bool(out["Lambda"]["ok"] and out["Upsilon"]["ok"] and out["levels"]["ok"])
+    return out

@@ -1,0 +1,371 @@
+"""Certificate conditions as torch modules: every output must be > 0.
+
+One module per (agent, condition).  Input: flat z (N, n_in) laid out as in
+:mod:`corwa_crown.certificate.domains`; output (N, k).  The condition *holds* on
+its boxes iff every output is > 0 there; all margins are already subtracted
+inside the module, so the verifier's job is exactly "prove y_j > 0 on the boxes"
+(:func:`condition_spec`).  The formulas (T = dt, agent i, certified neighbours
+j, D-guard g explained below) are, with outputs >= margin written as out > 0:
+
+  lyapunov        (1 + T λ_ii) V_i(x_i) + T Σ_j λ_ij V_j(x_j) + T δ_i - T e^V - V_i(x_i+)
+  barrier         h_i(y_i+) - (1 + T μ_ii) h_i(y_i) - T Σ_j μ_ij h_j(y_j) - T e^h
+  barrier_init    h_i(y_i) - eps0                      on X_{I,i} x W_{I,i}
+  barrier_unsafe  -h_i(y_i) - m_unsafe                 on (X_{U,i} n X_i) x W_i
+  domain          (x_i+ - lo_i, hi_i - x_i+) - m_dom   (2n outputs; X_i = [lo_i, hi_i])
+  init_level      b_i - V_i(x_i) - m_lvl               on X_{I,i}
+  goal            V_i(x_i) - c_i - m_goal              on X_i minus int G_i
+
+with y_i = (x_i, w_i), u_i = pi_i(y_i), x_i+ = f_i + g_i u_i, neighbours'
+successors from their own policies (or e+ = e + T d for the leader), and
+c = (-Λ)^{-1} δ.  With guard=True the first four "on D" conditions
+(lyapunov, barrier, domain, barrier_unsafe) are relaxed to max(out, g) with
+g = max_j (V_j(x_j) - b_j) over the agents whose states are inputs: the
+condition is only claimed where every such V_j <= b_j (the domain D).
+See docs/theory.md for what the whole set proves.
+
+Coefficients come from a source: :class:`FixedCoefficients` (numpy constants,
+baked into the graph as Python floats: what is exported and verified) or
+:class:`LiveCoefficients` (read from the CertificateNets parameters at every
+forward, so training can differentiate through Λ, Υ, δ).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..nets.factory import CertificateNets
+from ..systems.base import Box, InterconnectedSystem
+from .domains import (QueryLayout, barrier_layout, goal_complement_boxes, local_layout, lyapunov_layout,
+                      sample_boxes, state_layout)
+from .checks import goal_levels
+
+KINDS = ("lyapunov", "barrier", "barrier_init", "barrier_unsafe", "domain", "init_level", "goal")
+
+
+@dataclass
+class Margins:
+    """Amounts subtracted from outputs (all >= 0).  e_V, e_h: the paper's Theorem 3
+    error terms (0 for the exact discrete model); eps0: barrier level on the
+    initial set; the rest are numerical safety margins of each condition."""
+
+    e_V: float = 0.0
+    e_h: float = 0.0
+    eps0: float = 0.01
+    unsafe: float = 0.0
+    domain: float = 0.0
+    init_level: float = 0.0
+    goal: float = 0.0
+
+    def __post_init__(self) -> None:
+        for k, v in self.__dict__.items():
+            if v < 0:
+                raise ValueError(f"margin {k} must be >= 0, got {v}")
+
+
+@dataclass
+class CertificateConfig:
+    """How the conditions are built.  beta: domain levels b = beta * c (beta >= 1
+    gives Λ b + δ = (1 - beta) δ <= 0); guard: restrict on-D conditions to
+    {V <= b}; kinds: which conditions to build."""
+
+    beta: float = 4.0
+    guard: bool = True
+    margins: Margins = field(default_factory=Margins)
+    kinds: List[str] = field(default_factory=lambda: list(KINDS))
+
+    def __post_init__(self) -> None:
+        if self.beta < 1.0:
+            raise ValueError(f"beta must be >= 1 (Λ b + δ <= 0), got {self.beta}")
+        bad = [k for k in self.kinds if k not in KINDS]
+        if bad:
+            raise ValueError(f"unknown condition kinds {bad}; allowed {list(KINDS)}")
+
+
+# -- coefficient sources ------------------------------------------------------------
+class FixedCoefficients:
+    """Constant Λ, Υ (q, q), δ, b, c (q,) as float64 numpy arrays."""
+
+    def __init__(self, Lambda, Upsilon, delta, b) -> None:
+        self.Lambda = np.asarray(Lambda, dtype=np.float64)
+        self.Upsilon = np.asarray(Upsilon, dtype=np.float64)
+        self.delta = np.asarray(delta, dtype=np.float64).reshape(-1)
+        self.b = np.asarray(b, dtype=np.float64).reshape(-1)
+        self.c = goal_levels(self.Lambda, self.delta)
+
+    def get(self) -> Dict[str, np.ndarray]:
+        return {"Lambda": self.Lambda, "Upsilon": self.Upsilon, "delta": self.delta, "b": self.b, "c": self.c}
+
+    @staticmethod
+    def scalar(v) -> float:
+        return float(v)
+
+
+class LiveCoefficients:
+    """Reads Λ, Υ, δ from ``nets`` at each call; c = (-Λ)^{-1} δ, b = beta c."""
+
+    def __init__(self, nets: CertificateNets, beta: float) -> None:
+        self.nets, self.beta = nets, float(beta)
+
+    def get(self) -> Dict[str, torch.Tensor]:
+        L = self.nets.Lambda.matrix()
+        d = self.nets.delta()
+        c = torch.linalg.solve(-L, d)
+        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": self.beta * c, "c": c}
+
+    @staticmethod
+    def scalar(v):
+        return v
+
+
+def freeze_coefficients(nets: CertificateNets, beta: float, b: Optional[np.ndarray] = None) -> FixedCoefficients:
+    """Current values of the nets' couplings as constants (b = beta c unless given)."""
+    L, U, d = nets.Lambda.numpy(), nets.Upsilon.numpy(), nets.delta.numpy()
+    if b is None:
+        b = beta * goal_levels(L, d)
+    return FixedCoefficients(L, U, d, b)
+
+
+# -- modules -----------------------------------------------------------------------
+def _max(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """max(a, b) with ReLU only (CROWN-friendly): b + relu(a - b)."""
+    return b + torch.relu(a - b)
+
+
+class ConditionModule(nn.Module):
+    """Common plumbing: the system, the used nets (as submodules), the layout and
+    the coefficient source.  Subclasses implement ``forward(z) -> (N, k)``."""
+
+    def __init__(self, system: InterconnectedSystem, nets: CertificateNets, i: int, layout: QueryLayout,
+                 coeffs, margins: Margins, guard: bool) -> None:
+        super().__init__()
+        self.system, self.i, self.layout, self.coeffs, self.margins = system, i, layout, coeffs, margins
+        self.guard = bool(guard)
+        self.dt = float(system.dt)
+        self.V = nn.ModuleDict({str(j): nets.V[j] for j in range(nets.q)})
+        self.h = nn.ModuleDict({str(j): nets.h[j] for j in range(nets.q)})
+        self.pi = nn.ModuleDict({str(j): nets.pi[j] for j in range(nets.q)})
+
+    # helpers on the flat input
+    def col(self, z: torch.Tensor, group: str) -> torch.Tensor:
+        return z[:, self.layout.groups[group]]
+
+    def nbr_states(self, z: torch.Tensor) -> List[torch.Tensor]:
+        return [self.col(z, f"nbr{k}") for k in range(len(self.system.neighbours(self.i)))]
+
+    def certified_nbrs(self) -> List[tuple]:
+        """[(k, j)] for neighbour slot k holding certified agent j."""
+        return [(k, nb.index) for k, nb in enumerate(self.system.neighbours(self.i)) if not nb.exogenous]
+
+    def policy_step(self, j: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        u = self.pi[str(j)](torch.cat([x, w], dim=1))
+        return self.system.step_local(j, x, w, u)
+
+    def apply_guard(self, out: torch.Tensor, levels: List[tuple], C) -> torch.Tensor:
+        """out (N, k) -> max(out, g), g = max over (j, V_j value) of V_j - b_j;
+        C: the coefficient dict of this forward."""
+        if not self.guard:
+            return out
+        g = None
+        for j, vj in levels:
+            gj = vj - self.coeffs.scalar(C["b"][j])
+            g = gj if g is None else _max(g, gj)
+        return _max(out, g)
+
+    def _coef(self):
+        return self.coeffs.get()
+
+
+class LyapunovDecrease(ConditionModule):
+    n_out = 1
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        i, T, co, C = self.i, self.dt, self.coeffs, self._coef()
+        x = self.col(z, "x")
+        nst = self.nbr_states(z)
+        w = self.system.observe(i, nst)
+        x_next = self.policy_step(i, x, w)
+        vi = self.V[str(i)](x)
+        rhs = vi * (1.0 + T * co.scalar(C["Lambda"][i][i]))
+        levels = [(i, vi)]
+        for k, j in self.certified_nbrs():
+            vj = self.V[str(j)](nst[k])
+            rhs = rhs + vj * (T * co.scalar(C["Lambda"][i][j]))
+            levels.append((j, vj))
+        rhs = rhs + T * co.scalar(C["delta"][i]) - T * self.margins.e_V
+        out = rhs - self.V[str(i)](x_next)
+        return self.apply_guard(out, levels, C)
+
+
+class BarrierInvariance(ConditionModule):
+    n_out = 1
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        i, T, co, C = self.i, self.dt, self.coeffs, self._coef()
+        sysm = self.system
+        x = self.col(z, "x")
+        nst = self.nbr_states(z)
+        w = sysm.observe(i, nst)
+        x_next = self.policy_step(i, x, w)
+        nxt, coupling, levels = [], None, []
+        for k, nb in enumerate(sysm.neighbours(i)):
+            aux = self.col(z, f"aux{k}")
+            if nb.exogenous:
+                nxt.append(sysm.exogenous_agents[nb.index].step(nst[k], aux))
+            else:
+                j = nb.index
+                nxt.append(self.policy_step(j, nst[k], aux))
+                term = self.h[str(j)](torch.cat([nst[k], aux], dim=1)) * (T * co.scalar(C["Upsilon"][i][j]))
+                coupling = term if coupling is None else coupling + term
+                levels.append((j, self.V[str(j)](nst[k])))
+        w_next = sysm.observe(i, nxt)
+        hi_now = self.h[str(i)](torch.cat([x, w], dim=1))
+        out = self.h[str(i)](torch.cat([x_next, w_next], dim=1)) - hi_now * (1.0 + T * co.scalar(C["Upsilon"][i][i]))
+        if coupling is not None:
+            out = out - coupling
+        out = out - T * self.margins.e_h
+        levels.insert(0, (i, self.V[str(i)](x)))
+        return self.apply_guard(out, levels, C)
+
+
+class BarrierInitial(ConditionModule):
+    n_out = 1
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        y = torch.cat([self.col(z, "x"), self.col(z, "w")], dim=1)
+        return self.h[str(self.i)](y) - self.margins.eps0
+
+
+class BarrierUnsafe(ConditionModule):
+    n_out = 1
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = self.col(z, "x")
+        y = torch.cat([x, self.col(z, "w")], dim=1)
+        out = -self.h[str(self.i)](y) - self.margins.unsafe
+        return self.apply_guard(out, [(self.i, self.V[str(self.i)](x))], self._coef())
+
+
+class DomainInvariance(ConditionModule):
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        box = self.system.operating_box(self.i)
+        self.lo = [float(v) for v in box.lo]
+        self.hi = [float(v) for v in box.hi]
+        self.n_out = 2 * len(self.lo)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x, w = self.col(z, "x"), self.col(z, "w")
+        xn = self.policy_step(self.i, x, w)
+        # x+ - lo and hi - x+ per dimension, via constant scaling (no buffers)
+        cols = []
+        for d in range(len(self.lo)):
+            cols.append(xn[:, d:d + 1] - self.lo[d])
+            cols.append(self.hi[d] - xn[:, d:d + 1])
+        out = torch.cat(cols, dim=1) - self.margins.domain
+        return self.apply_guard(out, [(self.i, self.V[str(self.i)](x))], self._coef())
+
+
+class InitialLevel(ConditionModule):
+    n_out = 1
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        v = self.V[str(self.i)](self.col(z, "x"))
+        return self.coeffs.scalar(self._coef()["b"][self.i]) - v - self.margins.init_level
+
+
+class GoalLevel(ConditionModule):
+    n_out = 1
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        v = self.V[str(self.i)](self.col(z, "x"))
+        return v - self.coeffs.scalar(self._coef()["c"][self.i]) - self.margins.goal
+
+
+# -- condition objects ------------------------------------------------------------
+@dataclass
+class Condition:
+    """One local query.  agent: 0-based index; boxes: input disjunction as (lo, hi)
+    float64 pairs; holds iff every module output is > 0 on every box."""
+
+    name: str
+    kind: str
+    agent: int
+    module: ConditionModule
+    boxes: List[tuple]
+    input_names: List[str]
+
+    @property
+    def n_in(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def n_out(self) -> int:
+        return int(self.module.n_out)
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        return self.module(z)
+
+    @staticmethod
+    def holds(y: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
+        """(N,) bool: all outputs > tol (tol > 0 asks for extra slack)."""
+        return torch.all(y > tol, dim=1)
+
+    def violation(self, z: torch.Tensor) -> torch.Tensor:
+        """(N,) amount by which the condition fails: relu(-min_j y_j) (0 when it holds)."""
+        return torch.relu(-self.module(z).min(dim=1).values)
+
+    def sample(self, n: int, generator: Optional[torch.Generator] = None,
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """n inputs from the boxes (volume-weighted), (n, n_in)."""
+        return sample_boxes([Box(lo, hi) for lo, hi in self.boxes], n, generator, dtype)
+
+
+def condition_spec(cond: Condition):
+    """The VNN-LIB style spec "every output > 0 on every box" (violation: some y_j <= 0)."""
+    from ..spec.spec import Spec
+
+    (lo, hi), rest = cond.boxes[0], cond.boxes[1:]
+    spec = Spec.all_nonnegative(lo, hi, n_out=cond.n_out, threshold=0.0, boxes=list(rest))
+    spec.source = cond.name
+    return spec
+
+
+def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
+                     config: Optional[CertificateConfig] = None, live: bool = False,
+                     b: Optional[np.ndarray] = None) -> List[Condition]:
+    """All local queries of all agents, in agent-major order.
+
+    live=False freezes Λ, Υ, δ (and b = beta c unless ``b`` is given) into the
+    modules as constants (for export/verification); live=True reads them from
+    ``nets`` at each forward (for training; b = beta c, differentiable)."""
+    cfg = config or CertificateConfig()
+    if live:
+        if b is not None:
+            raise ValueError("live coefficients use b = beta * c; pass b only with live=False")
+        coeffs = LiveCoefficients(nets, cfg.beta)
+    else:
+        coeffs = freeze_coefficients(nets, cfg.beta, b)
+    m, g = cfg.margins, cfg.guard
+    out: List[Condition] = []
+    for i in range(system.q):
+        lays = {
+            "lyapunov": (LyapunovDecrease, lyapunov_layout(system, i), g),
+            "barrier": (BarrierInvariance, barrier_layout(system, i), g),
+            "barrier_init": (BarrierInitial, local_layout(system, i, [system.initial_box(i)],
+                                                          [system.initial_observation_box(i)]), False),
+            "barrier_unsafe": (BarrierUnsafe, local_layout(system, i, system.unsafe_boxes(i),
+                                                           [system.observation_box(i)]), g),
+            "domain": (DomainInvariance, local_layout(system, i, [system.operating_box(i)],
+                                                      [system.observation_box(i)]), g),
+            "init_level": (InitialLevel, state_layout(system, i, [system.initial_box(i)]), False),
+            "goal": (GoalLevel, state_layout(system, i, goal_complement_boxes(system, i)), False),
+        }
+        for kind in cfg.kinds:
+            cls, lay, guard = lays[kind]
+            mod = cls(system, nets, i, lay, coeffs, m, guard)
+            out.append(Condition(f"{kind}_{i + 1}", kind, i, mod, lay.pairs(), lay.names))
+    return out

@@ -1,0 +1,119 @@
+"""Build the per-agent certificate networks and couplings for a system.
+
+:class:`CertificateNets` holds, for certified agents i = 0..q-1: V[i] on x_i,
+h[i] and pi[i] on y_i = (x_i, w_i), Lambda and Upsilon (CouplingMatrix on the
+system's neighbour graph, exogenous neighbours excluded) and the slack delta.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..systems.base import Box, InterconnectedSystem
+from .barrier import BarrierNet, HeadwayPrior
+from .coupling import CouplingMatrix, NonnegVector
+from .lyapunov import LyapunovNet
+from .policy import BoundedPolicy
+
+
+@dataclass
+class NetsConfig:
+    """Sizes and initial values; see the module docstrings for the formulas."""
+
+    hidden: List[int] = field(default_factory=lambda: [16, 16])
+    act: str = "tanh"
+    V_features: int = 8
+    V_eps: float = 0.05
+    V_quad_rank: int = 2
+    h_net_scale: float = 0.1
+    pi_bound: str = "clamp"
+    pi_net_scale: float = 0.0
+    lambda_diag_init: float = -1.0
+    lambda_diag_hi: float = -0.01
+    lambda_offdiag_init: float = 0.1
+    upsilon_diag_init: float = -1.0
+    upsilon_diag_hi: float = 0.0
+    upsilon_offdiag_init: float = 0.1
+    delta_init: float = 0.05
+    # platoon barrier prior (HeadwayPrior)
+    headway_tau: float = 1.0
+    headway_margin: float = 0.5
+    headway_unit: float = 10.0
+
+
+def coupling_edges(system: InterconnectedSystem) -> list:
+    """(i, j) for each certified neighbour j of certified agent i."""
+    return [(i, nb.index) for i in range(system.q) for nb in system.neighbours(i) if not nb.exogenous]
+
+
+def local_box(system: InterconnectedSystem, i: int) -> Box:
+    """Box of y_i = (x_i, w_i): operating box x observation box."""
+    return Box.product([system.operating_box(i), system.observation_box(i)])
+
+
+class CertificateNets(nn.Module):
+    def __init__(self, V: List[nn.Module], h: List[nn.Module], pi: List[nn.Module],
+                 Lambda: CouplingMatrix, Upsilon: CouplingMatrix, delta: NonnegVector) -> None:
+        super().__init__()
+        if not (len(V) == len(h) == len(pi) == Lambda.q == Upsilon.q):
+            raise ValueError("V, h, pi, Lambda, Upsilon must all have q agents")
+        self.V, self.h, self.pi = nn.ModuleList(V), nn.ModuleList(h), nn.ModuleList(pi)
+        self.Lambda, self.Upsilon, self.delta = Lambda, Upsilon, delta
+
+    @property
+    def q(self) -> int:
+        return len(self.V)
+
+    def act(self, system: InterconnectedSystem, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        """Decentralised controls u (B, q, m) = pi_i(x_i, w_i) for x (B, q, n), e (B, n_exo)."""
+        if e.dim() == 1:
+            e = e.unsqueeze(1)
+        ws = system.observations(x, e)
+        return torch.stack([self.pi[i](torch.cat([x[:, i, :], ws[i]], dim=1)) for i in range(self.q)], dim=1)
+
+    def values(self, system: InterconnectedSystem, x: torch.Tensor, e: torch.Tensor) -> tuple:
+        """(V (B, q), h (B, q)) at global states x (B, q, n), e (B, n_exo)."""
+        if e.dim() == 1:
+            e = e.unsqueeze(1)
+        ws = system.observations(x, e)
+        V = torch.cat([self.V[i](x[:, i, :]) for i in range(self.q)], dim=1)
+        h = torch.cat([self.h[i](torch.cat([x[:, i, :], ws[i]], dim=1)) for i in range(self.q)], dim=1)
+        return V, h
+
+
+def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
+               barrier_prior: Optional[Callable[[int], nn.Module]] = None,
+               policy_prior: Optional[Callable[[int], nn.Module]] = None) -> CertificateNets:
+    """Generic builder; priors are per-agent factories (or None for no prior)."""
+    V, h, pi = [], [], []
+    for i in range(system.q):
+        op = system.operating_box(i)
+        yb = local_box(system, i)
+        half = np.maximum(0.5 * yb.width, 1e-6)
+        V.append(LyapunovNet(system.equilibrium(i), np.maximum(0.5 * op.width, 1e-6), cfg.hidden,
+                             cfg.V_features, cfg.act, cfg.V_eps, cfg.V_quad_rank))
+        h.append(BarrierNet(yb.dim, barrier_prior(i) if barrier_prior else None, cfg.hidden, cfg.act,
+                            yb.centre, half, cfg.h_net_scale))
+        ub = system.control_box(i)
+        pi.append(BoundedPolicy(yb.dim, ub.lo, ub.hi, policy_prior(i) if policy_prior else None, cfg.hidden,
+                                cfg.act, cfg.pi_bound, yb.centre, half, cfg.pi_net_scale))
+    edges = coupling_edges(system)
+    Lam = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.lambda_diag_hi,
+                         diag_init=cfg.lambda_diag_init, offdiag_init=cfg.lambda_offdiag_init)
+    Ups = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.upsilon_diag_hi,
+                         diag_init=cfg.upsilon_diag_init, offdiag_init=cfg.upsilon_offdiag_init)
+    return CertificateNets(V, h, pi, Lam, Ups, NonnegVector(system.q, cfg.delta_init))
+
+
+def build_platoon_nets(system, cfg: Optional[NetsConfig] = None) -> CertificateNets:
+    """Platoon nets: headway barrier prior and the linear follower law as policy prior."""
+    cfg = cfg or NetsConfig()
+    c = system.cfg
+    return build_nets(system, cfg,
+                      barrier_prior=lambda i: HeadwayPrior(c.s_min, cfg.headway_tau, cfg.headway_margin,
+                                                           cfg.headway_unit),
+                      policy_prior=lambda i: type(system.nominal_law)(c.nominal.k_s, c.nominal.k_v, c.s_star))

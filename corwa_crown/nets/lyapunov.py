@@ -1,0 +1,39 @@
+"""Lyapunov network, positive definite and radially unbounded by construction.
+
+    z = (x - x*) / scale
+    V(x) = |phi(z)|_1 + |R z|_1 + eps |z|_1          (N, n) -> (N, 1)
+
+phi is a bias-free tanh/ReLU MLP, so phi(0) = 0 exactly and V(x*) = 0 with no
+constant subgraph; eps > 0 makes V(x) >= eps |z|_1 > 0 for x != x*, and radially
+unbounded.  Only Linear, Tanh/ReLU, abs, sum and constant ops appear.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .mlp import MLP, Normalize
+
+
+class LyapunovNet(nn.Module):
+    def __init__(self, x_star: Sequence[float], scale: Sequence[float], hidden: Sequence[int] = (16, 16),
+                 features: int = 8, act: str = "tanh", eps: float = 0.05, quad_rank: int = 2) -> None:
+        super().__init__()
+        n = len(x_star)
+        if eps <= 0:
+            raise ValueError(f"eps must be > 0 for positive definiteness, got {eps}")
+        self.state_dim = n
+        self.eps = float(eps)
+        self.norm = Normalize(n, centre=x_star, scale=scale)
+        self.phi = MLP(n, features, hidden, act=act, bias=False)
+        self.R = nn.Linear(n, quad_rank, bias=False)
+        self.x_star = tuple(float(v) for v in x_star)  # informational; forward uses self.norm
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.norm(x)
+        v = self.phi.body(z).abs().sum(dim=1, keepdim=True)
+        v = v + self.R(z).abs().sum(dim=1, keepdim=True)
+        return v + self.eps * z.abs().sum(dim=1, keepdim=True)
