@@ -420,3 +420,95 @@ def test_copy_pickle_and_dtype_moves(tmp_path):
     m3 = copy.deepcopy(m).double()
     assert m3(x.double()).dtype == torch.float64
     assert m(x).dtype == torch.float32  # the original was not changed
+
+
+# ------------------------------------------------------------------ CROWN through auto_LiRPA
+
+def _crown_sound(m: OnnxModule, boxes=4, radius=0.1, samples=20000, seed=0, methods=("crown",)):
+    """CROWN lower bounds (float32 and float64) never exceed the minimum over samples."""
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+
+    gen = torch.Generator().manual_seed(seed)
+    for dt in (torch.float32, torch.float64):
+        md = copy.deepcopy(m).to(dt)
+        cb = CrownBounder(md, m.n_in, dtype=dt)
+        c = (torch.rand(boxes, m.n_in, generator=gen, dtype=torch.float64) * 2 - 1).to(dt)
+        lo, hi = c - radius, c + radius
+        u = torch.rand(boxes, samples, m.n_in, generator=gen, dtype=torch.float64).to(dt)
+        corners = torch.stack([lo, hi], 1)  # two opposite corners and the centre
+        pts = torch.cat([lo[:, None] + (hi - lo)[:, None] * u, corners, c[:, None]], 1)
+        with torch.no_grad():
+            y = md(pts.reshape(-1, m.n_in)).reshape(boxes, pts.shape[1], -1)
+        ymin = y.min(1).values
+        for method in methods:
+            lb = cb.bound(lo, hi, method=method).lower
+            assert lb.shape == ymin.shape and torch.all(torch.isfinite(lb))
+            slack = 1e-5 * (1 + ymin.abs()) if dt == torch.float32 else 1e-10 * (1 + ymin.abs())
+            excess = (lb - ymin - slack).max().item()
+            assert excess <= 0, f"{dt} {method}: bound above sampled minimum by {excess}"
+            assert (ymin - lb).max().item() < 1e3  # not vacuous
+
+
+@needs_acas
+@pytest.mark.parametrize("k", [0, 30])
+def test_acasxu_crown_bounds_are_sound(k):
+    m = load_onnx(ACAS[k % len(ACAS)])
+    _crown_sound(m, radius=0.02, methods=("crown", "crown+ibp"))
+
+
+def _mixed_graph(tmp_path, opset=17):
+    """Gemm, Softplus, Slice (step 2, negative step), Gather (duplicates), Concat with a
+    constant, Reshape with 0/-1, Sin, Clip/Min/Max, Div by a negative constant, ReduceSum."""
+    big = np.iinfo(np.int64).max
+    nodes = [node("Gemm", ["x", "W1", "b1"], "h", transB=1),
+             node("Softplus", ["h"], "sp"),
+             node("Slice", ["sp", "s1", "e1", "a1", "st1"], "p1"),      # 0::2 -> 4
+             node("Slice", ["h", "s2", "e2", "a1", "st2"], "p2"),       # ::-1 -> 8
+             node("Gather", ["p2", "gi"], "g", axis=1),                 # [1, 1, 6, -1]
+             node("Sin", ["g"], "sn"),
+             node("Concat", ["p1", "sn", "cst"], "cat", axis=1),        # 4 + 4 + 2 = 10
+             node("Reshape", ["cat", "shp"], "r"),                      # (N, 2, 5)
+             node("ReduceSum", ["r", "ax1"], "rs", keepdims=0),         # (N, 5)
+             node("Clip", ["rs", "lo", "hi"], "cl"),
+             node("Min", ["rs", "v"], "mn"),
+             node("Max", ["cl", "mn"], "mx"),
+             node("Div", ["mx", "negd"], "dv"),
+             node("Sub", ["cl", "dv"], "sb"),
+             node("Concat", ["sb", "mn"], "y", axis=1)]
+    inits = {"W1": arr(8, 3), "b1": arr(8), "s1": ints(0), "e1": ints(big), "a1": ints(1),
+             "st1": ints(2), "s2": ints(-1), "e2": ints(-big - 1), "st2": ints(-1),
+             "gi": ints(1, 1, 6, -1), "cst": arr(1, 2), "shp": ints(0, 2, -1), "ax1": ints(1),
+             "lo": np.float32(-0.5), "hi": np.float32(1.5), "v": arr(5),
+             "negd": np.float32(-1.7)}
+    # A fixed batch of 1: ONNX Concat does not broadcast the (1, 2) constant over a batch.
+    return save_model(tmp_path, "mixed", nodes, [1, 3], inits, opset=opset)
+
+
+def test_mixed_graph_agrees_and_crown_is_sound(tmp_path):
+    m = assert_agrees(_mixed_graph(tmp_path))
+    assert m.n_out == 10
+    _crown_sound(m, radius=0.1, methods=("crown", "crown+ibp"))
+
+
+def test_activation_graph_crown_is_sound(tmp_path):
+    nodes = [node("MatMul", ["x", "W1"], "h"), node("Add", ["h", "b1"], "h1"),
+             node("Tanh", ["h1"], "t"), node("Sigmoid", ["h1"], "s"),
+             node("LeakyRelu", ["h1"], "l", alpha=0.1), node("Abs", ["h1"], "a"),
+             node("Cos", ["h1"], "c"), node("Relu", ["h1"], "rl"), node("Neg", ["rl"], "ng"),
+             node("Concat", ["t", "s", "l", "a", "c", "ng"], "cat", axis=1),
+             node("MatMul", ["cat", "W2"], "y")]
+    p = save_model(tmp_path, "acts", nodes, ["N", 2], {"W1": arr(2, 4), "b1": arr(4),
+                                                       "W2": arr(24, 3)})
+    m = assert_agrees(p)
+    _crown_sound(m, radius=0.05)
+
+
+def test_reshape_transpose_graph_crown_is_sound(tmp_path):
+    nodes = [node("Reshape", ["x", "sh1"], "r1"),             # (N, 2, 3)
+             node("Transpose", ["r1"], "t", perm=[0, 2, 1]),   # (N, 3, 2)
+             node("MatMul", ["t", "W"], "mm"),                 # (N, 3, 4)
+             node("Relu", ["mm"], "rl"),
+             node("ReduceMean", ["rl"], "y", axes=[1], keepdims=0)]
+    p = save_model(tmp_path, "rt", nodes, [1, 6], {"sh1": ints(1, 2, 3), "W": arr(2, 4)})
+    m = assert_agrees(p)
+    _crown_sound(m, radius=0.1)

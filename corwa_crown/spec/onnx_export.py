@@ -66,7 +66,8 @@ def export_onnx(module: torch.nn.Module, n_in: int, path: Union[str, os.PathLike
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about Python ints in shapes
         try:
-            torch.onnx.export(m, (torch.rand(2, n_in) * 2 - 1,), path, dynamo=False,
+            example = torch.rand(2, n_in, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+            torch.onnx.export(m, (example,), path, dynamo=False,
                               input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
                               dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
                               opset_version=opset, do_constant_folding=True)

@@ -335,25 +335,54 @@ def _clip(b, node, ins):
     return [x]
 
 
+_KRON_MAX = 4_000_000  # entries of an expanded block-diagonal weight (float32: 16 MB)
+
+
+def _flat_linear(b: Builder, node: Node, x: Dyn, weight: torch.Tensor,
+                 out_inner: Sequence[int]) -> Dyn:
+    """x (N, *inner) -> reshape(F.linear(flatten(x), weight), (N, *out_inner))."""
+    size = int(np.prod(x.inner))
+    h = x if x.rank == 2 else _dyn_reshape(b, node, x, [size])
+    y = b.emit(node, F.linear, [h, Const(weight.contiguous())])
+    return y if len(out_inner) == 1 else _dyn_reshape(b, node, y, out_inner)
+
+
 def _matmul(b, node, ins):
     x, y = ins[0], ins[1]
     if isinstance(x, Const) and isinstance(y, Const):
         return [Const(torch.matmul(x.value, y.value))]
     if isinstance(x, Dyn) and isinstance(y, Const) and y.value.dim() == 2 and x.rank >= 2:
-        # x @ W as a Linear layer (auto_LiRPA's best-supported form).
-        return [b.emit(node, F.linear, [x, Const(y.value.t().contiguous())])]
+        w = y.value
+        lead = int(np.prod(x.inner[:-1]))
+        if lead == 1:  # x @ W as a Linear layer (auto_LiRPA's best-supported form)
+            return [_flat_linear(b, node, x, w.t(), [*x.inner[:-1], w.shape[1]])]
+        if lead * lead * w.numel() <= _KRON_MAX:
+            # auto_LiRPA 0.3's MatMul bound fails on inputs of rank > 2 (its sparse
+            # intermediate specs index the weight rows with flattened neuron indices), so
+            # use the equivalent block-diagonal Linear on the flattened features.
+            k = torch.kron(torch.eye(lead, dtype=w.dtype), w.t().contiguous())
+            return [_flat_linear(b, node, x, k, [*x.inner[:-1], w.shape[1]])]
+        return [b.emit(node, torch.matmul, [x, y])]
     if isinstance(x, Dyn) and isinstance(y, Const):
         if y.value.dim() == 1 or y.value.dim() > x.rank or \
                 (y.value.dim() == x.rank and y.value.shape[0] != 1) or x.rank < 2:
             raise b.err(node, f"cannot multiply a rank-{x.rank} batch tensor by a constant "
                               f"of shape {tuple(y.value.shape)} keeping the batch first")
-        return [b.emit(node, torch.matmul, [x, y])]
+        return [b.emit(node, torch.matmul, _drop_batch_ones([x, y]))]
     if isinstance(x, Const) and isinstance(y, Dyn):
         if y.rank < 3 or x.value.dim() > y.rank or \
                 (x.value.dim() == y.rank and x.value.shape[0] != 1):
             raise b.err(node, f"constant of shape {tuple(x.value.shape)} times a rank-{y.rank} "
                               "batch tensor would mix the batch dimension")
-        return [b.emit(node, torch.matmul, [x, y])]
+        c = x.value
+        a, kk = y.inner[-2], y.inner[-1]
+        lead = int(np.prod(y.inner[:-2]))
+        if c.dim() == 2 and (lead * kk) ** 2 * c.numel() <= _KRON_MAX:
+            # C @ y on each (a, k) block = kron(C, I_k) on the flattened block.
+            blk = torch.kron(c.contiguous(), torch.eye(kk, dtype=c.dtype))
+            k = torch.kron(torch.eye(lead, dtype=c.dtype), blk) if lead > 1 else blk
+            return [_flat_linear(b, node, y, k, [*y.inner[:-2], c.shape[0], kk])]
+        return [b.emit(node, torch.matmul, _drop_batch_ones([x, y]))]
     if isinstance(x, Dyn) and isinstance(y, Dyn):
         if x.rank < 3 or x.rank != y.rank:
             raise b.err(node, f"product of batch tensors of ranks {x.rank} and {y.rank} "

@@ -69,6 +69,13 @@ def ort_session(path: Union[str, os.PathLike]):
     return sess
 
 
+def _run(sess, name: str, out_name: str, feed: dict) -> np.ndarray:
+    try:
+        return np.asarray(sess.run([out_name], feed)[0])
+    except Exception as exc:  # onnxruntime's own exception classes
+        raise OnnxError(f"{name}: onnxruntime failed to evaluate the graph: {exc}") from None
+
+
 def run_onnx(path_or_session, x: np.ndarray) -> np.ndarray:
     """Evaluate the original ONNX file on a batch of flat inputs.
 
@@ -107,12 +114,12 @@ def run_onnx(path_or_session, x: np.ndarray) -> np.ndarray:
         if batch != 1:
             raise OnnxError(f"{name}: input '{inp.name}' has a fixed batch dimension {batch}; "
                             "only 1 or a symbolic batch dimension is supported")
-        rows = [np.asarray(sess.run([out_name], {inp.name: x[i:i + 1].reshape([1] + inner)})[0])
+        rows = [_run(sess, name, out_name, {inp.name: x[i:i + 1].reshape([1] + inner)})
                 .reshape(-1) for i in range(n)]
         if n == 0:
             return np.zeros((0, 0), dtype=np.float64)
         return np.stack(rows).astype(np.float64)
-    y = np.asarray(sess.run([out_name], {inp.name: x.reshape([n] + inner)})[0])
+    y = _run(sess, name, out_name, {inp.name: x.reshape([n] + inner)})
     if y.ndim == 0 or y.shape[0] != n:
         raise OnnxError(f"{name}: output '{out_name}' has shape {y.shape} for a batch of {n}")
     return y.reshape(n, -1).astype(np.float64)
