@@ -21,6 +21,8 @@ from onnx import TensorProto, helper, numpy_helper
 from corwa_crown.spec.onnx_load import OnnxError, OnnxModule, check_against_onnxruntime, load_onnx
 from corwa_crown.spec.ort import run_onnx
 
+from _onnx_graphs import RNG, arr, assert_agrees, crown_sound, ints, node, save_model
+
 REPO = Path(__file__).resolve().parents[1]
 _CANDIDATES = [REPO.parent / "shared", REPO / "shared"]
 SHARED = next((p for p in _CANDIDATES if (p / "benchmarks" / "acasxu" / "onnx").is_dir()), None)
@@ -28,63 +30,9 @@ ACAS = sorted((SHARED / "benchmarks" / "acasxu" / "onnx").glob("*.onnx")) if SHA
 needs_acas = pytest.mark.skipif(not ACAS, reason="ACAS Xu benchmark not found beside the repo "
                                                   f"(looked in {[str(p) for p in _CANDIDATES]})")
 
-RNG = np.random.default_rng(7)
-
-
 @pytest.fixture(autouse=True)
 def _one_thread():
     torch.set_num_threads(1)
-
-
-# ------------------------------------------------------------------ graph helpers
-
-def arr(*shape, scale=1.0):
-    return (RNG.standard_normal(shape) * scale).astype(np.float32)
-
-
-def ints(*v):
-    return np.asarray(v, dtype=np.int64)
-
-
-def save_model(tmp_path, name, nodes, in_shape, inits=None, opset=17, old_style=False,
-               extra_inputs=(), outputs=("y",), in_type=TensorProto.FLOAT, check=True):
-    """Write a one-input graph; inits maps initializer name -> array."""
-    inits = inits or {}
-    inp = [helper.make_tensor_value_info("x", in_type, in_shape), *extra_inputs]
-    protos = [numpy_helper.from_array(np.asarray(v), name=k) for k, v in inits.items()]
-    if old_style:  # initializers listed among the graph inputs, as in ACAS Xu
-        inp += [helper.make_tensor_value_info(k, helper.np_dtype_to_tensor_dtype(
-            np.asarray(v).dtype), list(np.asarray(v).shape)) for k, v in inits.items()]
-    outs = [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in outputs]
-    graph = helper.make_graph(nodes, name, inp, outs, initializer=protos)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
-    model.ir_version = 8
-    if check:  # also fills in the output shapes, which the checker requires
-        model = onnx.shape_inference.infer_shapes(model, strict_mode=True)
-        onnx.checker.check_model(model)
-    path = tmp_path / f"{name}.onnx"
-    onnx.save(model, str(path))
-    return path
-
-
-def assert_agrees(path, scale=2.0, n=300, **load_kw) -> OnnxModule:
-    m = load_onnx(path, **load_kw)
-    x = RNG.uniform(-scale, scale, size=(n, m.n_in))
-    ref = run_onnx(path, x)
-    assert ref.shape == (n, m.n_out)
-    assert np.ptp(ref, axis=0).max() > 0, "test graph should depend on its input"
-    for dt in (torch.float32, torch.float64):
-        with torch.no_grad():
-            y = copy.deepcopy(m).to(dt)(torch.as_tensor(x, dtype=dt))
-        assert y.dtype == dt and y.shape == (n, m.n_out)
-        tol = 1e-5 * max(1.0, float(np.abs(ref).max()))
-        np.testing.assert_allclose(y.double().numpy(), ref, rtol=0, atol=tol)
-    return m
-
-
-def node(op, ins, outs, name=None, **attrs):
-    return helper.make_node(op, ins, [outs] if isinstance(outs, str) else outs,
-                            name=name or f"{op}_{outs}", **attrs)
 
 
 # ------------------------------------------------------------------ ACAS Xu
@@ -132,6 +80,7 @@ def test_gemm_transB_alpha_beta(tmp_path):
                    {"W1": arr(6, 4), "b1": arr(6), "W2": arr(6, 3), "b2": arr(1, 3)})
     m = assert_agrees(p)
     assert m.file_batch is None and m.input_shape == (-1, 4)
+    crown_sound(m, samples=5000)
 
 
 def test_gemm_with_scalar_bias_and_batch_bias(tmp_path):
@@ -158,7 +107,7 @@ def test_matmul_add_sub_mul_div(tmp_path):
     p = save_model(tmp_path, "arith", nodes, ["N", 3],
                    {"W": arr(3, 4), "b": arr(4), "c": arr(1, 4), "k": arr(4),
                     "d": np.float32(2.5), "one": np.float32(1.0)})
-    assert_agrees(p)
+    crown_sound(assert_agrees(p), radius=0.05, samples=5000)
 
 
 @pytest.mark.parametrize("op,attrs", [("Relu", {}), ("LeakyRelu", {"alpha": 0.2}),
@@ -169,7 +118,7 @@ def test_unary(tmp_path, op, attrs):
     nodes = [node("MatMul", ["x", "W"], "h"), node("Add", ["h", "b"], "h1"),
              node(op, ["h1"], "y", **attrs)]
     p = save_model(tmp_path, op, nodes, ["N", 3], {"W": arr(3, 4), "b": arr(4)})
-    assert_agrees(p)
+    crown_sound(assert_agrees(p), samples=2000, boxes=2)
 
 
 def test_slice_steps_negative_indices_and_concat(tmp_path):
@@ -184,6 +133,7 @@ def test_slice_steps_negative_indices_and_concat(tmp_path):
                     "s3": ints(0, 7), "e3": ints(big, 100)})
     m = assert_agrees(p)
     assert m.n_out == 4 + 4 + 3 + 4
+    crown_sound(m, samples=5000)
 
 
 def test_slice_multi_axis_3d_and_constant_inputs(tmp_path):
@@ -195,6 +145,7 @@ def test_slice_multi_axis_3d_and_constant_inputs(tmp_path):
     p = save_model(tmp_path, "slice3d", nodes, ["N", 4, 6])
     m = assert_agrees(p)
     assert m.n_out == 3 * 2  # axis 1 (size 4): 2, 1, 0; axis 2 (size 6): 1, 3
+    crown_sound(m, samples=5000)
 
 
 def test_slice_opset9_attributes(tmp_path):
@@ -217,6 +168,7 @@ def test_gather_scalar_duplicates_negative_and_2d(tmp_path):
                     "i2": np.asarray([[0, 1], [4, 4]], dtype=np.int64), "ax": ints(1)})
     m = assert_agrees(p)
     assert m.n_out == 1 + 4 + 4
+    crown_sound(m, samples=5000)
 
 
 def test_reshape_zero_minus_one_transpose_flatten(tmp_path):
@@ -230,6 +182,7 @@ def test_reshape_zero_minus_one_transpose_flatten(tmp_path):
                    {"sh1": ints(0, -1, 4), "sh2": ints(1, 4, 3, 2), "sh3": ints(1, 1, 24)}, old_style=True)
     m = assert_agrees(p)
     assert m.input_shape == (-1, 2, 3, 4) and m.n_in == 24 and m.n_out == 24
+    crown_sound(m, samples=5000)
 
 
 def test_squeeze_unsqueeze_attribute_and_input_forms(tmp_path):
@@ -261,7 +214,7 @@ def test_clip_min_max(tmp_path):
     p = save_model(tmp_path, "clip", nodes, ["N", 4],
                    {"lo": np.float32(-0.5), "hi": np.float32(0.8), "v": arr(4),
                     "half": np.float32(0.25)})
-    assert_agrees(p, scale=1.5)
+    crown_sound(assert_agrees(p, scale=1.5), radius=0.3, samples=5000)
     nodes = [node("Clip", ["x"], "c", min=-0.3, max=0.4), node("Clip", ["c"], "y", min=0.0)]
     p = save_model(tmp_path, "clip9", nodes, ["N", 4], opset=9)
     assert_agrees(p, scale=1.0)
@@ -275,6 +228,7 @@ def test_reduce_sum_mean(tmp_path):
     p = save_model(tmp_path, "reduce", nodes, ["N", 3, 4], {"ax": ints(2)}, opset=17)
     m = assert_agrees(p)
     assert m.n_out == 4
+    crown_sound(m, samples=5000)
 
 
 def test_cast_identity_constant_and_constant_concat(tmp_path):
@@ -286,6 +240,7 @@ def test_cast_identity_constant_and_constant_concat(tmp_path):
     p = save_model(tmp_path, "cast", nodes, [1, 3], {"cst": arr(1, 2)})
     m = assert_agrees(p)
     assert m.n_out == 5
+    crown_sound(m, samples=5000)
 
 
 def test_shape_gather_concat_reshape_chain(tmp_path):
@@ -299,161 +254,41 @@ def test_shape_gather_concat_reshape_chain(tmp_path):
                    {"zero": np.asarray(0, dtype=np.int64), "ax0": ints(0), "minus1": ints(-1)})
     m = assert_agrees(p)
     assert m.n_out == 6
+    crown_sound(m, samples=5000)
 
 
-# ------------------------------------------------------------------ errors
-
-def test_missing_and_non_onnx_files(tmp_path):
-    with pytest.raises(OnnxError, match="nope.onnx: file not found"):
-        load_onnx(tmp_path / "nope.onnx")
-    bad = tmp_path / "bad.onnx"
-    bad.write_bytes(b"\x00\xff this is not protobuf \x12\x34" * 10)
-    with pytest.raises(OnnxError, match="bad.onnx: not an ONNX file"):
-        load_onnx(bad)
-    empty = tmp_path / "empty.onnx"
-    empty.write_bytes(b"")
-    with pytest.raises(OnnxError, match="empty.onnx: not an ONNX file"):
-        load_onnx(empty)
-
-
-def test_unsupported_operators_all_listed(tmp_path):
-    nodes = [node("Conv", ["x", "w"], "c", name="conv1"),
-             helper.make_node("LSTM", ["c", "w", "w"], ["l"]),
-             node("Relu", ["l"], "r"),
-             node("Erf", ["r"], "y", name="erf_7")]
-    p = save_model(tmp_path, "unsup", nodes, [1, 1, 4, 4], {"w": arr(1, 1, 3, 3)}, check=False)
-    with pytest.raises(OnnxError) as ei:
-        load_onnx(p)
-    msg = str(ei.value)
-    assert msg.startswith(str(p)) and "unsupported operator(s)" in msg
-    assert "Conv (node 'conv1')" in msg and "LSTM" in msg and "Erf (node 'erf_7')" in msg
-    assert "Relu" not in msg
+def test_batched_matmul_forms(tmp_path):
+    nodes = [node("Reshape", ["x", "sh"], "r"),              # (N, 3, 4)
+             node("MatMul", ["C", "r"], "cr"),                 # const @ batch: (N, 2, 4)
+             node("MatMul", ["r", "W"], "rw"),                 # batch @ const: (N, 3, 5)
+             node("Transpose", ["rw"], "rwt", perm=[0, 2, 1]),  # (N, 5, 3)
+             node("MatMul", ["rwt", "r"], "rr"),               # batch @ batch: (N, 5, 4)
+             node("Flatten", ["cr"], "f1"), node("Flatten", ["rr"], "f2"),
+             node("Concat", ["f1", "f2"], "y", axis=1)]
+    p = save_model(tmp_path, "bmm", nodes, ["N", 12], {"sh": ints(0, 3, 4), "C": arr(2, 3),
+                                                       "W": arr(4, 5)})
+    m = assert_agrees(p)
+    assert m.n_out == 8 + 20
+    crown_sound(m, samples=5000)
 
 
-def test_two_inputs_or_two_outputs(tmp_path):
-    x2 = helper.make_tensor_value_info("x2", TensorProto.FLOAT, ["N", 3])
-    p = save_model(tmp_path, "two_in", [node("Add", ["x", "x2"], "y")], ["N", 3],
-                   extra_inputs=[x2])
-    with pytest.raises(OnnxError, match=r"two_in.onnx: expected exactly one graph input.*x2"):
-        load_onnx(p)
-    p = save_model(tmp_path, "two_out", [node("Relu", ["x"], "y"), node("Tanh", ["x"], "z")],
-                   ["N", 3], outputs=("y", "z"))
-    with pytest.raises(OnnxError, match=r"two_out.onnx: expected exactly one graph output"):
-        load_onnx(p)
-
-
-def test_nan_or_inf_in_initializer_or_constant(tmp_path):
-    w = arr(3, 3)
-    w[1, 2] = np.nan
-    p = save_model(tmp_path, "nan", [node("MatMul", ["x", "W_bad"], "y")], ["N", 3],
-                   {"W_bad": w})
-    with pytest.raises(OnnxError, match=r"nan.onnx: initializer 'W_bad' contains NaN or Inf"):
-        load_onnx(p)
-    nodes = [node("Constant", [], "kinf", value=numpy_helper.from_array(
-        np.asarray([1.0, np.inf, 0.0], dtype=np.float32), "kinf")),
-        node("Mul", ["x", "kinf"], "y")]
-    p = save_model(tmp_path, "inf", nodes, ["N", 3])
-    with pytest.raises(OnnxError, match=r"inf.onnx: constant 'kinf' contains NaN or Inf"):
-        load_onnx(p)
-
-
-def test_unresolvable_shapes(tmp_path):
-    p = save_model(tmp_path, "dyn", [node("Relu", ["x"], "y")], ["N", "M"])
-    with pytest.raises(OnnxError, match=r"dyn.onnx: input 'x' dimension 1 is 'M'"):
-        load_onnx(p)
-    p = save_model(tmp_path, "rank1", [node("Relu", ["x"], "y")], [5])
-    with pytest.raises(OnnxError, match=r"rank1.onnx: input 'x' has rank 1"):
-        load_onnx(p)
-
-
-@pytest.mark.parametrize("case,nodes,inits,pattern", [
-    ("mixreshape", [node("Reshape", ["x", "s"], "y", name="rs")], {"s": ints(-1)},
-     r"node 'rs' \(Reshape\): .*batch"),
-    ("mixreshape2", [node("Reshape", ["x", "s"], "y", name="rs")], {"s": ints(3, -1)},
-     r"node 'rs' \(Reshape\): .*batch"),
-    ("transpose", [node("Transpose", ["x"], "y", name="tr")], {},
-     r"node 'tr' \(Transpose\): permutation \[1, 0\] moves the batch"),
-    ("gather0", [node("Gather", ["x", "i"], "y", name="g", axis=0)], {"i": ints(0)},
-     r"node 'g' \(Gather\): gathers along the batch"),
-    ("reduceall", [node("ReduceSum", ["x"], "y", name="rsum")], {},
-     r"node 'rsum' \(ReduceSum\): reducing over all axes"),
-    ("slicebatch", [node("Slice", ["x", "s", "e", "a"], "y", name="sl")],
-     {"s": ints(1), "e": ints(3), "a": ints(0)}, r"node 'sl' \(Slice\): slices the batch"),
-    ("dynindex", [node("Cast", ["x"], "xi", to=TensorProto.INT64),
-                  node("Gather", ["x", "xi"], "y", name="gd", axis=1)], {},
-     r"node 'Cast_xi' \(Cast\): casts the network input to a non-float type"),
-])
-def test_batch_mixing_graphs_are_refused(tmp_path, case, nodes, inits, pattern):
-    p = save_model(tmp_path, case, nodes, ["N", 6], inits, check=False)
-    with pytest.raises(OnnxError, match=rf"{case}.onnx: " + pattern):
-        load_onnx(p)
-
-
-def test_forward_rejects_wrong_input_shape(tmp_path):
-    p = save_model(tmp_path, "fw", [node("Relu", ["x"], "y")], ["N", 3])
-    m = load_onnx(p)
-    with pytest.raises(ValueError, match=r"expected input \(N, 3\)"):
-        m(torch.zeros(2, 4))
-
-
-def test_check_catches_a_wrong_module(tmp_path):
-    p = save_model(tmp_path, "wrong", [node("MatMul", ["x", "W"], "h"),
-                                       node("Tanh", ["h"], "y")], ["N", 3], {"W": arr(3, 2)})
-    m = load_onnx(p, check=False)
-    assert check_against_onnxruntime(m, p) < 1e-5
-    name, w = next(iter(m.constants().items()))
-    m._consts[name] = w * 1.001  # a converter bug of 0.1%
-    with pytest.raises(OnnxError, match=r"wrong.onnx: converted module .* differs from "
-                                        r"onnxruntime"):
-        check_against_onnxruntime(m, p)
-
-
-def test_copy_pickle_and_dtype_moves(tmp_path):
-    p = save_model(tmp_path, "pk", [node("Gemm", ["x", "W", "b"], "h", transB=1),
-                                    node("Softplus", ["h"], "y")], ["N", 3],
-                   {"W": arr(4, 3), "b": arr(4)})
-    m = load_onnx(p)
-    x = torch.rand(5, 3)
-    y = m(x)
-    m2 = pickle.loads(pickle.dumps(m))
-    torch.testing.assert_close(m2(x), y, rtol=0, atol=0)
-    m3 = copy.deepcopy(m).double()
-    assert m3(x.double()).dtype == torch.float64
-    assert m(x).dtype == torch.float32  # the original was not changed
+def test_reduce_attribute_form_and_double_input(tmp_path):
+    nodes = [node("ReduceSum", ["x"], "s", axes=[-1], keepdims=1), node("Mul", ["s", "k"], "y")]
+    p = save_model(tmp_path, "rsum11", nodes, ["N", 2, 3], {"k": np.float32(3.0)}, opset=11)
+    assert assert_agrees(p).n_out == 2
+    nodes = [node("Relu", ["x"], "r"), node("Mul", ["r", "k"], "y")]
+    p = save_model(tmp_path, "dbl", nodes, ["N", 3], {"k": np.arange(3.0)},
+                   in_type=TensorProto.DOUBLE, check=False)
+    assert assert_agrees(p).n_out == 3
 
 
 # ------------------------------------------------------------------ CROWN through auto_LiRPA
-
-def _crown_sound(m: OnnxModule, boxes=4, radius=0.1, samples=20000, seed=0, methods=("crown",)):
-    """CROWN lower bounds (float32 and float64) never exceed the minimum over samples."""
-    from corwa_crown.verify.lirpa_adapter import CrownBounder
-
-    gen = torch.Generator().manual_seed(seed)
-    for dt in (torch.float32, torch.float64):
-        md = copy.deepcopy(m).to(dt)
-        cb = CrownBounder(md, m.n_in, dtype=dt)
-        c = (torch.rand(boxes, m.n_in, generator=gen, dtype=torch.float64) * 2 - 1).to(dt)
-        lo, hi = c - radius, c + radius
-        u = torch.rand(boxes, samples, m.n_in, generator=gen, dtype=torch.float64).to(dt)
-        corners = torch.stack([lo, hi], 1)  # two opposite corners and the centre
-        pts = torch.cat([lo[:, None] + (hi - lo)[:, None] * u, corners, c[:, None]], 1)
-        with torch.no_grad():
-            y = md(pts.reshape(-1, m.n_in)).reshape(boxes, pts.shape[1], -1)
-        ymin = y.min(1).values
-        for method in methods:
-            lb = cb.bound(lo, hi, method=method).lower
-            assert lb.shape == ymin.shape and torch.all(torch.isfinite(lb))
-            slack = 1e-5 * (1 + ymin.abs()) if dt == torch.float32 else 1e-10 * (1 + ymin.abs())
-            excess = (lb - ymin - slack).max().item()
-            assert excess <= 0, f"{dt} {method}: bound above sampled minimum by {excess}"
-            assert (ymin - lb).max().item() < 1e3  # not vacuous
-
 
 @needs_acas
 @pytest.mark.parametrize("k", [0, 30])
 def test_acasxu_crown_bounds_are_sound(k):
     m = load_onnx(ACAS[k % len(ACAS)])
-    _crown_sound(m, radius=0.02, methods=("crown", "crown+ibp"))
+    crown_sound(m, radius=0.02, methods=("crown", "crown+ibp"))
 
 
 def _mixed_graph(tmp_path, opset=17):
@@ -487,7 +322,7 @@ def _mixed_graph(tmp_path, opset=17):
 def test_mixed_graph_agrees_and_crown_is_sound(tmp_path):
     m = assert_agrees(_mixed_graph(tmp_path))
     assert m.n_out == 10
-    _crown_sound(m, radius=0.1, methods=("crown", "crown+ibp"))
+    crown_sound(m, radius=0.1, methods=("crown", "crown+ibp"))
 
 
 def test_activation_graph_crown_is_sound(tmp_path):
@@ -500,7 +335,7 @@ def test_activation_graph_crown_is_sound(tmp_path):
     p = save_model(tmp_path, "acts", nodes, ["N", 2], {"W1": arr(2, 4), "b1": arr(4),
                                                        "W2": arr(24, 3)})
     m = assert_agrees(p)
-    _crown_sound(m, radius=0.05)
+    crown_sound(m, radius=0.05)
 
 
 def test_reshape_transpose_graph_crown_is_sound(tmp_path):
@@ -511,4 +346,4 @@ def test_reshape_transpose_graph_crown_is_sound(tmp_path):
              node("ReduceMean", ["rl"], "y", axes=[1], keepdims=0)]
     p = save_model(tmp_path, "rt", nodes, [1, 6], {"sh1": ints(1, 2, 3), "W": arr(2, 4)})
     m = assert_agrees(p)
-    _crown_sound(m, radius=0.1)
+    crown_sound(m, radius=0.1)
