@@ -89,7 +89,8 @@ def scenario_J() -> dict:
     # Denominator in [-2, -0.5]: 1/y is concave there; 0.3's tangent "lower" line is above it.
     from corwa_crown.verify.lirpa_adapter import CrownBounder, LirpaUnsupported
     lo, hi = _box(2, -2.0, -0.5)
-    b = CrownBounder(_Rec(), 2)
+    # intersect_ibp=False: 0.3's IBP rule only asserts (gone under python -O); test CROWN's.
+    b = CrownBounder(_Rec(), 2, intersect_ibp=False)
     try:
         lb = b.bound(lo, hi, method="crown").lower[0]
     except LirpaUnsupported:
@@ -147,9 +148,50 @@ def scenario_H() -> dict:
     return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
 
 
+class _Gather(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.l = torch.nn.Linear(3, 4)
+
+    def forward(self, x):
+        return self.l(x)[:, [1, 1, 3]]  # repeated index
+
+
+def scenario_N() -> dict:
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    torch.manual_seed(0)
+    lo, hi = _box(3, -1.0, 1.0)
+    b = CrownBounder(_Gather(), 3)
+    lb = b.bound(lo, hi, method="crown").lower[0]
+    true = _sampled_min(b.model, lo, hi)
+    return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist(), "true": true.tolist()}
+
+
+class _MatMulLast(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.l = torch.nn.Linear(3, 4)
+        self.register_buffer("W", torch.randn(4, 2, generator=torch.Generator().manual_seed(3)))
+
+    def forward(self, x):
+        return torch.relu(self.l(x)) @ self.W
+
+
+def scenario_O() -> dict:
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    torch.manual_seed(0)
+    lo, hi = _box(3, -1.0, 1.0)
+    b = CrownBounder(_MatMulLast(), 3)
+    C = torch.tensor([[1.0, -1.0]])
+    lb = b.bound(lo, hi, C=C, method="ibp").lower[0]
+    true = _sampled_min(lambda z: b.model(z) @ C.T, lo, hi)
+    return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
+
+
 SCENARIOS = {"A": scenario_mixed, "B": scenario_mixed, "C": scenario_mixed, "D": scenario_D,
              "E": scenario_mixed, "F": scenario_mixed, "G": scenario_G, "H": scenario_H,
-             "I": scenario_I, "J": scenario_J, "L": scenario_L, "M": scenario_mixed}
+             "I": scenario_I, "J": scenario_J, "L": scenario_L, "M": scenario_mixed, "N": scenario_N,
+             "O": scenario_O}
 
 
 def _run_unpatched(pid: str) -> dict:
@@ -192,6 +234,8 @@ EXPECTED = {
     "J": "UNSOUND",
     "L": "bound_relax",
     "M": "appdirs",
+    "N": "UNSOUND",
+    "O": "unexpected keyword argument 'C'",
 }
 
 
@@ -221,7 +265,7 @@ def test_apply_patches_idempotent_and_reports():
     from corwa_crown.verify import lirpa_adapter as la
     first = la.apply_patches()
     assert la.apply_patches() == first
-    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "L"}
+    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "L", "N", "O"}
     assert needed <= set(first), first
 
 

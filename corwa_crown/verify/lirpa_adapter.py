@@ -16,6 +16,9 @@ used in shared/notes/auto_lirpa-0.3-on-torch-2.13.md:
   L  BoundSoftplus has no linear relaxation                       (CROWN fails)
   G  CROWN on a graph without parameters fails (get_sparse_C reads parameters()[0].dtype)
   H  alpha-CROWN on a graph without optimisable activations fails  (see CrownBounder)
+  N  Gather / GatherElements backward uses scatter_ (overwrite): repeated indices such as
+     x[:, [0, 0]] lose terms                                    (UNSOUND CROWN)
+  O  IBP with a specification C crashes when the last node is a MatMul (x @ buffer)
   M  appdirs missing (auto_LiRPA imports it for one data-dir path; --no-deps install)
 
 Nothing in site-packages is edited: shims go into sys.modules / module attributes, and
@@ -39,9 +42,10 @@ from typing import Dict, Iterable, Optional, Tuple
 
 import torch
 
-from corwa_crown.verify.lirpa_ops import quotient_interval, softplus_relaxation
+from corwa_crown.verify.lirpa_ops import (clip_relaxation, max_relaxation, min_relaxation,
+                                          quotient_interval, softplus_relaxation)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJLM")
+ALL_PATCHES = frozenset("ABCDEFGHIJLMNO")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -256,8 +260,69 @@ def _patch_L() -> bool:
     return True
 
 
+def _patch_N() -> bool:
+    from auto_LiRPA.operators.shape import BoundGather, BoundGatherElements
+    if getattr(BoundGather, "_corwa_patched", False):
+        return False
+    orig_gather = BoundGather.bound_backward
+    orig_elements = BoundGatherElements.bound_backward
+
+    def gather_backward(self, last_lA, last_uA, x, indices):
+        if self.indices.ndim == 0 or not all(
+                A is None or isinstance(A, torch.Tensor) for A in (last_lA, last_uA)):
+            return orig_gather(self, last_lA, last_uA, x, indices)  # single index: no clash
+
+        def one(A):
+            if A is None:
+                return None
+            ax = self.axis + 1  # A is (spec, batch, ...): data axis shifted by one
+            shape = list(A.shape)
+            shape[ax] = self.input_shape[self.axis]
+            idx = self.indices.reshape(-1).to(A.device)
+            # index_add_ sums coefficients of repeated indices (scatter_ kept only one).
+            return torch.zeros(shape, device=A.device, dtype=A.dtype).index_add_(ax, idx, A)
+
+        return [(one(last_lA), one(last_uA)), (None, None)], 0, 0
+
+    def elements_backward(self, last_lA, last_uA, x, index):
+        dim = self._get_dim()
+
+        def one(last_A):
+            if last_A is None:
+                return None
+            A = torch.zeros(last_A.shape[0], last_A.shape[1], *x.output_shape[1:],
+                            device=last_A.device, dtype=last_A.dtype)
+            idx = self.index.unsqueeze(0).repeat(A.shape[0], *([1] * (A.ndim - 1)))
+            return A.scatter_add_(dim + 1, idx, last_A)  # add, not overwrite
+
+        return [(one(last_lA), one(last_uA)), (None, None)], 0, 0
+
+    BoundGather.bound_backward = gather_backward
+    BoundGatherElements.bound_backward = elements_backward
+    BoundGather._corwa_patched = True
+    return True
+
+
+def _patch_O() -> bool:
+    from auto_LiRPA.operators.linear import BoundLinear, BoundMatMul
+    orig = BoundMatMul.interval_propagate
+    if "C" in inspect.signature(orig).parameters:
+        return False
+
+    def interval_propagate(self, *v, C=None):
+        # IBP_general merges C into a final BoundLinear (BoundMatMul is a subclass) by
+        # passing C=; the MatMul override did not take it.  Interval first, then C.
+        lower, upper = orig(self, *v)
+        if C is None:
+            return lower, upper
+        return BoundLinear.interval_propagate(None, (lower, upper), C=C)
+
+    BoundMatMul.interval_propagate = interval_propagate
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
-_POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "L": _patch_L}
+_POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "L": _patch_L, "N": _patch_N, "O": _patch_O}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
@@ -348,13 +413,17 @@ class CrownBounder:
 
     model maps (N, n_in) -> (N, n_out).  A deep copy in ``dtype`` is wrapped once in an
     auto_LiRPA BoundedModule (built from a batch-1 example); bound() then accepts any N.
+    intersect_ibp: CROWN-type methods first run IBP and use its node intervals as reference
+    bounds (tighter-of-both for intermediate nodes; costs one IBP pass per call).
     """
 
     def __init__(self, model: torch.nn.Module, n_in: int, device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, bound_opts: dict | None = None):
+                 dtype: torch.dtype = torch.float32, bound_opts: dict | None = None,
+                 intersect_ibp: bool = True):
         if not isinstance(n_in, int) or n_in < 1:
             raise ValueError(f"CrownBounder: n_in must be a positive int, got {n_in!r}")
         self.n_in = n_in
+        self.intersect_ibp = intersect_ibp
         self.device = torch.device(device)
         self.dtype = dtype
         self.model = copy.deepcopy(model).to(device=self.device, dtype=dtype).eval()
@@ -413,6 +482,39 @@ class CrownBounder:
         ptb = PerturbationLpNorm(norm=float("inf"), x_L=lo, x_U=hi)
         return BoundedTensor((lo + hi) / 2, ptb)
 
+    def _constant_root_terms(self, N: int, m: int) -> torch.Tensor:
+        """Part of the CROWN bias that auto_LiRPA adds only at concretisation: linear terms in
+        the non-perturbed roots (e.g. Linear biases feeding a product), which the recorded
+        'lbias' leaves out.  Mirrors backward_bound.concretize.  Returns (N, m)."""
+        total = torch.zeros(N, m, device=self.device, dtype=self.dtype)
+        for name in self.lirpa.root_name:
+            r = self.lirpa[name]
+            if name == self._input_name or getattr(r, "lA", None) is None:
+                continue
+            if getattr(r, "perturbation", None) is not None:
+                raise LirpaUnsupported(f"perturbed parameter root {name} is not supported")
+            lA = r.lA
+            if not isinstance(lA, torch.Tensor):
+                raise LirpaUnsupported(f"need_A: root {name} has a non-dense A ({type(lA).__name__})")
+            fv = r.forward_value
+            lA = lA.reshape(m, N, -1).transpose(0, 1)
+            total = total + lA.matmul(fv.reshape(-1, 1).to(lA.dtype)).squeeze(-1)
+        return total.detach()
+
+    def _ibp_pass(self, x, Cm: Optional[torch.Tensor]):
+        """IBP lower bound of C f (N, m) and {node name: (lower, upper)} of perturbed nodes."""
+        with torch.no_grad():
+            lb, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
+        roots = set(self.lirpa.root_name)
+        refs = {}
+        for name, node in self.lirpa._modules.items():
+            if name in roots or not getattr(node, "perturbed", False):
+                continue
+            lo, hi = getattr(node, "lower", None), getattr(node, "upper", None)
+            if isinstance(lo, torch.Tensor) and isinstance(hi, torch.Tensor):
+                refs[name] = (lo.detach(), hi.detach())
+        return _no_nan(lb.detach()), refs
+
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
@@ -452,6 +554,18 @@ class CrownBounder:
         if method == "alpha-crown" and self.has_optimizable:
             lirpa_method = "alpha-CROWN"
         kwargs: Dict = dict(x=(x,), C=Cm, method=lirpa_method, bound_upper=False)
+        lb_ibp = None
+        if self.intersect_ibp or method == "crown+ibp":
+            # One cheap IBP pass (~2% of a CROWN pass) gives interval bounds of every node;
+            # CROWN then keeps the tighter of its own and these for intermediate nodes.  This
+            # matters where CROWN intermediates are looser than IBP (products, tanh -> 1/y).
+            try:
+                lb_ibp, refs = self._ibp_pass(x, Cm)
+                if self.intersect_ibp:
+                    kwargs["reference_bounds"] = refs
+            except LirpaUnsupported:
+                if method == "crown+ibp":
+                    raise
         if need_A:
             kwargs.update(return_A=True,
                           needed_A_dict={self._output_name: [self._input_name]})
@@ -467,13 +581,125 @@ class CrownBounder:
             A = rec["lA"].reshape(N, lb.shape[1], self.n_in).detach()
             bias = rec["lbias"]
             bias = torch.zeros_like(lb) if bias is None else bias.reshape(N, -1).detach()
+            bias = bias + self._constant_root_terms(N, lb.shape[1])
         if method == "crown+ibp":
-            with torch.no_grad():
-                lb_ibp, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
-            lb = torch.maximum(lb, _no_nan(lb_ibp.detach()))
+            lb = torch.maximum(lb, lb_ibp)
         return BoundResult(lower=_no_nan(lb), A=A, bias=bias)
+
+
+# ============================================================ custom ops: Clip, Min, Max
+from auto_LiRPA.operators.activation import BoundActivation  # noqa: E402
+from auto_LiRPA.operators.base import Bound  # noqa: E402
+
+
+class BoundClipCorwa(BoundActivation):
+    """onnx::Clip (torch.clamp) with constant limits; relaxation from lirpa_ops.clip_relaxation."""
+
+    def __init__(self, attr, inputs, output_index, options):
+        super().__init__(attr, inputs, output_index, options)
+        self.clip_min = attr.get("min")
+        self.clip_max = attr.get("max")
+        for inp in inputs[1:]:  # opset >= 11 form: limits as inputs, which must be constants
+            if not _is_const(inp):
+                raise LirpaUnsupported("clamp with a perturbed (non-constant) limit; write it "
+                                       "with relu_min / relu_max from lirpa_ops")
+        self.requires_input_bounds = [0]
+
+    def _limits(self):
+        lo, hi = self.clip_min, self.clip_max
+        if len(self.inputs) > 1 and self.inputs[1].value is not None:
+            lo = float(self.inputs[1].value)
+        if len(self.inputs) > 2 and self.inputs[2].value is not None:
+            hi = float(self.inputs[2].value)
+        return lo, hi
+
+    def forward(self, x, *limits):
+        lo, hi = self._limits()
+        return torch.clamp(x, min=lo, max=hi)
+
+    def interval_propagate(self, *v):
+        lo, hi = self._limits()  # clamp is monotone: clamp the two ends
+        return (torch.clamp(v[0][0], min=lo, max=hi), torch.clamp(v[0][1], min=lo, max=hi))
+
+    def bound_relax(self, x):
+        lo, hi = self._limits()
+        k_l, b_l, k_u, b_u = clip_relaxation(x.lower, x.upper, lo, hi)
+        self.add_linear_relaxation(mask=None, type="lower", k=k_l, x0=torch.zeros_like(b_l), y0=b_l)
+        self.add_linear_relaxation(mask=None, type="upper", k=k_u, x0=torch.zeros_like(b_u), y0=b_u)
+
+    def bound_backward(self, last_lA, last_uA, x, *limits):
+        As, lbias, ubias = super().bound_backward(last_lA, last_uA, x)
+        return As + [(None, None)] * len(limits), lbias, ubias
+
+    def bound_forward(self, dim_in, x, *limits):
+        return super().bound_forward(dim_in, x)
+
+
+class _BoundPairwise(Bound):
+    """Elementwise max/min of two inputs (onnx::Max / onnx::Min with exactly two inputs)."""
+
+    relaxation = staticmethod(max_relaxation)
+    fn = staticmethod(torch.maximum)
+
+    def __init__(self, attr, inputs, output_index, options):
+        super().__init__(attr, inputs, output_index, options)
+        if len(inputs) != 2:
+            raise LirpaUnsupported(f"{type(self).__name__}: only 2 inputs are supported, got "
+                                   f"{len(inputs)}; nest the calls")
+        self.requires_input_bounds = [0, 1]
+
+    def forward(self, x, y):
+        return self.fn(x, y)
+
+    def interval_propagate(self, *v):
+        (xl, xu), (yl, yu) = v[0], v[1]
+        return self.fn(xl, yl), self.fn(xu, yu)  # max and min are monotone in both arguments
+
+    def bound_backward(self, last_lA, last_uA, x, y):
+        shape = torch.broadcast_shapes(x.lower.shape, y.lower.shape)
+        xl, xu = x.lower.expand(shape), x.upper.expand(shape)
+        yl, yu = y.lower.expand(shape), y.upper.expand(shape)
+        lx, ly, lb, ux, uy, ub = self.relaxation(xl, xu, yl, yu)
+        x_const, y_const = _is_const(x), _is_const(y)
+
+        def one_side(last_A, sign):
+            if last_A is None:
+                return None, None, 0
+            pos, neg = last_A.clamp(min=0), last_A.clamp(max=0)
+            # lower bound: positive weights take the lower plane, negative the upper one
+            if sign < 0:
+                ax, ay = pos * lx + neg * ux, pos * ly + neg * uy
+                bias = self.get_bias(pos, lb) + self.get_bias(neg, ub)
+            else:
+                ax, ay = pos * ux + neg * lx, pos * uy + neg * ly
+                bias = self.get_bias(pos, ub) + self.get_bias(neg, lb)
+            # A constant input (buffer, literal) is not propagated further: its term goes
+            # into the bias (as BoundMul does for constants).
+            if x_const:
+                bias = bias + self.get_bias(ax, xl)
+            if y_const:
+                bias = bias + self.get_bias(ay, yl)
+            return (None if x_const else self.broadcast_backward(ax, x),
+                    None if y_const else self.broadcast_backward(ay, y), bias)
+
+        lAx, lAy, lbias = one_side(last_lA, -1)
+        uAx, uAy, ubias = one_side(last_uA, +1)
+        return [(lAx, uAx), (lAy, uAy)], lbias, ubias
+
+    def bound_forward(self, dim_in, x, y):
+        raise LirpaUnsupported("forward-mode bounds through Min/Max are not implemented")
+
+
+class BoundMaxCorwa(_BoundPairwise):
+    relaxation = staticmethod(max_relaxation)
+    fn = staticmethod(torch.maximum)
+
+
+class BoundMinCorwa(_BoundPairwise):
+    relaxation = staticmethod(min_relaxation)
+    fn = staticmethod(torch.minimum)
 
 
 def custom_ops() -> dict:
     """Custom bound classes passed to every BoundedModule (ONNX op name -> Bound class)."""
-    return {}
+    return {"onnx::Clip": BoundClipCorwa, "onnx::Max": BoundMaxCorwa, "onnx::Min": BoundMinCorwa}
