@@ -122,3 +122,22 @@ def test_round_trip_module_bounds_soundly_with_crown(tmp_path):
             ymin = m(pts.reshape(-1, 4)).reshape(3, 20000, -1).min(1).values
         slack = (1e-5 if dt == torch.float32 else 1e-10) * (1 + ymin.abs())
         assert torch.all(torch.isfinite(lb)) and torch.all(lb <= ymin + slack)
+
+
+def test_run_onnx_session_cache_and_errors(tmp_path):
+    import onnxruntime as ort
+
+    path = tmp_path / "lin.onnx"
+    export_onnx(torch.nn.Linear(3, 2), 3, path)
+    x = np.random.default_rng(2).uniform(-1, 1, size=(7, 3))
+    y1 = run_onnx(path, x)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    np.testing.assert_array_equal(run_onnx(sess, x), y1)
+    # Rewriting the file at the same path must not reuse the cached session.
+    export_onnx(torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.Tanh()), 3, path)
+    y2 = run_onnx(path, x)
+    assert np.abs(y2 - y1).max() > 1e-3 and np.all(np.abs(y2) <= 1)
+    with pytest.raises(OnnxError, match=r"lin.onnx: expected x of shape \(N, 3\)"):
+        run_onnx(path, x[:, :2])
+    with pytest.raises(OnnxError, match=r"missing.onnx: cannot read file"):
+        run_onnx(tmp_path / "missing.onnx", x)

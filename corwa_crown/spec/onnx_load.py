@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from .onnx_error import OnnxError
-from .onnx_ops import CONVERTERS, Builder, Const, Dyn, Node, ShapeVal, Step
+from .onnx_graph import Builder, Const, Dyn, Node, Step
+from .onnx_ops import CONVERTERS
 from .ort import run_onnx
 
 __all__ = ["OnnxError", "OnnxModule", "load_onnx", "check_against_onnxruntime"]
