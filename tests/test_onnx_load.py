@@ -61,6 +61,15 @@ def test_acasxu_loads_and_agrees(k):
 
 
 @needs_acas
+def test_every_acasxu_network_loads_with_check():
+    t0 = time.perf_counter()
+    for path in ACAS:
+        m = load_onnx(path)  # raises if it disagrees with onnxruntime
+        assert (m.n_in, m.n_out) == (5, 5)
+    assert len(ACAS) == 45 and time.perf_counter() - t0 < 20
+
+
+@needs_acas
 def test_acasxu_float64_and_gradients_reach_only_the_input():
     m = load_onnx(ACAS[0], dtype=torch.float64)
     assert all(t.dtype == torch.float64 for t in m.constants().values())
@@ -280,6 +289,22 @@ def test_reduce_attribute_form_and_double_input(tmp_path):
     p = save_model(tmp_path, "dbl", nodes, ["N", 3], {"k": np.arange(3.0)},
                    in_type=TensorProto.DOUBLE, check=False)
     assert assert_agrees(p).n_out == 3
+
+
+def test_sum_pow_dropout_batchnorm(tmp_path):
+    nodes = [node("Reshape", ["x", "sh"], "r"),                       # (N, 2, 3)
+             node("BatchNormalization", ["r", "sc", "bb", "mu", "var"], "bn", epsilon=1e-3),
+             node("Dropout", ["bn"], "d"),
+             node("Flatten", ["d"], "f"),
+             node("Pow", ["f", "two"], "sq"),
+             node("Pow", ["f", "three"], "cu"),
+             node("Sum", ["f", "sq", "cu", "k"], "y")]
+    p = save_model(tmp_path, "ext", nodes, ["N", 6],
+                   {"sh": ints(0, 2, 3), "sc": arr(2), "bb": arr(2), "mu": arr(2),
+                    "var": np.abs(arr(2)) + 0.1, "two": np.float32(2.0),
+                    "three": np.float32(3.0), "k": arr(6)})
+    m = assert_agrees(p, scale=1.0)
+    crown_sound(m, radius=0.05, samples=5000)
 
 
 # ------------------------------------------------------------------ CROWN through auto_LiRPA

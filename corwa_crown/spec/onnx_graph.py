@@ -126,7 +126,7 @@ class Builder:
             vals = [a.probes[k] if isinstance(a, Dyn) else _as_probe(a.value) for a in args]
             try:
                 out = fn(*vals)
-            except (RuntimeError, IndexError, ValueError) as exc:
+            except (RuntimeError, IndexError, ValueError, TypeError) as exc:
                 raise self.err(node, f"cannot evaluate with a batch of {p}: {exc}") from None
             if out.dim() == 0 or out.shape[0] != p or not out.is_floating_point():
                 raise self.err(node, f"result shape {tuple(out.shape)} for a batch of {p} "
@@ -172,6 +172,9 @@ def _reshape(x, *, shape):
 
 def check_broadcast(b: Builder, node: Node, args: Sequence[Value]) -> None:
     """Broadcasting must leave the batch dimension at axis 0."""
+    if any(isinstance(a, ShapeVal) for a in args) or not any(isinstance(a, Dyn) for a in args):
+        raise b.err(node, "arithmetic on the batch size (dynamic shapes that cannot be "
+                          "resolved)")
     dyn_ranks = {a.rank for a in args if isinstance(a, Dyn)}
     if len(dyn_ranks) > 1:
         raise b.err(node, f"inputs of ranks {sorted(dyn_ranks)} would broadcast the batch "

@@ -24,7 +24,11 @@ from .onnx_graph import Builder, Const, Dyn, Node, Step
 from .onnx_ops import CONVERTERS
 from .ort import run_onnx
 
-__all__ = ["OnnxError", "OnnxModule", "load_onnx", "check_against_onnxruntime"]
+__all__ = ["OnnxError", "OnnxModule", "load_onnx", "check_against_onnxruntime",
+           "SUPPORTED_OPERATORS"]
+
+#: ONNX operators (default domain) that load_onnx converts.
+SUPPORTED_OPERATORS = tuple(sorted([*CONVERTERS, "Constant"]))
 
 _FLOAT_ELEM_TYPES = {1: "float32", 10: "float16", 11: "float64"}
 

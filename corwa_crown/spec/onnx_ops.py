@@ -41,6 +41,17 @@ def _max2(u, v):
     return u + torch.relu(v - u)
 
 
+def _int_pow(x, *, n):
+    y = x
+    for _ in range(n - 1):
+        y = y * x
+    return y
+
+
+def _batch_norm(x, mean, std, scale, bias):  # the operator's own order of operations
+    return (x - mean) / std * scale + bias
+
+
 # ---------------------------------------------------------------- converters
 
 def _unary(fn: Callable, fold: Optional[Callable] = None):
@@ -214,6 +225,42 @@ def _gemm(b, node, ins):
     return [b.emit(node, torch.add, drop_batch_ones([y, cs]))]
 
 
+def _pow(b, node, ins):
+    x, e = ins[0], ins[1]
+    if isinstance(x, Const) and isinstance(e, Const):
+        return [Const(torch.pow(x.value, e.value))]
+    if not isinstance(e, Const) or e.value.numel() != 1:
+        raise b.err(node, "the exponent must be a constant scalar")
+    p = float(e.value.reshape(()))
+    if p not in (1.0, 2.0, 3.0, 4.0):
+        raise b.err(node, f"exponent {p}: only the integer exponents 1 to 4 are supported")
+    # x * x ... : auto_LiRPA 0.3 bounds products, not Pow with a cast constant exponent.
+    return [b.emit(node, functools.partial(_int_pow, n=int(p)), [x])]
+
+
+def _dropout(b, node, ins):
+    if len(ins) > 2 and ins[2] is not None:
+        if not isinstance(ins[2], Const) or bool(ins[2].value.reshape(-1)[0]):
+            raise b.err(node, "training_mode must be a constant false")
+    return [ins[0]]  # inference: the identity
+
+
+def _batchnorm(b, node, ins):
+    x = ins[0]
+    if int(node.attrs.get("training_mode", 0)):
+        raise b.err(node, "training_mode=1 is unsupported")
+    stats = ins[1:5]
+    if len(stats) != 4 or not all(isinstance(v, Const) and v.value.dim() == 1 for v in stats):
+        raise b.err(node, "scale, B, mean and var must be constant vectors")
+    if not isinstance(x, Dyn) or x.rank < 2:
+        raise b.err(node, "input must be a batch tensor of rank >= 2")
+    eps = float(node.attrs.get("epsilon", 1e-5))
+    ch = x.inner[0]
+    scale, bias, mean, var = (v.value.reshape(ch, *[1] * (x.rank - 2)) for v in stats)
+    std = torch.sqrt(var + torch.tensor(eps, dtype=var.dtype))
+    return [b.emit(node, _batch_norm, [x] + [Const(t) for t in (mean, std, scale, bias)])]
+
+
 def _reduce(torch_fn: Callable, attr_before: int):
     def conv(b, node, ins):
         x = ins[0]
@@ -270,5 +317,10 @@ CONVERTERS: Dict[str, Callable] = {
     "Shape": shp.shape_op,
     "Cast": shp.cast_op,
     "Identity": shp.identity_op,
+    # beyond the core list: common in exported inference graphs
+    "Sum": _pairwise(torch.add, torch.add),
+    "Pow": _pow,
+    "Dropout": _dropout,
+    "BatchNormalization": _batchnorm,
 }
 # "Constant" nodes are read by the loader itself (they carry no inputs).

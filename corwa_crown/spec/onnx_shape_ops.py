@@ -314,9 +314,11 @@ def slice_op(b, node, ins):
         a = norm_axis(b, node, a, x.rank)
         if a == 0:
             # Only the identity slice of the batch dimension is allowed.
-            big = (1 << 31) - 1
-            full_end = e >= big if b.file_batch is None else e >= b.file_batch
-            if st == 1 and s == 0 and full_end:
+            if b.file_batch is not None:
+                keeps_all = _slice_indices(b.file_batch, s, e, st) == list(range(b.file_batch))
+            else:
+                keeps_all = st == 1 and s == 0 and e >= (1 << 31) - 1
+            if keeps_all:
                 continue
             raise b.err(node, "slices the batch dimension")
         idx = _slice_indices(x.inner[a - 1], s, e, st)
