@@ -43,10 +43,12 @@ class StateBoxConfig:
 @dataclass
 class NominalGains:
     """Linear follower law u = k_s (s - s*) + k_v (v_pred - v), clipped to U.
-    Closed loop (constant v_pred) has characteristic polynomial z^2 + k_v z + k_s
-    in continuous time: stable for k_s, k_v > 0; (0.5, 1.5) has poles -0.5, -1."""
+    Closed loop (constant v_pred) has characteristic polynomial s^2 + k_v s + k_s
+    in continuous time: stable for k_s, k_v > 0.  (0.3, 1.5): poles -0.25, -1.25,
+    overdamped, so with q = 3 and the default boxes the predecessor chain's
+    overshoot stays inside the operating box (higher gains amplify down the chain)."""
 
-    k_s: float = 0.5
+    k_s: float = 0.3
     k_v: float = 1.5
 
 
