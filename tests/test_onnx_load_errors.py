@@ -120,6 +120,24 @@ def test_output_independent_of_input_and_onnxruntime_failure(tmp_path):
         load_onnx(p)
 
 
+def test_unsorted_graph_is_sorted_and_undefined_tensor_is_named(tmp_path):
+    nodes = [node("Tanh", ["h"], "y"), node("MatMul", ["x", "W"], "h")]
+    p = save_model(tmp_path, "unsorted", nodes, ["N", 3], {"W": arr(3, 2)}, check=False)
+    m = load_onnx(p)  # agrees with onnxruntime (which sorts too)
+    assert m.n_out == 2
+    nodes = [node("MatMul", ["x", "W"], "h"), node("Add", ["h", "ghost"], "y", name="add1")]
+    p = save_model(tmp_path, "ghost", nodes, ["N", 3], {"W": arr(3, 2)}, check=False)
+    with pytest.raises(OnnxError, match=r"ghost.onnx: node 'add1' \(Add\) uses tensor 'ghost'"):
+        load_onnx(p)
+
+
+def test_graph_without_nodes(tmp_path):
+    p = save_model(tmp_path, "nonode", [], ["N", 3], outputs=("x",), check=False)
+    m = load_onnx(p)
+    x = torch.rand(4, 3)
+    assert torch.equal(m(x), x)
+
+
 def test_forward_rejects_wrong_input_shape(tmp_path):
     p = save_model(tmp_path, "fw", [node("Relu", ["x"], "y")], ["N", 3])
     m = load_onnx(p)

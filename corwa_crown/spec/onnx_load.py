@@ -106,8 +106,8 @@ def _read_model(path: str):
     except Exception as exc:  # protobuf DecodeError and friends
         raise OnnxError(f"{path}: not an ONNX file ({type(exc).__name__}: {exc})") from None
     g = model.graph
-    if len(g.node) == 0 or len(g.output) == 0 or len(g.input) == 0:
-        raise OnnxError(f"{path}: not an ONNX file (no graph with inputs, outputs and nodes)")
+    if len(g.output) == 0 or len(g.input) == 0:
+        raise OnnxError(f"{path}: not an ONNX file (no graph with inputs and outputs)")
     return model
 
 
@@ -209,7 +209,7 @@ def _convert(path: str, model) -> OnnxModule:
     in_name, input_shape, b0 = _graph_input(path, g, set(values))
     b = Builder(path=path, file_batch=b0)
     values[in_name] = b.new_input(input_shape[1:])
-    for k, n in enumerate(g.node):
+    for k, n in _topological(path, g.node, set(values)):
         name = n.name or f"#{k}"
         if n.op_type == "Constant":
             outs = [Const(_constant_node(path, n))]
@@ -218,9 +218,6 @@ def _convert(path: str, model) -> OnnxModule:
             for i in n.input:
                 if i == "":
                     ins.append(None)
-                elif i not in values:
-                    raise OnnxError(f"{path}: node '{name}' ({n.op_type}) uses tensor '{i}' "
-                                    "that is not defined before it")
                 else:
                     ins.append(values[i])
             attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
@@ -241,6 +238,31 @@ def _convert(path: str, model) -> OnnxModule:
     n_out = int(np.prod(out.inner)) if out.inner else 1
     return OnnxModule(steps, n_values, out_idx, input_shape, n_out, in_name, out_name,
                       buffers, path, b0)
+
+
+def _topological(path: str, nodes, known) -> List[Tuple[int, object]]:
+    """(index, node) in an order where every input is defined before use.
+
+    ONNX requires graphs to be sorted already; this keeps that order where it holds and
+    only moves nodes that come too early.  Raises OnnxError for undefined tensors."""
+    known = set(known)
+    pending = list(enumerate(nodes))
+    out = []
+    while pending:
+        rest = []
+        for k, n in pending:
+            if all(i == "" or i in known for i in n.input):
+                out.append((k, n))
+                known.update(o for o in n.output if o)
+            else:
+                rest.append((k, n))
+        if len(rest) == len(pending):
+            k, n = rest[0]
+            missing = [i for i in n.input if i and i not in known]
+            raise OnnxError(f"{path}: node '{n.name or f'#{k}'}' ({n.op_type}) uses tensor "
+                            f"'{missing[0]}' that no node or initializer defines (or a cycle)")
+        pending = rest
+    return out
 
 
 def _prune(steps: List[Step], out_idx: int) -> Tuple[List[Step], int, int]:
