@@ -188,10 +188,43 @@ def scenario_O() -> dict:
     return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
 
 
+class _Pow(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.l = torch.nn.Linear(2, 3)
+
+    def forward(self, x):
+        return self.l(x) ** 2
+
+
+def scenario_K() -> dict:
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    torch.manual_seed(0)
+    lo, hi = _box(2, -1.0, 1.0)
+    b = CrownBounder(_Pow(), 2)
+    lb = b.bound(lo, hi, method="crown").lower[0]
+    true = _sampled_min(b.model, lo, hi)
+    return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
+
+
+class _Sqrt(torch.nn.Module):
+    def forward(self, x):
+        return -torch.sqrt(x[:, :1])  # needs sqrt's upper line
+
+
+def scenario_P() -> dict:
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    lo, hi = _box(1, 1.0, 4.0)
+    b = CrownBounder(_Sqrt(), 1)
+    lb = b.bound(lo, hi, method="crown").lower[0]
+    true = _sampled_min(b.model, lo, hi)
+    return {"sound": bool(torch.all(lb <= true + 1e-6)), "lb": lb.tolist(), "true": true.tolist()}
+
+
 SCENARIOS = {"A": scenario_mixed, "B": scenario_mixed, "C": scenario_mixed, "D": scenario_D,
              "E": scenario_mixed, "F": scenario_mixed, "G": scenario_G, "H": scenario_H,
-             "I": scenario_I, "J": scenario_J, "L": scenario_L, "M": scenario_mixed, "N": scenario_N,
-             "O": scenario_O}
+             "I": scenario_I, "J": scenario_J, "K": scenario_K, "L": scenario_L, "M": scenario_mixed, "N": scenario_N,
+             "O": scenario_O, "P": scenario_P}
 
 
 def _run_unpatched(pid: str) -> dict:
@@ -232,10 +265,12 @@ EXPECTED = {
     "H": "does not require grad",
     "I": "UNSOUND",
     "J": "UNSOUND",
+    "K": "has no attribute 'lower'",
     "L": "bound_relax",
     "M": "appdirs",
     "N": "UNSOUND",
     "O": "unexpected keyword argument 'C'",
+    "P": "UNSOUND",
 }
 
 
@@ -265,7 +300,7 @@ def test_apply_patches_idempotent_and_reports():
     from corwa_crown.verify import lirpa_adapter as la
     first = la.apply_patches()
     assert la.apply_patches() == first
-    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "L", "N", "O"}
+    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "K", "L", "N", "O", "P"}
     assert needed <= set(first), first
 
 

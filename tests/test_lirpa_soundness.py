@@ -19,7 +19,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from corwa_crown.verify.lirpa_adapter import CrownBounder
-from corwa_crown.verify.lirpa_ops import relu_clamp, relu_max, relu_min
+from corwa_crown.verify.lirpa_ops import (clip_relaxation, max_relaxation, min_relaxation,
+                                          relu_clamp, relu_max, relu_min, softplus_relaxation,
+                                          sqrt_relaxation)
 
 N_IN, N_BOX, N_SAMPLES = 3, 24, 20000
 TOL = {torch.float32: 1e-5, torch.float64: 1e-9}
@@ -61,9 +63,12 @@ OPS = {
     "matmul_buffer": lambda s, h: torch.relu(h) @ s.W,
     "mul_div_const": lambda s, h: torch.cat([h[:, :2] * 1.7, h[:, 2:] / -3.0], dim=1),
     "square": lambda s, h: h * h,
+    "pow2": lambda s, h: h ** 2 - h[:, :1] ** 2,
     "product": lambda s, h: h[:, :2] * h[:, 2:4],
     "div_positive": lambda s, h: h[:, :2] / (2.0 + torch.sigmoid(h[:, 2:4])),
     "reciprocal_positive": lambda s, h: torch.reciprocal(1.5 + torch.tanh(h)),
+    "sqrt": lambda s, h: torch.sqrt(1 + h * h) - torch.sqrt(2.5 + torch.sin(h)),
+    "reciprocal_sqrt": lambda s, h: h * torch.reciprocal(torch.sqrt(1 + h * h)),
     "relu_clamp": lambda s, h: relu_clamp(h, -0.5, 0.7),
     "relu_min_max": lambda s, h: torch.cat([relu_min(h[:, :2], h[:, 2:]),
                                             relu_max(h[:, :2], h[:, 2:])], dim=1),
@@ -216,6 +221,14 @@ def test_float64_tracks_float32():
     assert torch.allclose(l32.double(), l64, atol=1e-4)
 
 
+def test_sqrt_in_denominator_is_refused_not_misevaluated():
+    # auto_LiRPA 0.3 evaluates x / sqrt(.) as a layer-norm pattern: a wrong forward value.
+    from corwa_crown.verify.lirpa_adapter import LirpaUnsupported
+    with pytest.raises(LirpaUnsupported, match="sqrt"):
+        CrownBounder(Head(lambda s, h: h / torch.sqrt(1 + h * h), 0), N_IN)
+    # the suggested rewrite x * reciprocal(sqrt(.)) is the "reciprocal_sqrt" operator test
+
+
 def test_bad_inputs_raise_clear_errors():
     b = CrownBounder(mlp("relu", 1), N_IN)
     lo, hi = make_boxes(1, torch.float32)
@@ -229,3 +242,42 @@ def test_bad_inputs_raise_clear_errors():
         b.bound(lo, hi, method="beta-crown")
     with pytest.raises(ValueError, match="need_A"):
         b.bound(lo, hi, method="ibp", need_A=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+def test_relaxation_formulas_on_dense_samples(dtype):
+    """The plain-torch relaxations in lirpa_ops, on intervals from tiny to wide."""
+    g = torch.Generator().manual_seed(3)
+    n, k = 4000, 64
+
+    def rnd(*shape):
+        return torch.rand(*shape, generator=g, dtype=torch.float64).to(dtype)
+
+    l = 6 * rnd(n) - 3
+    u = l + 4 * rnd(n) ** 3   # many narrow intervals
+    u[:50] = l[:50]           # degenerate
+    t = rnd(n, k)
+    t[:, 0], t[:, 1] = 0, 1   # include both ends
+    y = l[:, None] + t * (u - l)[:, None]
+    tol = TOL[dtype] * 10
+
+    def check(kl, bl, ku, bu, f, yy):
+        assert float((kl[:, None] * yy + bl[:, None] - f).max()) <= tol * (1 + float(f.abs().max()))
+        assert float((f - ku[:, None] * yy - bu[:, None]).max()) <= tol * (1 + float(f.abs().max()))
+
+    check(*softplus_relaxation(l, u), F.softplus(y), y)
+    lp, up = l.abs(), l.abs() + (u - l)
+    check(*sqrt_relaxation(lp, up), torch.sqrt(lp[:, None] + t * (up - lp)[:, None]),
+          lp[:, None] + t * (up - lp)[:, None])
+    for a, b in [(-1.0, 1.0), (None, 0.3), (0.5, None), (0.0, 0.0)]:
+        check(*clip_relaxation(l, u, a, b), torch.clamp(y, min=a, max=b), y)
+    yl = 6 * rnd(n) - 3
+    yu = yl + 3 * rnd(n) ** 2
+    s2 = rnd(n, k)
+    yy = yl[:, None] + s2 * (yu - yl)[:, None]
+    for fn, rel in ((torch.maximum, max_relaxation), (torch.minimum, min_relaxation)):
+        lx, ly, lb, ux, uy, ub = rel(l, u, yl, yu)
+        f = fn(y, yy)
+        low = lx[:, None] * y + ly[:, None] * yy + lb[:, None]
+        upp = ux[:, None] * y + uy[:, None] * yy + ub[:, None]
+        assert float((low - f).max()) <= tol * 10 and float((f - upp).max()) <= tol * 10

@@ -1,60 +1,56 @@
-"""Compatibility and soundness patches for auto_LiRPA 0.3 running beside torch 2.13 / numpy 2.
+"""The project's only door to auto_LiRPA 0.3: compatibility/soundness patches + CrownBounder.
 
-auto_LiRPA 0.3 targets torch < 1.13 and numpy 1; on this stack it does not even import, and
-two of its interval rules are unsound.  Every fix lives here, is idempotent, is guarded so it
-does nothing where the installed library no longer needs it, and is identified by the letter
-used in shared/notes/auto_lirpa-0.3-on-torch-2.13.md:
+auto_LiRPA 0.3 targets torch < 1.13 and numpy 1; here (torch 2.13, numpy 2) it does not even
+import, and several of its rules are unsound.  Each fix is idempotent, guarded so it does
+nothing where not needed, and named by a letter (A-L as in
+shared/notes/auto_lirpa-0.3-on-torch-2.13.md, M-O found while testing this module):
 
-  A  torch.onnx.symbolic_helper._set_opset_version removed      (import fails)
-  B  numpy.lib.arraysetops removed in numpy 2                     (import fails)
-  C  torch._C.Node.__getitem__ removed                            (graph parsing fails)
-  D  torch._six removed in torch 2.0                              (constants, indexing, ...)
-  E  nn.Module._named_members gained ``remove_duplicate``         (CROWN through Slice/Mul/Div)
-  F  conv_mode 'patches' default crashes on relu(a - b)           (see default_bound_opts)
-  I  BoundDiv interval [xL/yU, xU/yL] is wrong when xL < 0; c/y bounded as y/c   (UNSOUND)
-  J  BoundReciprocal assumes y > 0 without checking, casts to float32            (UNSOUND)
-  L  BoundSoftplus has no linear relaxation                       (CROWN fails)
-  G  CROWN on a graph without parameters fails (get_sparse_C reads parameters()[0].dtype)
-  H  alpha-CROWN on a graph without optimisable activations fails  (see CrownBounder)
-  N  Gather / GatherElements backward uses scatter_ (overwrite): repeated indices such as
-     x[:, [0, 0]] lose terms                                    (UNSOUND CROWN)
-  O  IBP with a specification C crashes when the last node is a MatMul (x @ buffer)
-  M  appdirs missing (auto_LiRPA imports it for one data-dir path; --no-deps install)
+  A  torch.onnx.symbolic_helper._set_opset_version removed          import fails
+  B  numpy.lib.arraysetops removed in numpy 2                         import fails
+  C  torch._C.Node.__getitem__ removed                                graph parsing fails
+  D  torch._six removed (BoundedModule.register_parameter uses it)
+  E  nn.Module._named_members gained remove_duplicate                 CROWN via Slice/Mul/Div
+  F  conv_mode 'patches' default crashes on relu(a - b)               default_bound_opts()
+  G  graphs without parameters crash (parameters()[0].dtype)          CrownBounder
+  H  alpha-CROWN without optimisable activations crashes -> CROWN     CrownBounder
+  I  BoundDiv interval wrong when the numerator can be < 0; c / y      UNSOUND
+     bounded as y / c in CROWN (refused); x / sqrt(.) evaluated as layer norm (refused)
+  J  BoundReciprocal relaxation assumes y > 0 unchecked; casts IBP to float32   UNSOUND
+  K  x ** 2 in CROWN (Cast(Constant) exponent has no bounds); Cast to DOUBLE gave float32
+  L  Softplus has no linear relaxation (convex: tangent below, chord above)
+  M  appdirs missing (--no-deps install); auto_LiRPA uses it for one path
+  N  Gather/GatherElements backward overwrite repeated indices (x[:, [0, 0]])   UNSOUND
+  O  IBP with a specification C crashes when the last node is MatMul (x @ buffer)
+  P  BoundSqrt's upper tangent uses the slope of 1/sqrt (-x^-1.5 / 2)             UNSOUND
 
-Nothing in site-packages is edited: shims go into sys.modules / module attributes, and
-methods of auto_LiRPA classes are replaced after import.  Patches can be switched off (for
-the tests that show each one is needed) with ``apply_patches(skip={...})`` or the environment
-variable ``CORWA_LIRPA_SKIP_PATCHES="A,I"``; both only matter before auto_LiRPA is imported,
-i.e. in a fresh process.
-
-Only this module and lirpa_adapter.py import auto_LiRPA.
+Nothing in site-packages is edited: shims go into sys.modules / attributes and methods of
+auto_LiRPA classes are replaced after import.  For the tests that show each patch is needed,
+patches can be switched off with apply_patches(skip={...}) or CORWA_LIRPA_SKIP_PATCHES="A,I"
+(only effective before auto_LiRPA is first imported, i.e. in a fresh process).
+Custom bounds for ONNX Clip / Min / Max are registered per BoundedModule (custom_ops()).
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import inspect
 import os
 import sys
 import types
-from dataclasses import dataclass
 from typing import Dict, Iterable, Optional, Tuple
 
 import torch
 
-from corwa_crown.verify.lirpa_ops import (clip_relaxation, max_relaxation, min_relaxation,
-                                          quotient_interval, softplus_relaxation)
+from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsupported,
+                                          MaxBoundMixin, MinBoundMixin, default_dtype,
+                                          no_nan, quotient_interval, softplus_relaxation,
+                                          sqrt_relaxation)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJLMNO")
+ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOP")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
 _skipped: set[str] = set()
 _imported = False
-
-
-class LirpaUnsupported(NotImplementedError):
-    """An operator/configuration for which we refuse to produce a bound (rather than a wrong one)."""
 
 
 def skipped_patches() -> frozenset[str]:
@@ -260,6 +256,33 @@ def _patch_L() -> bool:
     return True
 
 
+def _patch_K() -> bool:
+    from auto_LiRPA.operators.dtype import BoundCast
+    from auto_LiRPA.operators.nonlinear import BoundPow
+    if getattr(BoundPow, "_corwa_patched", False):
+        return False
+    orig_pow = BoundPow.bound_backward
+    orig_cast_init = BoundCast.__init__
+
+    def pow_backward(self, last_lA, last_uA, x, y):
+        if getattr(y, "lower", None) is None and not y.perturbed:
+            val = getattr(y, "forward_value", None)
+            if val is None:  # e.g. Cast(Constant): evaluate it from its constant inputs
+                val = y.forward(*[getattr(i, "value", None) for i in y.inputs])
+            y.lower = y.upper = val  # a constant exponent is its own bound
+        return orig_pow(self, last_lA, last_uA, x, y)
+
+    def cast_init(self, attr, inputs, output_index, options):
+        orig_cast_init(self, attr, inputs, output_index, options)
+        if self.to == 11:  # ONNX TensorProto.DOUBLE
+            self.type = torch.float64
+
+    BoundPow.bound_backward = pow_backward
+    BoundCast.__init__ = cast_init
+    BoundPow._corwa_patched = True
+    return True
+
+
 def _patch_N() -> bool:
     from auto_LiRPA.operators.shape import BoundGather, BoundGatherElements
     if getattr(BoundGather, "_corwa_patched", False):
@@ -321,8 +344,37 @@ def _patch_O() -> bool:
     return True
 
 
+def _patch_P() -> bool:
+    from auto_LiRPA.operators.nonlinear import BoundSqrt
+    if getattr(BoundSqrt, "_corwa_patched", False):
+        return False
+
+    def bound_backward(self, last_lA, last_uA, x):
+        # sqrt is concave on [0, inf): chord below, tangent above.  Inputs below 0 cannot
+        # occur where the model is finite, so the interval is cut at 0.
+        xl = x.lower.clamp(min=0)
+        xu = torch.max(x.upper, xl)
+        k_l, b_l, k_u, b_u = sqrt_relaxation(xl, xu)
+
+        def one(last_A, w_pos, b_pos, w_neg, b_neg):
+            if last_A is None:
+                return None, 0
+            pos, neg = last_A.clamp(min=0), last_A.clamp(max=0)
+            return (pos * w_pos + neg * w_neg,
+                    self.get_bias(pos, b_pos) + self.get_bias(neg, b_neg))
+
+        lA, lb = one(last_lA, k_l, b_l, k_u, b_u)
+        uA, ub = one(last_uA, k_u, b_u, k_l, b_l)
+        return [(lA, uA)], lb, ub
+
+    BoundSqrt.bound_backward = bound_backward
+    BoundSqrt._corwa_patched = True
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
-_POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "L": _patch_L, "N": _patch_N, "O": _patch_O}
+_POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "K": _patch_K, "L": _patch_L, "N": _patch_N, "O": _patch_O,
+         "P": _patch_P}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
@@ -372,42 +424,6 @@ from auto_LiRPA.perturbations import PerturbationLpNorm  # noqa: E402
 METHODS = ("ibp", "crown", "crown+ibp", "alpha-crown")
 
 
-@contextlib.contextmanager
-def _default_dtype(dtype: torch.dtype):
-    """auto_LiRPA creates tensors with the default dtype (e.g. the Tanh/Sigmoid tangent tables
-    and relaxation buffers).  For float64 bounding these must be float64 too, both to avoid
-    dtype clashes and so that the tangent tables are checked in float64 arithmetic."""
-    old = torch.get_default_dtype()
-    if dtype == old or not dtype.is_floating_point:
-        yield
-        return
-    torch.set_default_dtype(dtype)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(old)
-
-
-def _no_nan(lb: torch.Tensor) -> torch.Tensor:
-    """A NaN lower bound compares False with everything, so `lb < 0` would read as proven.
-    Replace it by -inf (no information)."""
-    return torch.where(torch.isnan(lb), torch.full_like(lb, -float("inf")), lb)
-
-
-@dataclass
-class BoundResult:
-    """Bounds for N boxes and m specification rows.
-
-    lower: (N, m) sound lower bound of (C @ f(x)) over each box.
-    A:     (N, m, n_in) CROWN linear coefficients wrt the model input (need_A, CROWN-type
-           methods), so that C f(x) >= A x + bias for every x in the box.
-    bias:  (N, m), see A.
-    """
-    lower: torch.Tensor
-    A: Optional[torch.Tensor] = None
-    bias: Optional[torch.Tensor] = None
-
-
 class CrownBounder:
     """CROWN / IBP lower bounds of a fixed model over batches of input boxes.
 
@@ -439,7 +455,7 @@ class CrownBounder:
         opts = default_bound_opts()
         opts.update(bound_opts or {})
         self.bound_opts = opts
-        with _default_dtype(dtype):
+        with default_dtype(dtype):
             self.lirpa = BoundedModule(self.model, example, bound_opts=opts,
                                        device=self.device, custom_ops=custom_ops())
         self.lirpa.eval()
@@ -513,20 +529,20 @@ class CrownBounder:
             lo, hi = getattr(node, "lower", None), getattr(node, "upper", None)
             if isinstance(lo, torch.Tensor) and isinstance(hi, torch.Tensor):
                 refs[name] = (lo.detach(), hi.detach())
-        return _no_nan(lb.detach()), refs
+        return no_nan(lb.detach()), refs
 
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
         lo, hi = self._check_box(lo, hi)
-        with torch.no_grad(), _default_dtype(self.dtype):
+        with torch.no_grad(), default_dtype(self.dtype):
             lb, ub = self.lirpa.compute_bounds(x=(self._bounded_input(lo, hi),), method="IBP",
                                                bound_lower=True, bound_upper=True)
-        return _no_nan(lb), -_no_nan(-ub)
+        return no_nan(lb), -no_nan(-ub)
 
     def bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
               method: str = "crown", need_A: bool = False) -> BoundResult:
-        with _default_dtype(self.dtype):
+        with default_dtype(self.dtype):
             return self._bound(lo, hi, C, method, need_A)
 
     def _bound(self, lo: torch.Tensor, hi: torch.Tensor, C: Optional[torch.Tensor],
@@ -549,7 +565,7 @@ class CrownBounder:
         if method == "ibp":
             with torch.no_grad():
                 lb, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
-            return BoundResult(lower=_no_nan(lb.detach()))
+            return BoundResult(lower=no_nan(lb.detach()))
         lirpa_method = "CROWN"
         if method == "alpha-crown" and self.has_optimizable:
             lirpa_method = "alpha-CROWN"
@@ -584,7 +600,7 @@ class CrownBounder:
             bias = bias + self._constant_root_terms(N, lb.shape[1])
         if method == "crown+ibp":
             lb = torch.maximum(lb, lb_ibp)
-        return BoundResult(lower=_no_nan(lb), A=A, bias=bias)
+        return BoundResult(lower=no_nan(lb), A=A, bias=bias)
 
 
 # ============================================================ custom ops: Clip, Min, Max
@@ -592,112 +608,16 @@ from auto_LiRPA.operators.activation import BoundActivation  # noqa: E402
 from auto_LiRPA.operators.base import Bound  # noqa: E402
 
 
-class BoundClipCorwa(BoundActivation):
-    """onnx::Clip (torch.clamp) with constant limits; relaxation from lirpa_ops.clip_relaxation."""
-
-    def __init__(self, attr, inputs, output_index, options):
-        super().__init__(attr, inputs, output_index, options)
-        self.clip_min = attr.get("min")
-        self.clip_max = attr.get("max")
-        for inp in inputs[1:]:  # opset >= 11 form: limits as inputs, which must be constants
-            if not _is_const(inp):
-                raise LirpaUnsupported("clamp with a perturbed (non-constant) limit; write it "
-                                       "with relu_min / relu_max from lirpa_ops")
-        self.requires_input_bounds = [0]
-
-    def _limits(self):
-        lo, hi = self.clip_min, self.clip_max
-        if len(self.inputs) > 1 and self.inputs[1].value is not None:
-            lo = float(self.inputs[1].value)
-        if len(self.inputs) > 2 and self.inputs[2].value is not None:
-            hi = float(self.inputs[2].value)
-        return lo, hi
-
-    def forward(self, x, *limits):
-        lo, hi = self._limits()
-        return torch.clamp(x, min=lo, max=hi)
-
-    def interval_propagate(self, *v):
-        lo, hi = self._limits()  # clamp is monotone: clamp the two ends
-        return (torch.clamp(v[0][0], min=lo, max=hi), torch.clamp(v[0][1], min=lo, max=hi))
-
-    def bound_relax(self, x):
-        lo, hi = self._limits()
-        k_l, b_l, k_u, b_u = clip_relaxation(x.lower, x.upper, lo, hi)
-        self.add_linear_relaxation(mask=None, type="lower", k=k_l, x0=torch.zeros_like(b_l), y0=b_l)
-        self.add_linear_relaxation(mask=None, type="upper", k=k_u, x0=torch.zeros_like(b_u), y0=b_u)
-
-    def bound_backward(self, last_lA, last_uA, x, *limits):
-        As, lbias, ubias = super().bound_backward(last_lA, last_uA, x)
-        return As + [(None, None)] * len(limits), lbias, ubias
-
-    def bound_forward(self, dim_in, x, *limits):
-        return super().bound_forward(dim_in, x)
+class BoundClipCorwa(ClipBoundMixin, BoundActivation):
+    is_const = staticmethod(_is_const)
 
 
-class _BoundPairwise(Bound):
-    """Elementwise max/min of two inputs (onnx::Max / onnx::Min with exactly two inputs)."""
-
-    relaxation = staticmethod(max_relaxation)
-    fn = staticmethod(torch.maximum)
-
-    def __init__(self, attr, inputs, output_index, options):
-        super().__init__(attr, inputs, output_index, options)
-        if len(inputs) != 2:
-            raise LirpaUnsupported(f"{type(self).__name__}: only 2 inputs are supported, got "
-                                   f"{len(inputs)}; nest the calls")
-        self.requires_input_bounds = [0, 1]
-
-    def forward(self, x, y):
-        return self.fn(x, y)
-
-    def interval_propagate(self, *v):
-        (xl, xu), (yl, yu) = v[0], v[1]
-        return self.fn(xl, yl), self.fn(xu, yu)  # max and min are monotone in both arguments
-
-    def bound_backward(self, last_lA, last_uA, x, y):
-        shape = torch.broadcast_shapes(x.lower.shape, y.lower.shape)
-        xl, xu = x.lower.expand(shape), x.upper.expand(shape)
-        yl, yu = y.lower.expand(shape), y.upper.expand(shape)
-        lx, ly, lb, ux, uy, ub = self.relaxation(xl, xu, yl, yu)
-        x_const, y_const = _is_const(x), _is_const(y)
-
-        def one_side(last_A, sign):
-            if last_A is None:
-                return None, None, 0
-            pos, neg = last_A.clamp(min=0), last_A.clamp(max=0)
-            # lower bound: positive weights take the lower plane, negative the upper one
-            if sign < 0:
-                ax, ay = pos * lx + neg * ux, pos * ly + neg * uy
-                bias = self.get_bias(pos, lb) + self.get_bias(neg, ub)
-            else:
-                ax, ay = pos * ux + neg * lx, pos * uy + neg * ly
-                bias = self.get_bias(pos, ub) + self.get_bias(neg, lb)
-            # A constant input (buffer, literal) is not propagated further: its term goes
-            # into the bias (as BoundMul does for constants).
-            if x_const:
-                bias = bias + self.get_bias(ax, xl)
-            if y_const:
-                bias = bias + self.get_bias(ay, yl)
-            return (None if x_const else self.broadcast_backward(ax, x),
-                    None if y_const else self.broadcast_backward(ay, y), bias)
-
-        lAx, lAy, lbias = one_side(last_lA, -1)
-        uAx, uAy, ubias = one_side(last_uA, +1)
-        return [(lAx, uAx), (lAy, uAy)], lbias, ubias
-
-    def bound_forward(self, dim_in, x, y):
-        raise LirpaUnsupported("forward-mode bounds through Min/Max are not implemented")
+class BoundMaxCorwa(MaxBoundMixin, Bound):
+    is_const = staticmethod(_is_const)
 
 
-class BoundMaxCorwa(_BoundPairwise):
-    relaxation = staticmethod(max_relaxation)
-    fn = staticmethod(torch.maximum)
-
-
-class BoundMinCorwa(_BoundPairwise):
-    relaxation = staticmethod(min_relaxation)
-    fn = staticmethod(torch.minimum)
+class BoundMinCorwa(MinBoundMixin, Bound):
+    is_const = staticmethod(_is_const)
 
 
 def custom_ops() -> dict:

@@ -6,16 +6,67 @@
       clamp(x, a, b) = a + relu(x - a) - relu(x - b)        (a <= b)
       min(x, y)      = y - relu(y - x)
       max(x, y)      = y + relu(x - y)
-* softplus_relaxation: the linear relaxation used for Softplus (patch L).
+* softplus_relaxation, clip_relaxation, max_relaxation, min_relaxation, quotient_interval:
+  the relaxation maths used by the adapter's patches and custom operators.
+* ClipBoundMixin, MaxBoundMixin, MinBoundMixin: bound rules for ONNX Clip / Max / Min.  They
+  are mixins so that this module needs no auto_LiRPA import: lirpa_adapter combines each with
+  the auto_LiRPA base class (BoundActivation / Bound), which supplies add_linear_relaxation,
+  get_bias and broadcast_backward, and sets ``is_const`` (is a node a non-perturbed constant).
 """
 from __future__ import annotations
 
+import contextlib
 import math
+from dataclasses import dataclass
 from typing import Optional, Tuple, Union
 
 import torch
 
 Number = Union[float, int, torch.Tensor]
+
+
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype):
+    """auto_LiRPA creates tensors with the default dtype (e.g. the Tanh/Sigmoid tangent tables
+    and relaxation buffers).  For float64 bounding these must be float64 too, both to avoid
+    dtype clashes and so that the tangent tables are checked in float64 arithmetic."""
+    old = torch.get_default_dtype()
+    if dtype == old or not dtype.is_floating_point:
+        yield
+        return
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(old)
+
+
+def no_nan(lb: torch.Tensor) -> torch.Tensor:
+    """A NaN lower bound compares False with everything, so `lb < 0` would read as proven.
+    Replace it by -inf (no information)."""
+    return torch.where(torch.isnan(lb), torch.full_like(lb, -float("inf")), lb)
+
+
+@dataclass
+class BoundResult:
+    """Bounds for N boxes and m specification rows.
+
+    lower: (N, m) sound lower bound of (C @ f(x)) over each box.
+    A:     (N, m, n_in) CROWN linear coefficients wrt the model input (need_A, CROWN-type
+           methods), so that C f(x) >= A x + bias for every x in the box.
+    bias:  (N, m), see A.
+    For "crown", lower == min over the box of A x + bias (up to rounding).  For "crown+ibp",
+    lower may be higher (IBP won).  For "alpha-crown", A/bias come from the last optimisation
+    step while lower is the best step (auto_LiRPA keeps no A of the best), so again
+    lower >= min(A x + bias); A x + bias is a valid lower plane in every case.
+    """
+    lower: torch.Tensor
+    A: Optional[torch.Tensor] = None
+    bias: Optional[torch.Tensor] = None
+
+
+class LirpaUnsupported(NotImplementedError):
+    """An operator/configuration for which we refuse to give a bound (rather than a wrong one)."""
 
 
 def relu_clamp(x: torch.Tensor, a: Number, b: Number) -> torch.Tensor:
@@ -60,6 +111,29 @@ def softplus_relaxation(l: torch.Tensor, u: torch.Tensor
     b_chord = sp(l) - k_chord * l
     b_narrow = b_low + w * w / 8 + 8 * eps * (1 + sp(u).abs() + (k_low * m).abs())
     return k_low, b_low, torch.where(wide, k_chord, k_low), torch.where(wide, b_chord, b_narrow)
+
+
+def sqrt_relaxation(l: torch.Tensor, u: torch.Tensor
+                    ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Linear bounds of sqrt(y) for y in [l, u], 0 <= l <= u (elementwise).
+
+    sqrt is concave: the chord is below it, with slope (sqrt(u) - sqrt(l)) / (u - l)
+    = 1 / (sqrt(l) + sqrt(u)) (no cancellation on narrow intervals); the tangent at the
+    midpoint m is above it on the whole half-line (m >= tiny keeps the slope finite; a
+    tangent anywhere on a concave function is a valid upper line).
+    Returns (k_low, b_low, k_up, b_up).
+    """
+    tiny = torch.finfo(l.dtype).tiny ** 0.5
+    m = ((l + u) / 2).clamp(min=tiny)
+    sm = torch.sqrt(m)
+    k_up = 0.5 / sm
+    b_up = sm - k_up * m
+    sl, su = torch.sqrt(l), torch.sqrt(u)
+    s = sl + su
+    pos = s > 0
+    k_low = torch.where(pos, 1.0 / torch.where(pos, s, torch.ones_like(s)), torch.zeros_like(s))
+    b_low = sl - k_low * l
+    return k_low, b_low, k_up, b_up
 
 
 def quotient_interval(xl: torch.Tensor, xu: torch.Tensor, yl: torch.Tensor, yu: torch.Tensor
@@ -156,3 +230,113 @@ def min_relaxation(xl: torch.Tensor, xu: torch.Tensor, yl: torch.Tensor, yu: tor
     lx, ly, lb, ux, uy, ub = max_relaxation(-xu, -xl, -yu, -yl)
     # lower(min) = -upper(max(-x,-y)) = ux x + uy y - ub ; upper(min) = lx x + ly y - lb
     return ux, uy, -ub, lx, ly, -lb
+
+
+# ------------------------------------------------------------------ custom operator bound rules
+class ClipBoundMixin:
+    """onnx::Clip (torch.clamp) with constant limits; combine with BoundActivation."""
+
+    def __init__(self, attr, inputs, output_index, options):
+        super().__init__(attr, inputs, output_index, options)
+        self.clip_min = attr.get("min")
+        self.clip_max = attr.get("max")
+        for inp in inputs[1:]:  # opset >= 11 form: limits as inputs, which must be constants
+            if not self.is_const(inp):
+                raise LirpaUnsupported("clamp with a perturbed (non-constant) limit; write it "
+                                       "with relu_min / relu_max from lirpa_ops")
+        self.requires_input_bounds = [0]
+
+    def _limits(self) -> Tuple[Optional[float], Optional[float]]:
+        lo, hi = self.clip_min, self.clip_max
+        if len(self.inputs) > 1 and getattr(self.inputs[1], "value", None) is not None:
+            lo = float(self.inputs[1].value)
+        if len(self.inputs) > 2 and getattr(self.inputs[2], "value", None) is not None:
+            hi = float(self.inputs[2].value)
+        return lo, hi
+
+    def forward(self, x, *limits):
+        lo, hi = self._limits()
+        return torch.clamp(x, min=lo, max=hi)
+
+    def interval_propagate(self, *v):
+        lo, hi = self._limits()  # clamp is monotone: clamp both ends
+        return torch.clamp(v[0][0], min=lo, max=hi), torch.clamp(v[0][1], min=lo, max=hi)
+
+    def bound_relax(self, x):
+        lo, hi = self._limits()
+        k_l, b_l, k_u, b_u = clip_relaxation(x.lower, x.upper, lo, hi)
+        # x0 = 0, y0 = b: add_linear_relaxation stores the offset y0 - k * x0
+        self.add_linear_relaxation(mask=None, type="lower", k=k_l, x0=torch.zeros_like(b_l), y0=b_l)
+        self.add_linear_relaxation(mask=None, type="upper", k=k_u, x0=torch.zeros_like(b_u), y0=b_u)
+
+    def bound_backward(self, last_lA, last_uA, x, *limits):
+        As, lbias, ubias = super().bound_backward(last_lA, last_uA, x)
+        return As + [(None, None)] * len(limits), lbias, ubias
+
+    def bound_forward(self, dim_in, x, *limits):
+        return super().bound_forward(dim_in, x)
+
+
+class _PairwiseBoundMixin:
+    """Elementwise max/min of two inputs (onnx::Max / onnx::Min with two inputs)."""
+
+    relaxation = staticmethod(max_relaxation)
+    fn = staticmethod(torch.maximum)
+
+    def __init__(self, attr, inputs, output_index, options):
+        super().__init__(attr, inputs, output_index, options)
+        if len(inputs) != 2:
+            raise LirpaUnsupported(f"{type(self).__name__}: only 2 inputs are supported, got "
+                                   f"{len(inputs)}; nest the calls")
+        self.requires_input_bounds = [0, 1]
+
+    def forward(self, x, y):
+        return self.fn(x, y)
+
+    def interval_propagate(self, *v):
+        (xl, xu), (yl, yu) = v[0], v[1]
+        return self.fn(xl, yl), self.fn(xu, yu)  # max and min are monotone in both arguments
+
+    def bound_backward(self, last_lA, last_uA, x, y):
+        shape = torch.broadcast_shapes(x.lower.shape, y.lower.shape)
+        xl, xu = x.lower.expand(shape), x.upper.expand(shape)
+        yl, yu = y.lower.expand(shape), y.upper.expand(shape)
+        lx, ly, lb, ux, uy, ub = self.relaxation(xl, xu, yl, yu)
+        x_const, y_const = self.is_const(x), self.is_const(y)
+
+        def one_side(last_A, sign):
+            if last_A is None:
+                return None, None, 0
+            pos, neg = last_A.clamp(min=0), last_A.clamp(max=0)
+            # lower bound: positive weights take the lower plane, negative ones the upper
+            if sign < 0:
+                ax, ay = pos * lx + neg * ux, pos * ly + neg * uy
+                bias = self.get_bias(pos, lb) + self.get_bias(neg, ub)
+            else:
+                ax, ay = pos * ux + neg * lx, pos * uy + neg * ly
+                bias = self.get_bias(pos, ub) + self.get_bias(neg, lb)
+            # A constant input (buffer, literal) is not propagated further: its term goes
+            # into the bias, as auto_LiRPA's BoundMul does for constants.
+            if x_const:
+                bias = bias + self.get_bias(ax, xl)
+            if y_const:
+                bias = bias + self.get_bias(ay, yl)
+            return (None if x_const else self.broadcast_backward(ax, x),
+                    None if y_const else self.broadcast_backward(ay, y), bias)
+
+        lAx, lAy, lbias = one_side(last_lA, -1)
+        uAx, uAy, ubias = one_side(last_uA, +1)
+        return [(lAx, uAx), (lAy, uAy)], lbias, ubias
+
+    def bound_forward(self, dim_in, x, y):
+        raise LirpaUnsupported("forward-mode bounds through Min/Max are not implemented")
+
+
+class MaxBoundMixin(_PairwiseBoundMixin):
+    relaxation = staticmethod(max_relaxation)
+    fn = staticmethod(torch.maximum)
+
+
+class MinBoundMixin(_PairwiseBoundMixin):
+    relaxation = staticmethod(min_relaxation)
+    fn = staticmethod(torch.minimum)
