@@ -52,12 +52,15 @@ def test_policy_bounded_on_samples_and_huge_inputs(bound):
     y = torch.randn((4000, 3), generator=g, dtype=torch.float64) * 20
     huge = torch.cat([y * 1e6, torch.full((4, 3), 1e30, dtype=torch.float64), -torch.full((4, 3), 1e30, dtype=torch.float64)])
     for inp in (y, huge):
-        u = pi(inp)
+        with torch.no_grad():
+            u = pi(inp)
         assert u.shape == (inp.shape[0], 1)
         assert bool(torch.isfinite(u).all()) and float(u.min()) >= -5.0 and float(u.max()) <= 5.0
     if bound == "clamp":  # clamp is the exact clip of the raw output
-        np.testing.assert_allclose(pi(y).detach().numpy(), pi.raw(y).clamp(-5, 5).detach().numpy(), atol=1e-12)
-        assert float(pi(y).max()) == 5.0 or float(pi.raw(y).max()) < 5.0
+        with torch.no_grad():
+            r = pi.raw(y)
+            np.testing.assert_allclose(pi(y).numpy(), r.clamp(-5, 5).numpy(), atol=1e-12)
+        assert float((r.abs() < 5).float().mean()) > 0.05 and float((r.abs() > 5).float().mean()) > 0.05
 
 
 def test_policy_starts_as_clipped_prior():
@@ -139,7 +142,7 @@ def test_imitation_policy_learns_linear_law():
         return torch.clamp(sys.nominal_law(y), -5.0, 5.0)
 
     y0 = sampler(1000)
-    mse0 = float(((pi(y0) - target(y0)) ** 2).mean())
+    mse0 = float(((pi(y0) - target(y0)) ** 2).mean().detach())
     mse = imitate(pi, target, sampler, steps=600, batch=128, lr=1e-2)
     assert mse < 0.02 and mse < 0.05 * mse0, (mse, mse0)
 

@@ -83,9 +83,10 @@ def goal_levels(Lambda, delta) -> np.ndarray:
     return np.linalg.solve(-L, d)
 
 
-def check_levels(Lambda, delta, b, tol: float = 0.0) -> dict:
+def check_levels(Lambda, delta, b, tol: float = 0.0, c_hat=None) -> dict:
     """Domain levels b: need b >= 0 and Λ b + δ <= 0 (then {V <= b} is invariant
-    wherever the Lyapunov condition holds); implies b >= c."""
+    wherever the Lyapunov condition holds); implies b >= c.  If an explicit goal
+    level c_hat is used by the goal queries, it must satisfy c_hat >= c."""
     L, d, b = _arr(Lambda), _arr(delta).reshape(-1), _arr(b).reshape(-1)
     r = L @ b + d
     c = goal_levels(L, d)
@@ -97,20 +98,28 @@ def check_levels(Lambda, delta, b, tol: float = 0.0) -> dict:
         "c": c.tolist(),
         "b_ge_c": bool(np.all(b >= c - max(tol, 1e-12) * (1 + np.abs(c)))),
     }
-    out["ok"] = bool(out["delta_nonneg"] and out["b_nonneg"] and out["levels_invariant"])
+    need = ["delta_nonneg", "b_nonneg", "levels_invariant"]
+    if c_hat is not None:
+        ch = _arr(c_hat).reshape(-1)
+        out["c_hat_ge_c"] = bool(np.all(ch >= c - tol))
+        need.append("c_hat_ge_c")
+    out["ok"] = bool(all(out[k] for k in need))
     return out
 
 
 def steps_to_goal(Lambda, delta, b, dt: float, goal_margin: Sequence[float] | float,
-                  max_steps: int = 10 ** 6) -> Optional[int]:
-    """Smallest K with (I + dt Λ)^K (b - c) <= goal_margin: after K steps every
-    trajectory starting in {V <= b} has V <= c + goal_margin (so lies in the goal
-    if the goal query was proven with that much slack).  None if not reached."""
+                  max_steps: int = 10 ** 6, c_hat=None) -> Optional[int]:
+    """Smallest K with (I + dt Λ)^K (b - c) <= goal_margin + (c_hat - c): after K
+    steps every trajectory starting in {V <= b} has V < c_hat + goal_margin, so it
+    lies in the goal if the goal queries proved V_i > c_hat_i + goal_margin on
+    X_i minus int G_i (c_hat = c by default).  None if not reached in max_steps."""
     L, d, b = _arr(Lambda), _arr(delta).reshape(-1), _arr(b).reshape(-1)
     c = goal_levels(L, d)
     m = np.broadcast_to(np.asarray(goal_margin, dtype=np.float64), c.shape)
+    if c_hat is not None:
+        m = m + (_arr(c_hat).reshape(-1) - c)
     if np.any(m <= 0):
-        raise ValueError("goal_margin must be > 0")
+        raise ValueError("need goal_margin + (c_hat - c) > 0 (otherwise no finite bound exists)")
     P = np.eye(L.shape[0]) + dt * L
     z = b - c
     for k in range(max_steps + 1):
@@ -120,10 +129,10 @@ def steps_to_goal(Lambda, delta, b, dt: float, goal_margin: Sequence[float] | fl
     return None
 
 
-def check_all(Lambda, Upsilon, delta, b, dt: float, edges=None) -> dict:
-    """Every side condition of docs/theory.md's theorem in one dict (key 'ok')."""
+def check_all(Lambda, Upsilon, delta, b, dt: float, edges=None, c_hat=None) -> dict:
+    """Side conditions (S1)-(S3) of docs/theory.md's theorem in one dict (key 'ok')."""
     out = {"Lambda": check_coupling(Lambda, dt, edges, require_hurwitz=True),
            "Upsilon": check_coupling(Upsilon, dt, edges, require_hurwitz=False),
-           "levels": check_levels(Lambda, delta, b)}
+           "levels": check_levels(Lambda, delta, b, c_hat=c_hat)}
     out["ok"] = bool(out["Lambda"]["ok"] and out["Upsilon"]["ok"] and out["levels"]["ok"])
     return out

@@ -87,14 +87,22 @@ class CertificateConfig:
 
 # -- coefficient sources ------------------------------------------------------------
 class FixedCoefficients:
-    """Constant Λ, Υ (q, q), δ, b, c (q,) as float64 numpy arrays."""
+    """Constant Λ, Υ (q, q), δ, b, c (q,) as float64 numpy arrays.
 
-    def __init__(self, Lambda, Upsilon, delta, b) -> None:
+    c is the goal level used by the goal queries: (-Λ)^{-1} δ unless an explicit
+    c_hat is given (any c_hat >= (-Λ)^{-1} δ is valid; checks.check_levels)."""
+
+    def __init__(self, Lambda, Upsilon, delta, b, c_hat=None) -> None:
         self.Lambda = np.asarray(Lambda, dtype=np.float64)
         self.Upsilon = np.asarray(Upsilon, dtype=np.float64)
         self.delta = np.asarray(delta, dtype=np.float64).reshape(-1)
         self.b = np.asarray(b, dtype=np.float64).reshape(-1)
-        self.c = goal_levels(self.Lambda, self.delta)
+        self.c = goal_levels(self.Lambda, self.delta) if c_hat is None else \
+            np.asarray(c_hat, dtype=np.float64).reshape(-1)
+        q = self.Lambda.shape[0]
+        for name in ("delta", "b", "c"):
+            if getattr(self, name).shape != (q,):
+                raise ValueError(f"{name} must have {q} entries, got shape {getattr(self, name).shape}")
 
     def get(self) -> Dict[str, np.ndarray]:
         return {"Lambda": self.Lambda, "Upsilon": self.Upsilon, "delta": self.delta, "b": self.b, "c": self.c}
@@ -121,12 +129,14 @@ class LiveCoefficients:
         return v
 
 
-def freeze_coefficients(nets: CertificateNets, beta: float, b: Optional[np.ndarray] = None) -> FixedCoefficients:
-    """Current values of the nets' couplings as constants (b = beta c unless given)."""
+def freeze_coefficients(nets: CertificateNets, beta: float, b: Optional[np.ndarray] = None,
+                        c_hat: Optional[np.ndarray] = None) -> FixedCoefficients:
+    """Current values of the nets' couplings as constants (b = beta c unless given;
+    goal level c_hat = c unless given)."""
     L, U, d = nets.Lambda.numpy(), nets.Upsilon.numpy(), nets.delta.numpy()
     if b is None:
         b = beta * goal_levels(L, d)
-    return FixedCoefficients(L, U, d, b)
+    return FixedCoefficients(L, U, d, b, c_hat)
 
 
 # -- modules -----------------------------------------------------------------------
@@ -336,19 +346,20 @@ def condition_spec(cond: Condition):
 
 def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
                      config: Optional[CertificateConfig] = None, live: bool = False,
-                     b: Optional[np.ndarray] = None) -> List[Condition]:
+                     b: Optional[np.ndarray] = None, c: Optional[np.ndarray] = None) -> List[Condition]:
     """All local queries of all agents, in agent-major order.
 
-    live=False freezes Λ, Υ, δ (and b = beta c unless ``b`` is given) into the
-    modules as constants (for export/verification); live=True reads them from
-    ``nets`` at each forward (for training; b = beta c, differentiable)."""
+    live=False freezes Λ, Υ, δ (and b = beta c, goal level c = (-Λ)^{-1} δ, unless
+    ``b`` / ``c`` are given) into the modules as constants (for export and
+    verification); live=True reads them from ``nets`` at each forward (for
+    training; b = beta c, differentiable)."""
     cfg = config or CertificateConfig()
     if live:
-        if b is not None:
-            raise ValueError("live coefficients use b = beta * c; pass b only with live=False")
+        if b is not None or c is not None:
+            raise ValueError("live coefficients use b = beta * c; pass b / c only with live=False")
         coeffs = LiveCoefficients(nets, cfg.beta)
     else:
-        coeffs = freeze_coefficients(nets, cfg.beta, b)
+        coeffs = freeze_coefficients(nets, cfg.beta, b, c)
     m, g = cfg.margins, cfg.guard
     out: List[Condition] = []
     for i in range(system.q):
