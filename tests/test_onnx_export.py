@@ -64,6 +64,42 @@ def test_round_trip(tmp_path):
     np.testing.assert_allclose(y, ref, rtol=0, atol=1e-5 * max(1.0, np.abs(ref).max()))
 
 
+class Broadcasts(torch.nn.Module):
+    """expand / repeat / stack: exported as Expand, Tile, ConstantOfShape, Equal, Where."""
+
+    def __init__(self):
+        super().__init__()
+        self.c = torch.nn.Parameter(torch.randn(1, 2, generator=torch.Generator().manual_seed(4)))
+        self.lin = torch.nn.Linear(4, 3)
+
+    def forward(self, x):
+        e = torch.tanh(x.unsqueeze(1).expand(-1, 3, -1) * torch.arange(3.0).view(1, 3, 1))
+        f = self.c.expand(x.shape[0], -1)
+        g = x[:, None, :2].repeat(1, 2, 1)
+        h = torch.stack([torch.relu(x[:, 0]), x[:, 1]], 1)
+        return torch.cat([self.lin(e).flatten(1), f, g.flatten(1), h], 1)
+
+
+def test_round_trip_of_broadcasting_ops(tmp_path):
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+
+    m = Broadcasts()
+    path = tmp_path / "bc.onnx"
+    export_onnx(m, 4, path)
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert {"Expand", "Tile", "Where", "ConstantOfShape"} <= ops
+    back = load_onnx(path)
+    x = torch.rand(50, 4) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(back(x), m(x), rtol=0, atol=1e-5)
+    lo, hi = x[:3] - 0.05, x[:3] + 0.05
+    lb = CrownBounder(back, 4).bound(lo, hi).lower
+    pts = lo[:, None] + (hi - lo)[:, None] * torch.rand(3, 20000, 4)
+    with torch.no_grad():
+        ymin = back(pts.reshape(-1, 4)).reshape(3, 20000, -1).min(1).values
+    assert torch.all(torch.isfinite(lb)) and torch.all(lb <= ymin + 1e-5 * (1 + ymin.abs()))
+
+
 def test_float64_module_and_rank1_output(tmp_path):
     class Sum(torch.nn.Module):
         def forward(self, x):

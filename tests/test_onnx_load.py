@@ -307,6 +307,24 @@ def test_sum_pow_dropout_batchnorm(tmp_path):
     crown_sound(m, radius=0.05, samples=5000)
 
 
+def test_constant_of_batch_shape_and_where(tmp_path):
+    val = numpy_helper.from_array(np.asarray([0.75], dtype=np.float32), "v")
+    nodes = [node("Shape", ["x"], "sh"),
+             node("ConstantOfShape", ["sh"], "filled", value=val),     # (N, 3) of 0.75
+             node("Mul", ["filled", "k"], "fk"),
+             node("Equal", ["sh", "minus1"], "eq"),                    # [False, False]
+             node("Where", ["eq", "minus1", "sh"], "sh2"),             # = sh
+             node("Reshape", ["x", "sh2"], "xr"),
+             node("Where", ["cond", "xr", "fk"], "w"),                 # batch tensors
+             node("Where", ["cond", "k", "xr"], "w2"),                 # constant and batch
+             node("Concat", ["w", "w2", "filled"], "y", axis=1)]
+    p = save_model(tmp_path, "cos", nodes, ["N", 3],
+                   {"k": arr(3), "minus1": ints(-1), "cond": np.asarray([True, False, True])})
+    m = assert_agrees(p)
+    assert m.n_out == 9
+    crown_sound(m, samples=5000)
+
+
 # ------------------------------------------------------------------ CROWN through auto_LiRPA
 
 @needs_acas

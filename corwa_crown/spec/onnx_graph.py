@@ -90,6 +90,7 @@ class Builder:
     steps: List[Step] = field(default_factory=list)
     buffers: Dict[str, torch.Tensor] = field(default_factory=dict)
     n_values: int = 0
+    input: Optional["Dyn"] = None  # the graph input (a batch reference for constants)
     _buf_ids: Dict[int, str] = field(default_factory=dict)
 
     def err(self, node: Node, msg: str) -> OnnxError:
@@ -100,7 +101,8 @@ class Builder:
         probes = tuple(torch.rand((p, *inner), generator=gen, dtype=torch.float64) * 2 - 1
                        for p in PROBE_BATCHES)
         self.n_values += 1
-        return Dyn(self.n_values - 1, probes)
+        self.input = Dyn(self.n_values - 1, probes)
+        return self.input
 
     def _buffer(self, c: Const) -> str:
         key = id(c.value)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import onnx_shape_calc as calc
 from . import onnx_shape_ops as shp
 from .onnx_graph import (Builder, Const, Dyn, Node, Value, axes_arg, check_broadcast,
                          drop_batch_ones, dyn_reshape, norm_axis)
@@ -322,5 +323,11 @@ CONVERTERS: Dict[str, Callable] = {
     "Pow": _pow,
     "Dropout": _dropout,
     "BatchNormalization": _batchnorm,
+    # shape computations as torch.onnx writes them for expand()/repeat()
+    "Equal": calc.equal_op,
+    "Where": calc.where_op,
+    "ConstantOfShape": calc.constant_of_shape_op,
+    "Expand": calc.expand_op,
+    "Tile": calc.tile_op,
 }
 # "Constant" nodes are read by the loader itself (they carry no inputs).

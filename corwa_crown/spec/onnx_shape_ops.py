@@ -61,7 +61,9 @@ def reshape_op(b, node, ins):
         if BATCH in t:
             raise b.err(node, "constant reshaped by the batch size")
         return [Const(x.value.reshape(t))]
-    if not isinstance(x, Dyn):
+    if isinstance(x, ShapeVal):
+        if len(target) == 1 and target[0] in (-1, len(x.dims)) and not x.scalar:
+            return [x]  # a 1-D shape value reshaped to itself
         raise b.err(node, "reshaping a shape value is unsupported")
     inner = list(x.inner)
     size = int(np.prod(inner)) if inner else 1
@@ -333,9 +335,7 @@ def shape_op(b, node, ins):
     start = int(node.attrs.get("start", 0))
     end = node.attrs.get("end")
     dims = list(x.value.shape) if isinstance(x, Const) else \
-        [BATCH, *x.inner] if isinstance(x, Dyn) else None
-    if dims is None:
-        raise b.err(node, "shape of a shape value")
+        [BATCH, *x.inner] if isinstance(x, Dyn) else ([] if x.scalar else [len(x.dims)])
     dims = dims[start:] if end is None else dims[start:int(end)]
     return [shape_value(dims)]
 
