@@ -86,7 +86,7 @@ def test_known_sat_never_unsat_across_settings():
 
     net = Bump()
     spec = Spec.all_nonnegative(lo, hi, 1)
-    for branching in ("smart", "widest", "mixed"):
+    for branching in ("smart", "widest", "mixed", "fsb"):
         for method in ("crown", "ibp"):
             cfg = VerifyConfig(bab=BabConfig(branching=branching, method=method), attack_restarts=1,
                                attack_steps=1)
@@ -142,16 +142,16 @@ def test_timeout_is_honoured():
 
 def test_frontier_switches_to_depth_first_and_stays_bounded():
     from corwa_crown.verify.frontier import Frontier, split_boxes
-    f = Frontier(2, torch.float32, max_boxes=10)
-    f.push(torch.zeros(8, 2), torch.ones(8, 2), torch.full((8,), 1 / 8, dtype=torch.float64))
+    f = Frontier(max_boxes=10)
+    f.push(lo=torch.zeros(8, 2), hi=torch.ones(8, 2), vol=torch.full((8,), 1 / 8, dtype=torch.float64))
     assert not f.depth_first
-    lo, hi, vol = f.pop(8)
-    f.push(*split_boxes(lo, hi, vol, torch.zeros(8, dtype=torch.long)))
+    b = f.pop(8)
+    lo, hi = split_boxes(b["lo"], b["hi"], torch.zeros(8, dtype=torch.long))
+    f.push(lo=lo, hi=hi, vol=torch.cat([b["vol"], b["vol"]]) / 2)
     assert f.depth_first and len(f) == 16
     assert abs(f.open_volume() - 1.0) < 1e-12
-    newest = f.hi[-1].clone()
-    lo, hi, _ = f.pop(1)
-    assert torch.equal(hi[0], newest)  # depth-first pops the newest box
+    newest = f.data["hi"][-1].clone()
+    assert torch.equal(f.pop(1)["hi"][0], newest)  # depth-first pops the newest box
 
 
 def test_certified_fraction_counts_only_certified_volume():

@@ -24,7 +24,7 @@ from .frontier import Frontier, split_boxes
 from .objective import CaseRows
 from .result import SAT, TIMEOUT, UNKNOWN, UNSAT, Counterexample
 
-BRANCHING = ("smart", "widest", "mixed")
+BRANCHING = ("smart", "widest", "mixed", "fsb")
 
 
 @dataclass
@@ -32,7 +32,11 @@ class BabConfig:
     """Search settings.  Widths and margins are in the network's input/output units."""
 
     batch_size: int = 512          # boxes bounded per CROWN call (small batches are faster per box)
-    branching: str = "smart"       # smart: split where |A|*width most improves the worst term
+    branching: str = "smart"       # smart: split where |A|*width most improves the worst term;
+                                   # fsb: bound the children of the top ``fsb_candidates``
+                                   # dimensions and keep the best split (costlier per box)
+    fsb_candidates: int = 2
+    relative_widths: bool = False  # widths for "widest"/aspect guard: relative to the case box or absolute
     method: str = "crown"          # bound method for the float32 search (see CrownBounder.bound)
     max_frontier: int = 200_000    # beyond this many open boxes the search turns depth-first
     attack_every: int = 8          # PGD on the worst open boxes every this many batches
@@ -54,14 +58,6 @@ class CaseOutcome:
     counterexamples: List[Counterexample] = field(default_factory=list)
     min_lower_bound: Optional[float] = None
     message: str = ""
-
-
-def _volume_fraction(lo: torch.Tensor, hi: torch.Tensor, case_w: torch.Tensor) -> torch.Tensor:
-    """Share of the case box that each box (N, n) covers; zero-width dimensions ignored."""
-    pos = case_w > 0
-    if not bool(pos.any()):
-        return torch.ones(lo.shape[0], dtype=torch.float64)
-    return torch.prod((hi - lo)[:, pos].to(torch.float64) / case_w[pos], dim=1)
 
 
 class CaseSearch:
@@ -123,32 +119,46 @@ class CaseSearch:
         row_lb = res.lower - d
         return row_lb, self.rows.reduce(row_lb), res.A
 
-    def _choose_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
+    def _rank_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
+        """(N, n) preference for splitting each dimension of each box (higher first)."""
         w = hi - lo
-        widest = torch.argmax(w, dim=1)
+        rel = w.to(torch.float64) / (self.rel_scale if self.cfg.relative_widths else 1.0)
         if self.cfg.branching == "widest" or A is None:
-            return widest
+            return rel
         # Splitting dim i halves the box in i, so the parent's linear bound already
         # gains |A_ki| w_i / 2 on each child: estimate each term's best row after the
-        # split and pick the dimension that most raises the worst term.
+        # split and prefer the dimension that most raises the worst term.
         est = row_lb.unsqueeze(2) + 0.5 * A.abs() * w.unsqueeze(1).to(A.dtype)
-        score = self.rows.reduce_split(est)
+        score = self.rows.reduce_split(est).to(torch.float64)
         score = torch.where(w > self.cfg.min_width, score, torch.full_like(score, -torch.inf))
-        smart = torch.argmax(score, dim=1)
         # |A| w is blind to dimensions that loosen the relaxation without showing in
         # the lower bound's slope (e.g. a dead-ReLU direction): such a dimension would
         # never be split and the box would never shrink.  Cap the aspect ratio of
         # boxes relative to the case box so every dimension eventually shrinks.
-        rel = w.to(torch.float64) / self.rel_scale
         idx = torch.arange(w.shape[0])
-        too_flat = rel.max(dim=1).values > self.cfg.aspect_guard * rel[idx, smart]
-        smart = torch.where(too_flat, rel.argmax(dim=1), smart)
-        if self.cfg.branching == "mixed":
-            # Alternate with the widest rule on every other batch; guards against
-            # pathological cases where |A| w keeps choosing a dimension that
-            # does not tighten the relaxation.
-            return smart if self._batches % 2 == 0 else widest
-        return smart
+        best = score.argmax(dim=1)
+        too_flat = rel.max(dim=1).values > self.cfg.aspect_guard * rel[idx, best]
+        forced = rel.argmax(dim=1)
+        score[idx[too_flat], forced[too_flat]] = torch.inf
+        if self.cfg.branching == "mixed" and self._batches % 2 == 1:
+            # every other batch splits the (relatively) widest dimension
+            return rel
+        return score
+
+    def _candidate_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
+        """(N, k) dimensions whose split is tried; k = 1 except for fsb."""
+        rank = self._rank_dims(lo, hi, row_lb, A)
+        k = 1
+        if self.cfg.branching == "fsb":
+            k = min(self.cfg.fsb_candidates, int((self.case_w > 0).sum()) or 1, rank.shape[1])
+        dims = torch.topk(rank, k, dim=1).indices
+        if k > 1:
+            # always give the relatively widest dimension a chance
+            rel_w = ((hi - lo).to(torch.float64)
+                     / (self.rel_scale if self.cfg.relative_widths else 1.0)).argmax(dim=1)
+            has = (dims == rel_w.unsqueeze(1)).any(dim=1)
+            dims[~has, -1] = rel_w[~has]
+        return dims
 
     def _minimiser_points(self, lo, hi, row_lb, A) -> torch.Tensor:
         """Corners minimising the critical row's linear bound, plus box centres."""
@@ -169,36 +179,32 @@ class CaseSearch:
     # -- main loop -------------------------------------------------------------
     def run(self) -> CaseOutcome:
         cfg = self.cfg
-        n = self.case.lower.shape[0]
         lo0 = torch.as_tensor(self.case.lower, dtype=torch.float32).unsqueeze(0)
         hi0 = torch.as_tensor(self.case.upper, dtype=torch.float32).unsqueeze(0)
         # float32 rounding of the case box must not shrink it: widen outward.
         lo0 = torch.where(lo0.double() > torch.as_tensor(self.case.lower), torch.nextafter(lo0, lo0 - 1), lo0)
         hi0 = torch.where(hi0.double() < torch.as_tensor(self.case.upper), torch.nextafter(hi0, hi0 + 1), hi0)
-        main = Frontier(n, torch.float32, max_boxes=cfg.max_frontier)
-        strict = Frontier(n, torch.float64, max_boxes=cfg.max_frontier)
-        main.push(lo0, hi0, torch.ones(1, dtype=torch.float64))
-        pending_lo, pending_hi, pending_vol = [], [], []
-        need_A = cfg.branching != "widest" and cfg.method != "ibp"
-        while len(main) or len(strict) or pending_lo:
+        self.need_A = cfg.branching != "widest" and cfg.method != "ibp"
+        main = Frontier(max_boxes=cfg.max_frontier)
+        strict = Frontier(max_boxes=cfg.max_frontier)   # float64-only boxes
+        self._pending: List[tuple] = []                  # provisionally certified (float32)
+        sink = self._pending if cfg.confirm_float64 else None
+        vol0 = torch.ones(1, dtype=torch.float64)
+        if self._classify(lo0, hi0, vol0, self.b32, torch.float32, main, sink):
+            return self._outcome(SAT)
+        while len(main) or len(strict) or self._pending:
             if time.monotonic() > self.deadline:
                 return self._outcome(TIMEOUT, "timeout")
-            if pending_lo and (sum(p.shape[0] for p in pending_lo) >= cfg.batch_size
-                               or not len(main)):
-                if self._confirm64(pending_lo, pending_hi, pending_vol, strict):
+            if self._pending and (sum(p[0].shape[0] for p in self._pending) >= cfg.batch_size
+                                  or not len(main)):
+                if self._confirm64(strict):
                     return self._outcome(SAT)
-                pending_lo, pending_hi, pending_vol = [], [], []
                 continue
             if len(strict):
-                lo, hi, vol = strict.pop(cfg.batch_size)
-                if self._step(lo, hi, vol, self.b64, torch.float64, strict, None, need_A):
-                    return self._outcome(SAT)
-                if self._stuck:
-                    return self._outcome(UNKNOWN, self._stuck)
-                continue
-            lo, hi, vol = main.pop(cfg.batch_size)
-            sink = (pending_lo, pending_hi, pending_vol) if cfg.confirm_float64 else None
-            if self._step(lo, hi, vol, self.b32, torch.float32, main, sink, need_A):
+                sat = self._expand(strict, self.b64, torch.float64, None)
+            else:
+                sat = self._expand(main, self.b32, torch.float32, sink)
+            if sat:
                 return self._outcome(SAT)
             if self._stuck:
                 return self._outcome(UNKNOWN, self._stuck)
@@ -206,59 +212,80 @@ class CaseSearch:
 
     _stuck: str = ""
 
-    def _step(self, lo, hi, vol, bounder, dtype, frontier: Frontier, sink, need_A) -> bool:
-        """Bound one batch, book certified boxes, probe and split the rest. True on SAT."""
-        self._batches += 1
-        row_lb, val, A = self._bound(bounder, lo, hi, dtype, need_A)
-        self.boxes += lo.shape[0]
+    def _classify(self, lo, hi, vol, bounder, dtype, frontier: Frontier, sink,
+                  bounds=None) -> bool:
+        """Bound boxes (unless ``bounds`` are given), book the certified ones, probe the
+        open ones for counterexamples and push them.  True on a confirmed SAT."""
+        if bounds is None:
+            bounds = self._bound(bounder, lo, hi, dtype, self.need_A)
+            self.boxes += lo.shape[0]
+        row_lb, val, A = bounds
         margin = 0.0 if dtype == torch.float32 else self.cfg.float64_margin
         cert = val > margin
         if bool(cert.any()):
             if sink is None:
                 self.certified += float(vol[cert].sum())
             else:
-                sink[0].append(lo[cert]); sink[1].append(hi[cert]); sink[2].append(vol[cert])
+                sink.append((lo[cert], hi[cert], vol[cert]))
         op = ~cert
-        if not bool(op.any()):
-            self._report(frontier)
-            return False
-        lo, hi, vol, row_lb, val = lo[op], hi[op], vol[op], row_lb[op], val[op]
-        A = A[op] if A is not None else None
-        vmin = float(val.min())
-        self.min_lb = vmin if self.min_lb is None else min(self.min_lb, vmin)
-        probes = self._minimiser_points(lo.float(), hi.float(), row_lb, A)
-        if self._try_candidates(probes):
-            return True
-        if self._batches % self.cfg.attack_every == 0:
-            worst = torch.argsort(val)[: self.cfg.attack_boxes]
-            if self.attack(lo[worst].float(), hi[worst].float(), self.cfg.attack_steps,
-                           self.cfg.attack_restarts):
+        if bool(op.any()):
+            lo, hi, vol, row_lb, val = lo[op], hi[op], vol[op], row_lb[op], val[op]
+            A = A[op] if A is not None else None
+            vmin = float(val.min())
+            self.min_lb = vmin if self.min_lb is None else min(self.min_lb, vmin)
+            if self._try_candidates(self._minimiser_points(lo.float(), hi.float(), row_lb, A)):
                 return True
-        splittable = (hi - lo).max(dim=1).values > self.cfg.min_width
+            frontier.push(lo=lo, hi=hi, vol=vol, row_lb=row_lb, val=val, A=A)
+        self._report()
+        return False
+
+    def _expand(self, frontier: Frontier, bounder, dtype, sink) -> bool:
+        """Pop open boxes, split each (trying k candidate dimensions for fsb), classify
+        the children of the chosen split.  True on a confirmed SAT."""
+        cfg = self.cfg
+        self._batches += 1
+        k = cfg.fsb_candidates if cfg.branching == "fsb" else 1
+        box = frontier.pop(max(1, cfg.batch_size // (2 * k)))
+        lo, hi, vol = box["lo"], box["hi"], box["vol"]
+        if self._batches % cfg.attack_every == 0:
+            worst = torch.argsort(box["val"])[: cfg.attack_boxes]
+            if self.attack(lo[worst].float(), hi[worst].float(), cfg.attack_steps, cfg.attack_restarts):
+                return True
+        splittable = (hi - lo).max(dim=1).values > cfg.min_width
         if not bool(splittable.all()):
             self._stuck = (f"{int((~splittable).sum())} box(es) narrower than "
-                           f"{self.cfg.min_width:g} stay open (no counterexample confirmed)")
+                           f"{cfg.min_width:g} stay open (no counterexample confirmed)")
             return False
-        dims = self._choose_dims(lo, hi, row_lb, A)
-        frontier.push(*split_boxes(lo, hi, vol, dims))
-        self._report(frontier)
-        return False
+        dims = self._candidate_dims(lo, hi, box["row_lb"], box.get("A"))   # (N, k)
+        N, k = dims.shape
+        kids_lo, kids_hi = [], []
+        for j in range(k):
+            a, b = split_boxes(lo, hi, dims[:, j])
+            kids_lo.append(a); kids_hi.append(b)
+        clo, chi = torch.cat(kids_lo), torch.cat(kids_hi)            # (k*2N, n)
+        row_lb, val, A = self._bound(bounder, clo, chi, dtype, self.need_A)
+        self.boxes += clo.shape[0]
+        if k > 1:
+            # keep, per parent, the split whose worse child has the highest bound
+            v = val.view(k, 2, N)
+            pick = v.min(dim=1).values.argmax(dim=0)                      # (N,)
+            sel = (pick.view(1, N) * 2 * N + torch.arange(N).view(1, N)
+                   + torch.tensor([0, N]).view(2, 1)).reshape(-1)         # left kids, then right
+            clo, chi, row_lb, val = clo[sel], chi[sel], row_lb[sel], val[sel]
+            A = A[sel] if A is not None else None
+        cvol = torch.cat([0.5 * vol, 0.5 * vol])
+        return self._classify(clo, chi, cvol, bounder, dtype, frontier, sink, bounds=(row_lb, val, A))
 
-    def _confirm64(self, los, his, vols, strict: Frontier) -> bool:
-        """Re-bound provisionally certified float32 boxes in float64."""
-        lo = torch.cat(los).double()
-        hi = torch.cat(his).double()
-        vol = torch.cat(vols)
-        _, val, _ = self._bound(self.b64, lo, hi, torch.float64, False)
-        ok = val > self.cfg.float64_margin
-        self.certified += float(vol[ok].sum())
-        if not bool(ok.all()):
-            bad = ~ok
-            w = hi[bad] - lo[bad]
-            strict.push(*split_boxes(lo[bad], hi[bad], vol[bad], torch.argmax(w, dim=1)))
-        return False
+    def _confirm64(self, strict: Frontier) -> bool:
+        """Re-bound provisionally certified float32 boxes in float64; a box that fails is
+        searched further in float64 only."""
+        lo = torch.cat([p[0] for p in self._pending]).double()
+        hi = torch.cat([p[1] for p in self._pending]).double()
+        vol = torch.cat([p[2] for p in self._pending])
+        self._pending.clear()
+        return self._classify(lo, hi, vol, self.b64, torch.float64, strict, None)
 
-    def _report(self, frontier: Frontier) -> None:
+    def _report(self) -> None:
         if self.progress is not None:
             self.progress(self.certified, self.boxes)
 
