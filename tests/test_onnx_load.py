@@ -48,6 +48,7 @@ def test_acasxu_loads_and_agrees(k):
     assert t_load < 0.5, f"load with check took {t_load:.3f} s"
     assert (m.n_in, m.n_out) == (5, 5)
     assert m.input_name == "input" and m.input_shape == (-1, 1, 1, 5) and m.file_batch == 1
+    assert m.output_name == "linear_7_Add" and m.output_shape == (-1, 5)
     assert list(m.parameters()) == [] and len(m.constants()) > 0
     x = RNG.uniform(-0.6, 0.6, size=(1000, 5))
     xt = torch.as_tensor(x, dtype=torch.float32)

@@ -4,10 +4,11 @@
     y = net(x)                                            # x: (N, 5) -> y: (N, 5)
 
 The graph is converted node by node into standard torch operations (see
-``onnx_ops.py``): initializers become buffers (not parameters, so gradients only reach
-the input), every shape is resolved at load time with the batch dimension kept dynamic,
-and with ``check=True`` the module is compared with onnxruntime on random inputs
-before it is returned, in float32 and float64.
+``onnx_ops.py``): initializers become constant tensors (neither parameters nor
+registered buffers; see OnnxModule), so gradients only reach the input; every shape is
+resolved at load time with the batch dimension kept dynamic; and with ``check=True``
+the module is compared with onnxruntime on random inputs before it is returned, in
+float32 and float64.
 """
 from __future__ import annotations
 
@@ -41,13 +42,14 @@ class OnnxModule(torch.nn.Module):
     the output is flattened to (N, n_out).
 
     Attributes: n_in, n_out (ints); input_name, output_name (the graph's tensor names);
-    input_shape (the graph's input shape with the batch dimension written -1);
+    input_shape, output_shape (the graph's shapes with the batch dimension written -1);
     file_batch (the file's fixed batch size, 1, or None where it is symbolic);
     path (the file, or None).
     """
 
     def __init__(self, steps: List[Step], n_values: int, out_idx: int,
-                 input_shape: Tuple[int, ...], n_out: int, input_name: str, output_name: str,
+                 input_shape: Tuple[int, ...], output_shape: Tuple[int, ...],
+                 input_name: str, output_name: str,
                  buffers: Dict[str, torch.Tensor], path: Optional[str],
                  file_batch: Optional[int]) -> None:
         super().__init__()
@@ -61,7 +63,8 @@ class OnnxModule(torch.nn.Module):
         self._out_idx = out_idx
         self.input_shape = tuple(input_shape)
         self.n_in = int(np.prod(input_shape[1:]))
-        self.n_out = int(n_out)
+        self.output_shape = tuple(output_shape)
+        self.n_out = int(np.prod(output_shape[1:]))
         self.input_name = input_name
         self.output_name = output_name
         self.path = path
@@ -235,9 +238,8 @@ def _convert(path: str, model) -> OnnxModule:
     steps, n_values, out_idx = _prune(b.steps, out.idx)
     used = {k for s in steps for kind, k in s.args if kind == "b"}
     buffers = {k: v for k, v in b.buffers.items() if k in used}
-    n_out = int(np.prod(out.inner)) if out.inner else 1
-    return OnnxModule(steps, n_values, out_idx, input_shape, n_out, in_name, out_name,
-                      buffers, path, b0)
+    return OnnxModule(steps, n_values, out_idx, input_shape, (-1, *out.inner), in_name,
+                      out_name, buffers, path, b0)
 
 
 def _topological(path: str, nodes, known) -> List[Tuple[int, object]]:
@@ -298,19 +300,23 @@ def check_against_onnxruntime(module: OnnxModule, path: Union[str, os.PathLike],
     if ref.shape != (x.shape[0], module.n_out):
         raise OnnxError(f"{path}: onnxruntime output has {ref.shape[1]} values per sample, "
                         f"the converted module {module.n_out}")
-    denom = np.maximum(1.0, np.max(np.abs(ref), axis=0))
+    finite_ref = np.where(np.isfinite(ref), np.abs(ref), 0.0)
+    denom = np.maximum(1.0, finite_ref.max(axis=0)) if ref.size else 1.0
     worst = 0.0
     for dt in (torch.float32, torch.float64):
         m = copy.deepcopy(module).to(dt)
         with torch.no_grad():
             y = m(torch.as_tensor(x, dtype=dt)).double().numpy()
-        rel = np.abs(y - ref) / denom
-        if not np.all(np.isfinite(y) == np.isfinite(ref)):
-            raise OnnxError(f"{path}: converted module ({dt}) and onnxruntime disagree on "
-                            "which outputs are finite")
-        err = float(np.nanmax(np.where(np.isfinite(rel), rel, 0.0)))
+        fin = np.isfinite(y) & np.isfinite(ref)
+        same_special = (y == ref) | (np.isnan(y) & np.isnan(ref))  # equal infs, or NaN
+        if not np.all(fin | same_special):
+            i, j = np.argwhere(~(fin | same_special))[0]
+            raise OnnxError(f"{path}: converted module ({dt}) gives {y[i, j]!r} where "
+                            f"onnxruntime gives {ref[i, j]!r} (sample {i}, output {j})")
+        rel = np.where(fin, np.abs(np.where(fin, y - ref, 0.0)) / denom, 0.0)
+        err = float(rel.max()) if rel.size else 0.0
         if err > rtol:
-            i, j = np.unravel_index(np.nanargmax(rel), rel.shape)
+            i, j = np.unravel_index(np.argmax(rel), rel.shape)
             raise OnnxError(f"{path}: converted module ({dt}) differs from onnxruntime by "
                             f"{err:.3g} (relative) at sample {i}, output {j}: "
                             f"{y[i, j]!r} vs {ref[i, j]!r}; this is a converter bug")
