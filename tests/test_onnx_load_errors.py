@@ -101,6 +101,8 @@ def test_unresolvable_shapes(tmp_path):
      r"node 'tl' \(Tile\): tiles the batch dimension"),
     ("expand", [node("Expand", ["x", "s"], "y", name="ex")], {"s": ints(3, 1, 6)},
      r"node 'ex' \(Expand\): moves the batch dimension"),
+    ("noaxis", [node("Concat", ["x", "x"], "y", name="cc")], {},
+     r"node 'cc' \(Concat\): cannot convert \(KeyError: 'axis'\)"),
     ("dynindex", [node("Cast", ["x"], "xi", to=TensorProto.INT64),
                   node("Gather", ["x", "xi"], "y", name="gd", axis=1)], {},
      r"node 'Cast_xi' \(Cast\): casts the network input to a non-float type"),

@@ -225,7 +225,14 @@ def _convert(path: str, model) -> OnnxModule:
                     ins.append(values[i])
             attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
             node = Node(name, n.op_type, opset, attrs)
-            outs = CONVERTERS[n.op_type](b, node, ins)
+            try:
+                outs = CONVERTERS[n.op_type](b, node, ins)
+            except OnnxError:
+                raise
+            except (IndexError, KeyError, RuntimeError, TypeError, ValueError) as exc:
+                # Malformed attributes/inputs the converter did not anticipate.
+                raise OnnxError(f"{path}: node '{name}' ({n.op_type}): cannot convert "
+                                f"({type(exc).__name__}: {exc})") from None
         if len(n.output) > len(outs) and any(o for o in n.output[len(outs):]):
             raise OnnxError(f"{path}: node '{name}' ({n.op_type}): only its first output is "
                             "supported")
