@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from corwa_crown.certificate.checks import check_coupling
-from corwa_crown.nets import (BoundedPolicy, CouplingMatrix, LyapunovNet, MLP, NonnegVector, build_platoon_nets,
+from corwa_crown.nets import (BoundedPolicy, fit_nominal_policy, CouplingMatrix, LyapunovNet, MLP, NonnegVector, build_platoon_nets,
                               chain_edges, coupling_edges, imitate)
 from corwa_crown.systems import make
 
@@ -150,4 +150,23 @@ def test_imitation_policy_learns_linear_law():
 def test_mlp_bias_free_is_zero_at_zero():
     m = MLP(3, 4, (8, 8), act="tanh", bias=False)
     _scramble(m, 0)
-    assert float(m(torch.zeros(1, 3)).abs().max()) == 0.0
+    assert float(m(torch.zeros(1, 3)).abs().max().detach()) == 0.0
+
+
+def test_fit_nominal_policy_tracks_platoon_in_closed_loop():
+    sys = make("platoon")
+    pols = []
+    for i in range(3):
+        pol, mse = fit_nominal_policy(sys, i, hidden=(32, 32), steps=600, seed=i)
+        assert mse < 0.05, (i, mse)
+        pols.append(pol)
+    g = torch.Generator().manual_seed(0)
+    x = torch.stack([sys.initial_box(i).sample(64, g) for i in range(3)], 1)
+    v0 = torch.full((64,), 15.0)
+    with torch.no_grad():
+        for _ in range(600):
+            ws = sys.observations(x, v0[:, None])
+            u = torch.stack([pols[i](torch.cat([x[:, i], ws[i]], 1)) for i in range(3)], 1)
+            x = sys.step(x, v0, u)
+            assert not bool(sys.is_unsafe(x).any())
+    assert float((x[..., 0] - 20).abs().max()) < 1.5 and float((x[..., 1] - 15).abs().max()) < 0.5

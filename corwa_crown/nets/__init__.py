@@ -4,8 +4,8 @@ from .coupling import CouplingMatrix, NonnegVector, chain_edges
 from .factory import CertificateNets, NetsConfig, build_nets, build_platoon_nets, coupling_edges, local_box
 from .lyapunov import LyapunovNet
 from .mlp import MLP, Normalize
-from .policy import BoundedPolicy, imitate
+from .policy import BoundedPolicy, fit_nominal_policy, imitate
 
 __all__ = ["BarrierNet", "HeadwayPrior", "CouplingMatrix", "NonnegVector", "chain_edges", "CertificateNets",
            "NetsConfig", "build_nets", "build_platoon_nets", "coupling_edges", "local_box", "LyapunovNet",
-           "MLP", "Normalize", "BoundedPolicy", "imitate"]
+           "MLP", "Normalize", "BoundedPolicy", "fit_nominal_policy", "imitate"]

@@ -18,6 +18,8 @@ from torch import nn
 
 from .mlp import MLP, frozen
 
+from ..systems.base import Box
+
 
 class BoundedPolicy(nn.Module):
     def __init__(self, in_dim: int, u_lo: Sequence[float], u_hi: Sequence[float],
@@ -72,3 +74,21 @@ def imitate(policy: nn.Module, target: Callable[[torch.Tensor], torch.Tensor],
     with torch.no_grad():
         y = sampler(4 * batch)
         return float(torch.mean((policy(y) - target(y)) ** 2))
+
+
+def fit_nominal_policy(system, i: int, hidden: Sequence[int] = (32, 32), act: str = "tanh",
+                       bound: str = "clamp", steps: int = 600, batch: int = 256, lr: float = 1e-2,
+                       seed: int = 0) -> tuple:
+    """A small neural policy for agent i imitating ``system.nominal_local(i, .)``
+    on its local box (operating box x observation box), with no prior.
+
+    Returns (policy, mse) with the final MSE on fresh samples.  This is the
+    "imitation-trained nominal policy" the paper's fine-tuning starts from."""
+    box = Box.product([system.operating_box(i), system.observation_box(i)])
+    ub = system.control_box(i)
+    pol = BoundedPolicy(box.dim, ub.lo, ub.hi, prior=None, hidden=hidden, act=act, bound=bound,
+                        centre=box.centre, scale=np.maximum(0.5 * box.width, 1e-6), net_scale=1.0)
+    g = torch.Generator().manual_seed(seed)
+    mse = imitate(pol, lambda y: system.nominal_local(i, y), lambda n: box.sample(n, g), steps=steps,
+                  batch=batch, lr=lr, seed=seed)
+    return pol, mse

@@ -223,8 +223,14 @@ class InterconnectedSystem(abc.ABC):
 
     # -- control -------------------------------------------------------------
     @abc.abstractmethod
+    def nominal_local(self, i: int, y: torch.Tensor) -> torch.Tensor:
+        """Nominal decentralised law of agent i on y = (x_i, w_i) (N, n + obs_dim) -> u (N, m) in U_i."""
+
     def nominal_control(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        """Nominal decentralised controller: x (B, q, n), e (B, n_exo_total) -> u (B, q, m) in U."""
+        """Nominal controls for all agents: x (B, q, n), e (B, n_exo_total) -> u (B, q, m)."""
+        ws = self.observations(x, e)
+        return torch.stack([self.nominal_local(i, torch.cat([x[:, i, :], ws[i]], dim=1))
+                            for i in range(self.q)], dim=1)
 
     # -- global step -----------------------------------------------------------
     def exogenous_slices(self) -> List[slice]:

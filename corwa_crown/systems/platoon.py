@@ -203,12 +203,13 @@ class PlatoonSystem(InterconnectedSystem):
         return np.array([self.cfg.s_star, self.cfg.v_star])
 
     # control
+    def nominal_local(self, i: int, y: torch.Tensor) -> torch.Tensor:
+        """Clipped linear law on y = (s, v, v_pred) (N, 3) -> u (N, 1)."""
+        return torch.clamp(self.nominal_law(y), -self.cfg.u_max, self.cfg.u_max)
+
     def nominal_control(self, x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
         """Clipped linear law, x (B, q, 2), e = v0 (B,) or (B, 1) -> u (B, q, 1)."""
-        e = self._as_col(e, x)
-        ws = self.observations(x, e)
-        u = torch.stack([self.nominal_law(torch.cat([x[:, i, :], ws[i]], dim=1)) for i in range(self.q)], dim=1)
-        return self.clip_control(u)
+        return super().nominal_control(x, self._as_col(e, x))
 
     def step(self, x: torch.Tensor, e: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """x (B, q, 2), leader speed v0 (B,) or (B, 1), u (B, q) or (B, q, 1) -> x+ (B, q, 2).
