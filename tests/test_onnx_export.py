@@ -138,6 +138,8 @@ def test_export_bad_arguments(tmp_path):
 
     with pytest.raises(OnnxError, match="does not start with the batch dimension"):
         export_onnx(Scalar(), 2, tmp_path / "b.onnx")
+    with pytest.raises(OnnxError, match=r"c.onnx: the module fails on a \(2, 3\) input"):
+        export_onnx(torch.nn.Linear(4, 1), 3, tmp_path / "c.onnx")
 
 
 def test_round_trip_module_bounds_soundly_with_crown(tmp_path):

@@ -53,10 +53,18 @@ def export_onnx(module: torch.nn.Module, n_in: int, path: Union[str, os.PathLike
     path = os.fspath(path)
     if not isinstance(n_in, int) or n_in < 1:
         raise OnnxError(f"{path}: n_in must be a positive int, got {n_in!r}")
-    m = copy.deepcopy(module).float().eval()
+    try:
+        m = copy.deepcopy(module).float().eval()
+    except Exception as exc:  # e.g. modules holding locks or generators
+        raise OnnxError(f"{path}: cannot copy the module for export "
+                        f"({type(exc).__name__}: {exc})") from None
     x0 = torch.zeros(2, n_in)
-    with torch.no_grad():
-        y0 = m(x0)
+    try:
+        with torch.no_grad():
+            y0 = m(x0)
+    except Exception as exc:
+        raise OnnxError(f"{path}: the module fails on a (2, {n_in}) input "
+                        f"({type(exc).__name__}: {exc})") from None
     if y0.dim() == 0 or y0.shape[0] != 2:
         raise OnnxError(f"{path}: module output shape {tuple(y0.shape)} for a batch of 2 does "
                         "not start with the batch dimension")
