@@ -221,10 +221,50 @@ def scenario_P() -> dict:
     return {"sound": bool(torch.all(lb <= true + 1e-6)), "lb": lb.tolist(), "true": true.tolist()}
 
 
+class _BufAdd(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.l = torch.nn.Linear(3, 4)
+        self.register_buffer("b", torch.tensor([0.5, -1.0, 2.0, 0.0]))
+
+    def forward(self, x):
+        return torch.relu(self.l(x) + self.b)
+
+
+def scenario_Q() -> dict:
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    torch.manual_seed(0)
+    lo, hi = _box(3, -1.0, 1.0)
+    b = CrownBounder(_BufAdd(), 3)
+    lb = b.bound(torch.cat([lo, lo, lo]), torch.cat([hi, hi, hi]), method="crown").lower[0]
+    true = _sampled_min(b.model, lo, hi)
+    return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
+
+
+class _LitRow(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.l = torch.nn.Linear(3, 4)
+
+    def forward(self, x):
+        return torch.relu(self.l(x) - torch.tensor([[0.5, -1.0, 2.0, 0.0]]))
+
+
+def scenario_R() -> dict:
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    torch.manual_seed(0)
+    lo, hi = _box(3, -1.0, 1.0)
+    b = CrownBounder(_LitRow(), 3)
+    lb = b.bound(lo, hi, method="crown").lower[0]
+    true = _sampled_min(b.model, lo, hi)
+    return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
+
+
 SCENARIOS = {"A": scenario_mixed, "B": scenario_mixed, "C": scenario_mixed, "D": scenario_D,
              "E": scenario_mixed, "F": scenario_mixed, "G": scenario_G, "H": scenario_H,
              "I": scenario_I, "J": scenario_J, "K": scenario_K, "L": scenario_L, "M": scenario_mixed, "N": scenario_N,
-             "O": scenario_O, "P": scenario_P}
+             "O": scenario_O, "P": scenario_P,
+             "Q": scenario_Q, "R": scenario_R}
 
 
 def _run_unpatched(pid: str) -> dict:
@@ -271,6 +311,8 @@ EXPECTED = {
     "N": "UNSOUND",
     "O": "unexpected keyword argument 'C'",
     "P": "UNSOUND",
+    "Q": "RuntimeError",
+    "R": "AssertionError",
 }
 
 
@@ -300,12 +342,12 @@ def test_apply_patches_idempotent_and_reports():
     from corwa_crown.verify import lirpa_adapter as la
     first = la.apply_patches()
     assert la.apply_patches() == first
-    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "K", "L", "N", "O", "P"}
+    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "K", "L", "N", "O", "P", "Q", "R"}
     assert needed <= set(first), first
 
 
 def test_skip_env_rejects_unknown_ids():
-    env = dict(os.environ, CORWA_LIRPA_SKIP_PATCHES="Q",
+    env = dict(os.environ, CORWA_LIRPA_SKIP_PATCHES="Z",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run([sys.executable, "-c", "import corwa_crown.verify.lirpa_adapter"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)

@@ -39,6 +39,8 @@ class Head(nn.Module):
             self.l.bias.copy_(0.5 * torch.randn(width, generator=g))
         self.register_buffer("W", torch.randn(width, 3, generator=g))
         self.register_buffer("c", torch.tensor([0.3, -0.2]))
+        self.register_buffer("b", torch.randn(width, generator=g))
+        self.register_buffer("row", torch.randn(1, width, generator=g))
         self.op = op
 
     def forward(self, x):
@@ -61,6 +63,9 @@ OPS = {
     "sum_mean": lambda s, h: torch.cat([h.sum(dim=1, keepdim=True),
                                         torch.relu(h).mean(dim=1, keepdim=True)], dim=1),
     "matmul_buffer": lambda s, h: torch.relu(h) @ s.W,
+    "buffers_1d_row": lambda s, h: torch.cat([torch.relu(h - s.b), torch.tanh(h * s.row),
+                                              s.b - h], dim=1),
+    "literal_row": lambda s, h: torch.relu(h + torch.tensor([[0.5, -1.0, 2.0, 0.0]])),
     "mul_div_const": lambda s, h: torch.cat([h[:, :2] * 1.7, h[:, 2:] / -3.0], dim=1),
     "square": lambda s, h: h * h,
     "pow2": lambda s, h: h ** 2 - h[:, :1] ** 2,

@@ -21,6 +21,8 @@ shared/notes/auto_lirpa-0.3-on-torch-2.13.md, M-O found while testing this modul
   M  appdirs missing (--no-deps install); auto_LiRPA uses it for one path
   N  Gather/GatherElements backward overwrite repeated indices (x[:, [0, 0]])   UNSOUND
   O  IBP with a specification C crashes when the last node is MatMul (x @ buffer)
+  Q  buffers are marked from_input (batch_dim 0), so CROWN crashes on x + buffer, relu(x - b)
+  R  a (1, n) constant (e.g. ONNX Add with B of shape (1, n)) crashes CROWN's broadcasting
   P  BoundSqrt's upper tangent uses the slope of 1/sqrt (-x^-1.5 / 2)             UNSOUND
 
 Nothing in site-packages is edited: shims go into sys.modules / attributes and methods of
@@ -45,7 +47,7 @@ from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsu
                                           no_nan, quotient_interval, softplus_relaxation,
                                           sqrt_relaxation)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOP")
+ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQR")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -372,9 +374,59 @@ def _patch_P() -> bool:
     return True
 
 
+def _patch_Q() -> bool:
+    from auto_LiRPA.operators.leaf import BoundBuffers
+    if getattr(BoundBuffers, "_corwa_patched", False):
+        return False
+    orig_init = BoundBuffers.__init__
+
+    def __init__(self, ori_name, value, perturbation=None):
+        orig_init(self, ori_name, value, perturbation)
+        # A registered buffer is a constant of the model, like an unperturbed parameter
+        # (BoundParams does exactly this); BoundInput's default treats it as batch data.
+        # Exception: a (1, ...) buffer already broadcasts like a batch row, and only works
+        # that way in 0.3's broadcast_backward, so it keeps the old treatment.
+        self.corwa_batch_row = value.dim() >= 2 and value.shape[0] == 1
+        if not self.corwa_batch_row:
+            self.from_input = False
+
+    def infer_batch_dim(self, batch_size, *x):
+        return orig_infer(self, batch_size, *x) if self.corwa_batch_row else -1
+
+    orig_infer = BoundBuffers.infer_batch_dim
+    BoundBuffers.__init__ = __init__
+    BoundBuffers.infer_batch_dim = infer_batch_dim
+    BoundBuffers._corwa_patched = True
+    return True
+
+
+def _patch_R() -> bool:
+    from auto_LiRPA.operators.base import Bound
+    if getattr(Bound, "_corwa_patched_bcast", False):
+        return False
+    orig = Bound.broadcast_backward
+
+    def broadcast_backward(self, A, x):
+        S = x.output_shape
+        if (isinstance(A, torch.Tensor) and x.batch_dim == -1 and self.batch_dim == 0
+                and S is not None and len(S) >= 1 and len(S) == A.ndim - 1 and S[0] == 1):
+            # A non-batch constant whose leading 1 lines up with (broadcasts over) the batch:
+            # A is (spec, N, *out[1:]); the constant needs (spec, N, *S).  0.3 misaligns it.
+            dims = [i + 1 for i in range(1, len(S)) if S[i] == 1 and A.shape[i + 1] != 1]
+            if dims:
+                A = A.sum(dim=dims, keepdim=True)
+            return A.unsqueeze(2)
+        return orig(self, A, x)
+
+    Bound.broadcast_backward = broadcast_backward
+    Bound._corwa_patched_bcast = True
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
 _POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "K": _patch_K, "L": _patch_L, "N": _patch_N, "O": _patch_O,
-         "P": _patch_P}
+         "P": _patch_P, "Q": _patch_Q,
+         "R": _patch_R}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
