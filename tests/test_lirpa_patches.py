@@ -288,6 +288,15 @@ def _run_unpatched(pid: str) -> dict:
     return json.loads(lines[-1][len("RESULT"):])
 
 
+@pytest.fixture(scope="module")
+def unpatched_results() -> dict:
+    """All unpatched runs, two interpreters at a time (each one is mostly import time)."""
+    from concurrent.futures import ThreadPoolExecutor
+    pids = [p for p in sorted(SCENARIOS) if not (p == "M" and _appdirs_installed())]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip(pids, pool.map(_run_unpatched, pids)))
+
+
 def _appdirs_installed() -> bool:
     p = subprocess.run([sys.executable, "-c", "import appdirs"], capture_output=True)
     return p.returncode == 0
@@ -324,13 +333,13 @@ def test_patched_scenario_is_sound(pid):
 
 
 @pytest.mark.parametrize("pid", sorted(SCENARIOS))
-def test_scenario_fails_without_patch(pid):
+def test_scenario_fails_without_patch(pid, unpatched_results):
     if pid == "M" and _appdirs_installed():
         # The patch is a no-op then; check the guard really left it out (cannot fail otherwise).
         from corwa_crown.verify.lirpa_adapter import applied_patches
         assert "M" not in applied_patches()
         return
-    out = _run_unpatched(pid)
+    out = unpatched_results[pid]
     want = EXPECTED[pid]
     if want == "UNSOUND":
         assert out.get("error") is None and out["sound"] is False, out

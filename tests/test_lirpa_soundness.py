@@ -94,14 +94,15 @@ def mlp(act: str, seed: int) -> nn.Module:
                          nn.Linear(8, 2))
 
 
-def make_boxes(seed: int, dtype: torch.dtype):
-    """N_BOX boxes: centres in [-2, 2], widths log-uniform in [1e-3, 2], a few flat dims."""
+def make_boxes(seed: int, dtype: torch.dtype, scale: float = 1.0):
+    """N_BOX boxes: centres in [-2, 2], widths log-uniform in [1e-3, 2], one flat dim;
+    everything times ``scale``."""
     g = torch.Generator().manual_seed(seed)
     c = 4 * torch.rand(N_BOX, N_IN, generator=g, dtype=torch.float64) - 2
     w = torch.exp(torch.empty(N_BOX, N_IN, dtype=torch.float64).uniform_(
         math.log(1e-3), math.log(2.0), generator=g))
     w[0, 0] = 0.0  # degenerate dimension
-    lo, hi = c - w / 2, c + w / 2
+    lo, hi = scale * (c - w / 2), scale * (c + w / 2)
     return lo.to(dtype), hi.to(dtype)
 
 
@@ -130,9 +131,9 @@ def assert_below(lb: torch.Tensor, true_min: torch.Tensor, dtype, what: str):
         f"{what}: bound above the sampled minimum by {float((lb - true_min).max()):.3g}")
 
 
-def check_model(name: str, model: nn.Module, seed: int, dtype: torch.dtype):
+def check_model(name: str, model: nn.Module, seed: int, dtype: torch.dtype, scale: float = 1.0):
     bounder = CrownBounder(model, N_IN, dtype=dtype)
-    lo, hi = make_boxes(seed, dtype)
+    lo, hi = make_boxes(seed, dtype, scale)
     xs = samples(lo, hi, seed)
     y = evaluate(bounder.model, xs)                          # (N, S, n_out)
     g = torch.Generator().manual_seed(seed + 1)
@@ -163,6 +164,15 @@ def test_operator_sound(name, dtype):
     torch.set_num_threads(1)
     seed = sorted(OPS).index(name)
     check_model(name, Head(OPS[name], seed), seed, dtype)
+
+
+@pytest.mark.parametrize("name", ["sin", "cos", "tanh", "sigmoid", "softplus", "abs",
+                                  "clamp_native", "min_max_native", "sqrt"])
+def test_operator_sound_on_wide_boxes(name):
+    # widths up to ~10 in input space (~30 after the Linear): several sin periods, saturation
+    torch.set_num_threads(1)
+    seed = 50 + sorted(OPS).index(name)
+    check_model(name, Head(OPS[name], seed), seed, torch.float64, scale=5.0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
