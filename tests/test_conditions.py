@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from corwa_crown.certificate import (KINDS, CertificateConfig, Margins, build_conditions, check_levels,
+from corwa_crown.certificate import (KINDS, check_all, check_domains, CertificateConfig, Margins, build_conditions, check_levels,
                                      condition_spec, goal_levels, load_platoon_setup, steps_to_goal)
 from corwa_crown.nets import build_platoon_nets
 from corwa_crown.systems import Box, make
@@ -246,3 +246,38 @@ def test_config_file_builds_conditions(tmp_path):
     bad.write_text("certificate:\n  kinds: [lyapunov, nonsense]\n")
     with pytest.raises(ValueError, match="nonsense"):
         load_platoon_setup(bad)
+
+
+def test_explicit_levels_are_used_and_side_conditions():
+    sys = make("platoon")
+    torch.manual_seed(0)
+    nets = build_platoon_nets(sys)
+    b = np.array([3.0, 2.0, 1.0])
+    c_hat = np.array([0.5, 0.6, 0.7])
+    conds = {x.name: x for x in build_conditions(sys, nets, CertificateConfig(margins=Margins(eps0=0.0)),
+                                                 b=b, c=c_hat)}
+    z = conds["init_level_2"].sample(50)
+    np.testing.assert_allclose((conds["init_level_2"](z) + nets.V[1](z)).detach().numpy(), 2.0, atol=1e-5)
+    z = conds["goal_3"].sample(50)
+    np.testing.assert_allclose((nets.V[2](z) - conds["goal_3"](z)).detach().numpy(), 0.7, atol=1e-5)
+    with pytest.raises(ValueError, match="live"):
+        build_conditions(sys, nets, live=True, b=b)
+    L, U, d = nets.Lambda.numpy(), nets.Upsilon.numpy(), nets.delta.numpy()
+    rep = check_all(L, U, d, 4.0 * goal_levels(L, d), sys.dt, edges=[(1, 0), (2, 1)])
+    assert rep["ok"], rep
+    bad = check_all(L, U, d, 4.0 * goal_levels(L, d), sys.dt, c_hat=0.5 * goal_levels(L, d))
+    assert not bad["ok"] and not bad["levels"]["c_hat_ge_c"]
+    dom = check_domains(sys)
+    assert dom["ok"], dom
+
+
+def test_check_domains_detects_bad_observation_box():
+    sys = make("platoon")
+
+    class Shrunk(type(sys)):
+        def observation_box(self, i):
+            return Box(np.array([14.0]), np.array([16.0])) if i == 1 else super().observation_box(i)
+
+    bad = Shrunk(sys.cfg)
+    rep = check_domains(bad)
+    assert not rep["ok"] and not rep["observation_ok"] and "agent 2" in rep["failures"][0]

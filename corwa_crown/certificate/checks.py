@@ -136,3 +136,59 @@ def check_all(Lambda, Upsilon, delta, b, dt: float, edges=None, c_hat=None) -> d
            "levels": check_levels(Lambda, delta, b, c_hat=c_hat)}
     out["ok"] = bool(out["Lambda"]["ok"] and out["Upsilon"]["ok"] and out["levels"]["ok"])
     return out
+
+
+def check_domains(system, n_samples: int = 2000, seed: int = 0) -> dict:
+    """(S4) of docs/theory.md for any InterconnectedSystem: initial and goal boxes
+    inside the operating box, each unsafe box inside it, the equilibrium in the
+    goal box, and w_i = observe(i, neighbour states) inside observation_box(i)
+    (resp. initial_observation_box) whenever the neighbours are in their operating
+    (resp. initial) boxes.  The last two are checked on box corners plus
+    ``n_samples`` random points: a proof when observe is a coordinate selection
+    (as in the platoon), a sampled check otherwise (reported as such)."""
+    import itertools
+
+    import torch
+
+    from ..systems.base import Box
+
+    gen = torch.Generator().manual_seed(seed)
+    out = {"initial_in_operating": True, "goal_in_operating": True, "unsafe_in_operating": True,
+           "equilibrium_in_goal": True, "observation_ok": True, "initial_observation_ok": True,
+           "observation_check": "corners+samples", "failures": []}
+
+    def nbr_box(nb, initial: bool) -> Box:
+        if nb.exogenous:
+            a = system.exogenous_agents[nb.index]
+            return a.initial_box if initial else a.state_box
+        return system.initial_box(nb.index) if initial else system.operating_box(nb.index)
+
+    for i in range(system.q):
+        op = system.operating_box(i)
+        for key, ok in (("initial_in_operating", op.contains_box(system.initial_box(i))),
+                        ("goal_in_operating", op.contains_box(system.goal_box(i))),
+                        ("unsafe_in_operating", all(op.contains_box(u) for u in system.unsafe_boxes(i))),
+                        ("equilibrium_in_goal", bool(system.goal_box(i).contains(system.equilibrium(i))[0]))):
+            if not ok:
+                out[key] = False
+                out["failures"].append(f"agent {i + 1}: {key}")
+        for initial, key, wbox in ((False, "observation_ok", system.observation_box(i)),
+                                   (True, "initial_observation_ok", system.initial_observation_box(i))):
+            boxes = [nbr_box(nb, initial) for nb in system.neighbours(i)]
+            joint = Box.product(boxes)
+            if joint.dim <= 12:
+                corners = np.array(list(itertools.product(*zip(joint.lo, joint.hi))))
+            else:
+                corners = np.empty((0, joint.dim))
+            pts = np.concatenate([corners, joint.sample(n_samples, gen, torch.float64).numpy()])
+            cols, k = [], 0
+            for b in boxes:
+                cols.append(torch.as_tensor(pts[:, k:k + b.dim]))
+                k += b.dim
+            with torch.no_grad():
+                w = system.observe(i, cols).numpy()
+            if not bool(np.all(wbox.contains(w, tol=1e-12))):
+                out[key] = False
+                out["failures"].append(f"agent {i + 1}: w outside {key.replace('_ok', '')} box")
+    out["ok"] = not out["failures"]
+    return out
