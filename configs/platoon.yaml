@@ -42,7 +42,7 @@ nets:
   h_net_scale: 0.1
   pi_bound: clamp       # clamp | tanh
   pi_net_scale: 0.0     # 0: policy starts as the clipped nominal law
-  lambda_diag_init: -1.0
+  lambda_diag_init: -0.2   # nominal law contracts ~2.5 %/step (slow pole -0.25 1/s)
   lambda_diag_hi: -0.01
   lambda_offdiag_init: 0.1
   upsilon_diag_init: -1.0

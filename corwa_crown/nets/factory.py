@@ -32,7 +32,7 @@ class NetsConfig:
     h_net_scale: float = 0.1
     pi_bound: str = "clamp"
     pi_net_scale: float = 0.0
-    lambda_diag_init: float = -1.0
+    lambda_diag_init: float = -0.2  # the nominal law contracts ~2.5 %/step (slow pole -0.25)
     lambda_diag_hi: float = -0.01
     lambda_offdiag_init: float = 0.1
     upsilon_diag_init: float = -1.0
