@@ -43,6 +43,9 @@ from .domains import (QueryLayout, barrier_layout, goal_complement_boxes, local_
                       sample_boxes, state_layout)
 from .checks import goal_levels
 
+if False:  # typing only; spec is imported lazily so certificate/ loads without it
+    from ..spec.spec import Spec  # noqa: F401
+
 KINDS = ("lyapunov", "barrier", "barrier_init", "barrier_unsafe", "domain", "init_level", "goal")
 
 
@@ -334,7 +337,7 @@ class Condition:
         return sample_boxes([Box(lo, hi) for lo, hi in self.boxes], n, generator, dtype)
 
 
-def condition_spec(cond: Condition):
+def condition_spec(cond: Condition) -> "Spec":
     """The VNN-LIB style spec "every output > 0 on every box" (violation: some y_j <= 0)."""
     from ..spec.spec import Spec
 

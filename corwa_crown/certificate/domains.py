@@ -134,7 +134,7 @@ def goal_complement_boxes(system: InterconnectedSystem, i: int) -> List[Box]:
     return boxes
 
 
-def sample_boxes(boxes: Sequence[Box], n: int, generator=None, dtype=None):
+def sample_boxes(boxes: Sequence[Box], n: int, generator=None, dtype=None) -> "torch.Tensor":
     """n points from a union of boxes, each box chosen with probability ~ its volume
     (zero-width dimensions ignored).  Returns (n, d) torch tensor."""
     import torch
