@@ -31,7 +31,7 @@ forward, so training can differentiate through Λ, Υ, δ).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence
+from typing import TYPE_CHECKING, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -43,7 +43,7 @@ from .domains import (QueryLayout, barrier_layout, goal_complement_boxes, local_
                       sample_boxes, state_layout)
 from .checks import goal_levels
 
-if False:  # typing only; spec is imported lazily so certificate/ loads without it
+if TYPE_CHECKING:  # spec is imported lazily in condition_spec
     from ..spec.spec import Spec  # noqa: F401
 
 KINDS = ("lyapunov", "barrier", "barrier_init", "barrier_unsafe", "domain", "init_level", "goal")
