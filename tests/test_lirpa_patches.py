@@ -260,11 +260,29 @@ def scenario_R() -> dict:
     return {"sound": bool(torch.all(lb <= true + 1e-5)), "lb": lb.tolist()}
 
 
+class _Log(torch.nn.Module):
+    def forward(self, x):
+        return torch.log(x[:, :1] + 0.0)
+
+
+def scenario_S() -> dict:
+    # On [1e-14, 1] log reaches -32.2, but 0.3 evaluates log(max(x, 1e-12)) >= -27.7.
+    from corwa_crown.verify.lirpa_adapter import CrownBounder, LirpaUnsupported
+    lo, hi = torch.tensor([[1e-14]]), torch.tensor([[1.0]])
+    b = CrownBounder(_Log(), 1)
+    try:
+        lb = b.bound(lo, hi, method="ibp").lower[0]
+    except LirpaUnsupported:
+        return {"sound": True, "refused": True}
+    true = torch.log(lo[0])
+    return {"sound": bool(torch.all(lb <= true + 1e-6)), "lb": lb.tolist(), "true": true.tolist()}
+
+
 SCENARIOS = {"A": scenario_mixed, "B": scenario_mixed, "C": scenario_mixed, "D": scenario_D,
              "E": scenario_mixed, "F": scenario_mixed, "G": scenario_G, "H": scenario_H,
              "I": scenario_I, "J": scenario_J, "K": scenario_K, "L": scenario_L, "M": scenario_mixed, "N": scenario_N,
              "O": scenario_O, "P": scenario_P,
-             "Q": scenario_Q, "R": scenario_R}
+             "Q": scenario_Q, "R": scenario_R, "S": scenario_S}
 
 
 def _run_unpatched(pid: str) -> dict:
@@ -322,6 +340,7 @@ EXPECTED = {
     "P": "UNSOUND",
     "Q": "RuntimeError",
     "R": "AssertionError",
+    "S": "UNSOUND",
 }
 
 
@@ -351,7 +370,7 @@ def test_apply_patches_idempotent_and_reports():
     from corwa_crown.verify import lirpa_adapter as la
     first = la.apply_patches()
     assert la.apply_patches() == first
-    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "K", "L", "N", "O", "P", "Q", "R"}
+    needed = {"A", "B", "C", "D", "E", "F", "G", "H", "I", "J", "K", "L", "N", "O", "P", "Q", "R", "S"}
     assert needed <= set(first), first
 
 

@@ -72,6 +72,8 @@ OPS = {
     "product": lambda s, h: h[:, :2] * h[:, 2:4],
     "div_positive": lambda s, h: h[:, :2] / (2.0 + torch.sigmoid(h[:, 2:4])),
     "reciprocal_positive": lambda s, h: torch.reciprocal(1.5 + torch.tanh(h)),
+    "log_positive": lambda s, h: torch.log(2.0 + torch.tanh(h)) + torch.log(1.5 + torch.sin(h)),
+    "atan": lambda s, h: torch.atan(h),
     "sqrt": lambda s, h: torch.sqrt(1 + h * h) - torch.sqrt(2.5 + torch.sin(h)),
     "reciprocal_sqrt": lambda s, h: h * torch.reciprocal(torch.sqrt(1 + h * h)),
     "relu_clamp": lambda s, h: relu_clamp(h, -0.5, 0.7),
@@ -244,6 +246,42 @@ def test_sqrt_in_denominator_is_refused_not_misevaluated():
     # the suggested rewrite x * reciprocal(sqrt(.)) is the "reciprocal_sqrt" operator test
 
 
+def test_nan_lower_bound_becomes_minus_inf():
+    # inf - inf is NaN at every point; a NaN bound must not survive (NaN < 0 is False, i.e.
+    # it would read as "proven"): -inf, and A = 0 with bias -inf.
+    class NaNNet(nn.Module):
+        def forward(self, x):
+            return x * float("inf") - x * float("inf")
+
+    b = CrownBounder(NaNNet(), 1)
+    lo, hi = torch.tensor([[-1.0], [0.5]]), torch.tensor([[1.0], [2.0]])
+    for method in ("ibp", "crown", "crown+ibp"):
+        r = b.bound(lo, hi, method=method, need_A=method != "ibp")
+        assert bool(torch.all(r.lower == -math.inf)), (method, r.lower)
+        if r.A is not None:
+            assert bool(torch.all(r.A == 0)) and bool(torch.all(r.bias == -math.inf))
+    lb, ub = b.ibp_bounds(lo, hi)
+    assert bool(torch.all(lb == -math.inf)) and bool(torch.all(ub == math.inf))
+
+
+@pytest.mark.parametrize("op", ["log", "sqrt", "reciprocal"])
+def test_undefined_points_are_refused(op):
+    # the box reaches where the model is NaN/inf: refuse rather than bound a clamped version
+    from corwa_crown.verify.lirpa_adapter import LirpaUnsupported
+    f = {"log": torch.log, "sqrt": torch.sqrt, "reciprocal": torch.reciprocal}[op]
+
+    class Net(nn.Module):
+        def forward(self, x):
+            return f(x[:, :1] + 0.0)
+
+    b = CrownBounder(Net(), 1)
+    for method in ("ibp", "crown"):
+        with pytest.raises(LirpaUnsupported):
+            b.bound(torch.tensor([[-0.5]]), torch.tensor([[1.0]]), method=method)
+    ok = b.bound(torch.tensor([[0.5]]), torch.tensor([[2.0]]), method="crown").lower
+    assert float(ok) <= float(f(torch.tensor([0.5, 2.0])).min()) + 1e-6
+
+
 def test_bad_inputs_raise_clear_errors():
     b = CrownBounder(mlp("relu", 1), N_IN)
     lo, hi = make_boxes(1, torch.float32)
@@ -251,6 +289,12 @@ def test_bad_inputs_raise_clear_errors():
         b.bound(lo[:, :2], hi[:, :2])
     with pytest.raises(ValueError, match="lo > hi"):
         b.bound(hi, lo)
+    bad = lo.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="box 3 has a non-finite"):
+        b.bound(bad, hi)
+    empty = b.bound(lo[:0], hi[:0], C=torch.ones(2, 2), need_A=True)
+    assert empty.lower.shape == (0, 2) and empty.A.shape == (0, 2, N_IN)
     with pytest.raises(ValueError, match="C must be"):
         b.bound(lo, hi, C=torch.ones(2, 5))
     with pytest.raises(ValueError, match="method"):

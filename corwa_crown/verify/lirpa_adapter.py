@@ -23,7 +23,9 @@ shared/notes/auto_lirpa-0.3-on-torch-2.13.md, M-O found while testing this modul
   O  IBP with a specification C crashes when the last node is MatMul (x @ buffer)
   Q  buffers are marked from_input (batch_dim 0), so CROWN crashes on x + buffer, relu(x - b)
   R  a (1, n) constant (e.g. ONNX Add with B of shape (1, n)) crashes CROWN's broadcasting
-  P  BoundSqrt's upper tangent uses the slope of 1/sqrt (-x^-1.5 / 2)             UNSOUND
+  P  BoundSqrt's upper tangent uses the slope of 1/sqrt (-x^-1.5 / 2)             UNSOUND;
+     inputs that may be < 0 (NaN in the model) are refused
+  S  BoundLog evaluates log(max(x, 1e-12)): refuse inputs whose lower bound is <= 1e-12
 
 Nothing in site-packages is edited: shims go into sys.modules / attributes and methods of
 auto_LiRPA classes are replaced after import.  For the tests that show each patch is needed,
@@ -47,7 +49,7 @@ from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsu
                                           no_nan, quotient_interval, softplus_relaxation,
                                           sqrt_relaxation)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQR")
+ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRS")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -351,10 +353,19 @@ def _patch_P() -> bool:
     if getattr(BoundSqrt, "_corwa_patched", False):
         return False
 
+    def _require_nonneg(lower: torch.Tensor, what: str) -> None:
+        if not bool(torch.all(lower >= 0)):
+            raise LirpaUnsupported(f"{what}: sqrt of a value whose lower bound is "
+                                   f"{float(lower.min()):.3g} < 0 (NaN in the model)")
+
+    def interval_propagate(self, *v):
+        _require_nonneg(v[0][0], "IBP")
+        return torch.sqrt(v[0][0]), torch.sqrt(v[0][1])
+
     def bound_backward(self, last_lA, last_uA, x):
-        # sqrt is concave on [0, inf): chord below, tangent above.  Inputs below 0 cannot
-        # occur where the model is finite, so the interval is cut at 0.
-        xl = x.lower.clamp(min=0)
+        # sqrt is concave on [0, inf): chord below, tangent above.
+        _require_nonneg(x.lower, "CROWN")
+        xl = x.lower
         xu = torch.max(x.upper, xl)
         k_l, b_l, k_u, b_u = sqrt_relaxation(xl, xu)
 
@@ -370,6 +381,7 @@ def _patch_P() -> bool:
         return [(lA, uA)], lb, ub
 
     BoundSqrt.bound_backward = bound_backward
+    BoundSqrt.interval_propagate = interval_propagate
     BoundSqrt._corwa_patched = True
     return True
 
@@ -423,10 +435,38 @@ def _patch_R() -> bool:
     return True
 
 
+def _patch_S() -> bool:
+    from auto_LiRPA.operators.base import epsilon
+    from auto_LiRPA.operators.nonlinear import BoundLog
+    if getattr(BoundLog, "_corwa_patched", False):
+        return False
+    orig_relax, orig_ibp = BoundLog.bound_relax, BoundLog.interval_propagate
+
+    def _check(lower: torch.Tensor, what: str) -> None:
+        # Above epsilon, 0.3's clamp in forward() is inactive, so its rules bound true log.
+        if not bool(torch.all(lower > epsilon)):
+            raise LirpaUnsupported(f"{what}: log of a value whose lower bound "
+                                   f"{float(lower.min()):.3g} is not > {epsilon}")
+
+    def bound_relax(self, x):
+        _check(x.lower, "CROWN")
+        return orig_relax(self, x)
+
+    def interval_propagate(self, *v):
+        if not self.loss_fusion:
+            _check(v[0][0], "IBP")
+        return orig_ibp(self, *v)
+
+    BoundLog.bound_relax = bound_relax
+    BoundLog.interval_propagate = interval_propagate
+    BoundLog._corwa_patched = True
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
 _POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "K": _patch_K, "L": _patch_L, "N": _patch_N, "O": _patch_O,
          "P": _patch_P, "Q": _patch_Q,
-         "R": _patch_R}
+         "R": _patch_R, "S": _patch_S}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
@@ -530,6 +570,9 @@ class CrownBounder:
                              f"got {tuple(lo.shape)} and {tuple(hi.shape)}")
         lo = lo.to(device=self.device, dtype=self.dtype)
         hi = hi.to(device=self.device, dtype=self.dtype)
+        if not bool(torch.all(torch.isfinite(lo) & torch.isfinite(hi))):
+            bad = int((~(torch.isfinite(lo) & torch.isfinite(hi))).any(dim=1).nonzero()[0])
+            raise ValueError(f"CrownBounder: box {bad} has a non-finite bound")
         if not bool(torch.all(lo <= hi)):
             bad = int((lo > hi).any(dim=1).nonzero()[0])
             raise ValueError(f"CrownBounder: box {bad} has lo > hi")
@@ -613,6 +656,11 @@ class CrownBounder:
         lo, hi = self._check_box(lo, hi)
         N = lo.shape[0]
         Cm = self._check_C(C, N)
+        if N == 0:  # auto_LiRPA cannot take an empty batch
+            m = self.n_out if Cm is None else Cm.shape[1]
+            e = lo.new_zeros((0, m))
+            return BoundResult(lower=e, A=lo.new_zeros((0, m, self.n_in)) if need_A else None,
+                               bias=e.clone() if need_A else None)
         x = self._bounded_input(lo, hi)
         if method == "ibp":
             with torch.no_grad():
@@ -650,8 +698,15 @@ class CrownBounder:
             bias = rec["lbias"]
             bias = torch.zeros_like(lb) if bias is None else bias.reshape(N, -1).detach()
             bias = bias + self._constant_root_terms(N, lb.shape[1])
+        if need_A:
+            # A NaN anywhere in a row's plane makes it meaningless: no information there.
+            bad = torch.isnan(lb) | torch.isnan(A).any(dim=2) | torch.isnan(bias)
+            if bool(bad.any()):
+                A = torch.where(bad.unsqueeze(2), torch.zeros_like(A), A)
+                bias = torch.where(bad, torch.full_like(bias, -float("inf")), bias)
+                lb = torch.where(bad, torch.full_like(lb, -float("inf")), lb)
         if method == "crown+ibp":
-            lb = torch.maximum(lb, lb_ibp)
+            lb = torch.maximum(no_nan(lb), lb_ibp)
         return BoundResult(lower=no_nan(lb), A=A, bias=bias)
 
 
