@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..spec.spec import Spec, SpecError
-from .attack import corner_and_centre_points, pgd_minimize
+from .attack import corner_and_centre_points, pgd_minimize, sample_starts
 from .bab import BabConfig, CaseSearch
 from .confirm import Confirmer
 from .objective import CaseRows
@@ -30,7 +30,8 @@ class VerifyConfig:
     """Settings of one verification run; ``bab`` holds the search settings."""
 
     bab: BabConfig = field(default_factory=BabConfig)
-    attack_restarts: int = 64      # initial PGD per case box
+    attack_restarts: int = 64      # initial PGD per case box, started from the best samples
+    probe_samples: int = 1 << 17   # uniform samples per case box before PGD
     attack_steps: int = 50
     threads: Optional[int] = None  # torch intra-op threads; None leaves torch's setting
     device: str = "cpu"
@@ -136,10 +137,11 @@ class Verifier:
                 return rows.reduce(m32(x) @ C.T - d)
 
             pts = corner_and_centre_points(lo, hi).reshape(-1, spec.n_in)
-            xs, _ = pgd_minimize(obj, lo, hi, steps=cfg.attack_steps,
-                                 restarts=cfg.attack_restarts, seed=cfg.bab.seed,
-                                 early_stop_below=0.0)
-            cand = torch.cat([pts, xs])
+            starts, _ = sample_starts(obj, lo, hi, cfg.probe_samples, cfg.attack_restarts,
+                                      seed=cfg.bab.seed)
+            xs, _ = pgd_minimize(obj, lo, hi, steps=cfg.attack_steps, seed=cfg.bab.seed,
+                                 early_stop_below=0.0, starts=starts)
+            cand = torch.cat([pts, starts[0], xs])
             with torch.no_grad():
                 f = obj(cand)
             cand = cand[f <= 1e-6 * (1 + f.abs())]

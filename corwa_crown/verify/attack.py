@@ -38,7 +38,8 @@ def corner_and_centre_points(lo: torch.Tensor, hi: torch.Tensor, max_corners: in
 
 def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int = 30,
                  restarts: int = 4, step_frac: float = 0.1, seed: Optional[int] = 0,
-                 early_stop_below: Optional[float] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+                 early_stop_below: Optional[float] = None,
+                 starts: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Minimise a per-point objective inside each box with signed-gradient PGD.
 
     fn: maps (N, n) -> (N,) ; lower values are "more violating".
@@ -46,9 +47,10 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
     uniform random points), ``steps`` steps of size step_frac * width, decayed.
     Returns (x_best (B, n), f_best (B,)) over all restarts and steps; no gradient
     flows out.  ``early_stop_below``: stop once every box has f_best below it.
+    starts: optional (B, R, n) start points (then ``restarts`` is R and no centre start).
     """
     B, n = lo.shape
-    R = max(1, int(restarts))
+    R = max(1, int(restarts)) if starts is None else starts.shape[1]
     gen = torch.Generator(device="cpu")
     if seed is not None:
         gen.manual_seed(int(seed))
@@ -57,7 +59,10 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
     width = hi_r - lo_r
     u = torch.rand((B * R, n), generator=gen, dtype=lo.dtype).to(lo.device)
     x = lo_r + u * width
-    x.view(B, R, n)[:, 0, :] = 0.5 * (lo + hi)  # first restart from the centre
+    if starts is not None:
+        x = _project(starts.reshape(B * R, n).to(lo.dtype), lo_r, hi_r)
+    else:
+        x.view(B, R, n)[:, 0, :] = 0.5 * (lo + hi)  # first restart from the centre
     best_x = x.detach().clone()
     with torch.no_grad():
         best_f = fn(best_x).reshape(-1).detach().clone()
@@ -83,3 +88,30 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
     idx = f2.argmin(dim=1)
     xb = best_x.view(B, R, n)[torch.arange(B), idx]
     return xb.detach(), f2[torch.arange(B), idx].detach()
+
+
+def sample_starts(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, samples: int, keep: int,
+                  seed: int = 0, chunk: int = 65536) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Evaluate ``samples`` uniform points in one box (1, n) and return the ``keep``
+    lowest as PGD starts (1, keep, n) with their values (keep,).
+
+    Violations confined to tiny regions are often missed by a few gradient restarts
+    (which settle in a nearby local minimum) but hit by dense sampling.
+    """
+    g = torch.Generator().manual_seed(int(seed))
+    n = lo.shape[1]
+    best_x = torch.empty((0, n), dtype=lo.dtype)
+    best_f = torch.empty((0,), dtype=lo.dtype)
+    done = 0
+    with torch.no_grad():
+        while done < samples:
+            m = min(chunk, samples - done)
+            x = lo + torch.rand((m, n), generator=g, dtype=lo.dtype) * (hi - lo)
+            f = fn(x).reshape(-1)
+            best_x = torch.cat([best_x, x])
+            best_f = torch.cat([best_f, f])
+            k = min(keep, best_f.shape[0])
+            idx = torch.topk(best_f, k, largest=False).indices
+            best_x, best_f = best_x[idx], best_f[idx]
+            done += m
+    return best_x.unsqueeze(0), best_f

@@ -36,6 +36,7 @@ class BabConfig:
                                    # fsb: bound the children of the top ``fsb_candidates``
                                    # dimensions and keep the best split (costlier per box)
     fsb_candidates: int = 2
+    max_multi_split: int = 0       # extra split levels per call while the frontier is small
     relative_widths: bool = False  # widths for "widest"/aspect guard: relative to the case box or absolute
     method: str = "crown"          # bound method for the float32 search (see CrownBounder.bound)
     max_frontier: int = 200_000    # beyond this many open boxes the search turns depth-first
@@ -256,7 +257,20 @@ class CaseSearch:
             self._stuck = (f"{int((~splittable).sum())} box(es) narrower than "
                            f"{cfg.min_width:g} stay open (no counterexample confirmed)")
             return False
-        dims = self._candidate_dims(lo, hi, box["row_lb"], box.get("A"))   # (N, k)
+        row_lb0, A0 = box["row_lb"], box.get("A")
+        # A small frontier would mean many small, overhead-bound calls: split such
+        # boxes several levels deep at once (dimension choices from the parent's
+        # bound with the children's widths), so each call bounds about a batch.
+        levels = 0
+        while (lo.shape[0] * 2 * k * 2 <= cfg.batch_size and levels < cfg.max_multi_split
+               and bool(((hi - lo).max(dim=1).values > 2 * cfg.min_width).all())):
+            d1 = self._candidate_dims(lo, hi, row_lb0, A0)[:, 0]
+            lo, hi = split_boxes(lo, hi, d1)
+            vol = torch.cat([0.5 * vol, 0.5 * vol])
+            row_lb0 = torch.cat([row_lb0, row_lb0])
+            A0 = torch.cat([A0, A0]) if A0 is not None else None
+            levels += 1
+        dims = self._candidate_dims(lo, hi, row_lb0, A0)   # (N, k)
         N, k = dims.shape
         kids_lo, kids_hi = [], []
         for j in range(k):
