@@ -44,10 +44,9 @@ from typing import Dict, Iterable, Optional, Tuple
 
 import torch
 
+from corwa_crown.verify import lirpa_ops as rules
 from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsupported,
-                                          MaxBoundMixin, MinBoundMixin, default_dtype,
-                                          no_nan, quotient_interval, softplus_relaxation,
-                                          sqrt_relaxation)
+                                          MaxBoundMixin, MinBoundMixin, default_dtype, no_nan)
 
 ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRS")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
@@ -190,13 +189,6 @@ def _patch_I() -> bool:
                 "const / perturbed division is bounded wrongly by auto_LiRPA 0.3; write it as "
                 "const * torch.reciprocal(y) with y bounded away from 0")
 
-    def interval_propagate(self, *v):
-        (xl, xu), (yl, yu) = v[0], v[1]
-        try:  # corner quotients: sound for any sign of x (and of y, if y avoids 0)
-            return quotient_interval(xl, xu, yl, yu)
-        except ValueError as e:
-            raise LirpaUnsupported(str(e)) from None
-
     def bound_backward(self, last_lA, last_uA, x, y):
         _check_den(self)
         if self.is_constant_op and torch.any(torch.as_tensor(y.value) == 0):
@@ -208,7 +200,7 @@ def _patch_I() -> bool:
         raise LirpaUnsupported("forward-mode bounds through Div are not checked; use CROWN/IBP")
 
     BoundDiv.forward = forward
-    BoundDiv.interval_propagate = interval_propagate
+    BoundDiv.interval_propagate = rules.div_interval
     BoundDiv.bound_backward = bound_backward
     BoundDiv.bound_forward = bound_forward
     BoundDiv._corwa_patched = True
@@ -219,28 +211,8 @@ def _patch_J() -> bool:
     from auto_LiRPA.operators.nonlinear import BoundReciprocal
     if getattr(BoundReciprocal, "_corwa_patched", False):
         return False
-
-    def _require_positive(lower: torch.Tensor, what: str) -> None:
-        if not bool(torch.all(lower > 0)):
-            raise LirpaUnsupported(
-                f"{what}: reciprocal/division needs a denominator with lower bound > 0; got "
-                f"min lower bound {float(lower.min()):.3g}")
-
-    def bound_relax(self, x):
-        _require_positive(x.lower, "CROWN")
-        l, u = x.lower, x.upper
-        # 1/y is convex on y > 0: tangent at the midpoint lies below, chord lies above.
-        m = (l + u) / 2
-        self.add_linear_relaxation(mask=None, type="lower", k=-1 / (m * m), x0=m, y0=1.0 / m)
-        self.add_linear_relaxation(mask=None, type="upper", k=-1.0 / (l * u), x0=l, y0=1.0 / l)
-
-    def interval_propagate(self, *v):
-        lo, hi = v[0][0], v[0][1]  # no .float(): keep float64 bounds in float64
-        _require_positive(lo, "IBP")
-        return torch.reciprocal(hi), torch.reciprocal(lo)
-
-    BoundReciprocal.bound_relax = bound_relax
-    BoundReciprocal.interval_propagate = interval_propagate
+    BoundReciprocal.bound_relax = rules.reciprocal_bound_relax
+    BoundReciprocal.interval_propagate = rules.reciprocal_interval
     BoundReciprocal._corwa_patched = True
     return True
 
@@ -249,14 +221,7 @@ def _patch_L() -> bool:
     from auto_LiRPA.operators.activation import BoundActivation, BoundSoftplus
     if BoundSoftplus.bound_relax is not BoundActivation.bound_relax:
         return False  # a future version has its own relaxation
-
-    def bound_relax(self, x):
-        k_l, b_l, k_u, b_u = softplus_relaxation(x.lower, x.upper)
-        # x0=0, y0=b so that the offset is b (add_linear_relaxation uses b = y0 - k*x0).
-        self.add_linear_relaxation(mask=None, type="lower", k=k_l, x0=torch.zeros_like(b_l), y0=b_l)
-        self.add_linear_relaxation(mask=None, type="upper", k=k_u, x0=torch.zeros_like(b_u), y0=b_u)
-
-    BoundSoftplus.bound_relax = bound_relax
+    BoundSoftplus.bound_relax = rules.softplus_bound_relax
     return True
 
 
@@ -292,40 +257,15 @@ def _patch_N() -> bool:
     if getattr(BoundGather, "_corwa_patched", False):
         return False
     orig_gather = BoundGather.bound_backward
-    orig_elements = BoundGatherElements.bound_backward
 
     def gather_backward(self, last_lA, last_uA, x, indices):
         if self.indices.ndim == 0 or not all(
                 A is None or isinstance(A, torch.Tensor) for A in (last_lA, last_uA)):
             return orig_gather(self, last_lA, last_uA, x, indices)  # single index: no clash
-
-        def one(A):
-            if A is None:
-                return None
-            ax = self.axis + 1  # A is (spec, batch, ...): data axis shifted by one
-            shape = list(A.shape)
-            shape[ax] = self.input_shape[self.axis]
-            idx = self.indices.reshape(-1).to(A.device)
-            # index_add_ sums coefficients of repeated indices (scatter_ kept only one).
-            return torch.zeros(shape, device=A.device, dtype=A.dtype).index_add_(ax, idx, A)
-
-        return [(one(last_lA), one(last_uA)), (None, None)], 0, 0
-
-    def elements_backward(self, last_lA, last_uA, x, index):
-        dim = self._get_dim()
-
-        def one(last_A):
-            if last_A is None:
-                return None
-            A = torch.zeros(last_A.shape[0], last_A.shape[1], *x.output_shape[1:],
-                            device=last_A.device, dtype=last_A.dtype)
-            idx = self.index.unsqueeze(0).repeat(A.shape[0], *([1] * (A.ndim - 1)))
-            return A.scatter_add_(dim + 1, idx, last_A)  # add, not overwrite
-
-        return [(one(last_lA), one(last_uA)), (None, None)], 0, 0
+        return rules.gather_backward_dense(self, last_lA, last_uA)
 
     BoundGather.bound_backward = gather_backward
-    BoundGatherElements.bound_backward = elements_backward
+    BoundGatherElements.bound_backward = rules.gather_elements_backward
     BoundGather._corwa_patched = True
     return True
 
@@ -352,36 +292,8 @@ def _patch_P() -> bool:
     from auto_LiRPA.operators.nonlinear import BoundSqrt
     if getattr(BoundSqrt, "_corwa_patched", False):
         return False
-
-    def _require_nonneg(lower: torch.Tensor, what: str) -> None:
-        if not bool(torch.all(lower >= 0)):
-            raise LirpaUnsupported(f"{what}: sqrt of a value whose lower bound is "
-                                   f"{float(lower.min()):.3g} < 0 (NaN in the model)")
-
-    def interval_propagate(self, *v):
-        _require_nonneg(v[0][0], "IBP")
-        return torch.sqrt(v[0][0]), torch.sqrt(v[0][1])
-
-    def bound_backward(self, last_lA, last_uA, x):
-        # sqrt is concave on [0, inf): chord below, tangent above.
-        _require_nonneg(x.lower, "CROWN")
-        xl = x.lower
-        xu = torch.max(x.upper, xl)
-        k_l, b_l, k_u, b_u = sqrt_relaxation(xl, xu)
-
-        def one(last_A, w_pos, b_pos, w_neg, b_neg):
-            if last_A is None:
-                return None, 0
-            pos, neg = last_A.clamp(min=0), last_A.clamp(max=0)
-            return (pos * w_pos + neg * w_neg,
-                    self.get_bias(pos, b_pos) + self.get_bias(neg, b_neg))
-
-        lA, lb = one(last_lA, k_l, b_l, k_u, b_u)
-        uA, ub = one(last_uA, k_u, b_u, k_l, b_l)
-        return [(lA, uA)], lb, ub
-
-    BoundSqrt.bound_backward = bound_backward
-    BoundSqrt.interval_propagate = interval_propagate
+    BoundSqrt.bound_backward = rules.sqrt_bound_backward
+    BoundSqrt.interval_propagate = rules.sqrt_interval
     BoundSqrt._corwa_patched = True
     return True
 
@@ -419,15 +331,10 @@ def _patch_R() -> bool:
     orig = Bound.broadcast_backward
 
     def broadcast_backward(self, A, x):
-        S = x.output_shape
-        if (isinstance(A, torch.Tensor) and x.batch_dim == -1 and self.batch_dim == 0
-                and S is not None and len(S) >= 1 and len(S) == A.ndim - 1 and S[0] == 1):
-            # A non-batch constant whose leading 1 lines up with (broadcasts over) the batch:
-            # A is (spec, N, *out[1:]); the constant needs (spec, N, *S).  0.3 misaligns it.
-            dims = [i + 1 for i in range(1, len(S)) if S[i] == 1 and A.shape[i + 1] != 1]
-            if dims:
-                A = A.sum(dim=dims, keepdim=True)
-            return A.unsqueeze(2)
+        if isinstance(A, torch.Tensor) and x.batch_dim == -1 and self.batch_dim == 0:
+            out = rules.const_row_backward(A, x.output_shape)
+            if out is not None:
+                return out
         return orig(self, A, x)
 
     Bound.broadcast_backward = broadcast_backward
@@ -444,9 +351,8 @@ def _patch_S() -> bool:
 
     def _check(lower: torch.Tensor, what: str) -> None:
         # Above epsilon, 0.3's clamp in forward() is inactive, so its rules bound true log.
-        if not bool(torch.all(lower > epsilon)):
-            raise LirpaUnsupported(f"{what}: log of a value whose lower bound "
-                                   f"{float(lower.min()):.3g} is not > {epsilon}")
+        rules._require(lower > epsilon, f"{what}: log of a value whose lower bound "
+                                        f"{float(lower.min()):.3g} is not > {epsilon}")
 
     def bound_relax(self, x):
         _check(x.lower, "CROWN")
@@ -593,37 +499,11 @@ class CrownBounder:
         ptb = PerturbationLpNorm(norm=float("inf"), x_L=lo, x_U=hi)
         return BoundedTensor((lo + hi) / 2, ptb)
 
-    def _constant_root_terms(self, N: int, m: int) -> torch.Tensor:
-        """Part of the CROWN bias that auto_LiRPA adds only at concretisation: linear terms in
-        the non-perturbed roots (e.g. Linear biases feeding a product), which the recorded
-        'lbias' leaves out.  Mirrors backward_bound.concretize.  Returns (N, m)."""
-        total = torch.zeros(N, m, device=self.device, dtype=self.dtype)
-        for name in self.lirpa.root_name:
-            r = self.lirpa[name]
-            if name == self._input_name or getattr(r, "lA", None) is None:
-                continue
-            if getattr(r, "perturbation", None) is not None:
-                raise LirpaUnsupported(f"perturbed parameter root {name} is not supported")
-            lA = r.lA
-            if not isinstance(lA, torch.Tensor):
-                raise LirpaUnsupported(f"need_A: root {name} has a non-dense A ({type(lA).__name__})")
-            fv = r.forward_value
-            lA = lA.reshape(m, N, -1).transpose(0, 1)
-            total = total + lA.matmul(fv.reshape(-1, 1).to(lA.dtype)).squeeze(-1)
-        return total.detach()
-
     def _ibp_pass(self, x, Cm: Optional[torch.Tensor]):
         """IBP lower bound of C f (N, m) and {node name: (lower, upper)} of perturbed nodes."""
         with torch.no_grad():
             lb, _ = self.lirpa.compute_bounds(x=(x,), C=Cm, method="IBP", bound_upper=False)
-        roots = set(self.lirpa.root_name)
-        refs = {}
-        for name, node in self.lirpa._modules.items():
-            if name in roots or not getattr(node, "perturbed", False):
-                continue
-            lo, hi = getattr(node, "lower", None), getattr(node, "upper", None)
-            if isinstance(lo, torch.Tensor) and isinstance(hi, torch.Tensor):
-                refs[name] = (lo.detach(), hi.detach())
+        refs = rules.node_intervals(self.lirpa)
         return no_nan(lb.detach()), refs
 
     # ---------------------------------------------------------------- public
@@ -697,7 +577,7 @@ class CrownBounder:
             A = rec["lA"].reshape(N, lb.shape[1], self.n_in).detach()
             bias = rec["lbias"]
             bias = torch.zeros_like(lb) if bias is None else bias.reshape(N, -1).detach()
-            bias = bias + self._constant_root_terms(N, lb.shape[1])
+            bias = bias + rules.constant_root_terms(self.lirpa, self._input_name, N, lb.shape[1])
         if need_A:
             # A NaN anywhere in a row's plane makes it meaningless: no information there.
             bad = torch.isnan(lb) | torch.isnan(A).any(dim=2) | torch.isnan(bias)

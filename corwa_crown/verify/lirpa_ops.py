@@ -6,8 +6,10 @@
       clamp(x, a, b) = a + relu(x - a) - relu(x - b)        (a <= b)
       min(x, y)      = y - relu(y - x)
       max(x, y)      = y + relu(x - y)
-* softplus_relaxation, clip_relaxation, max_relaxation, min_relaxation, quotient_interval:
-  the relaxation maths used by the adapter's patches and custom operators.
+* softplus_relaxation, sqrt_relaxation, clip_relaxation, max_relaxation, min_relaxation,
+  quotient_interval: the relaxation maths used by the adapter's patches and custom operators.
+* div_interval, reciprocal_*, softplus_bound_relax, sqrt_*, gather_*: replacement methods
+  for auto_LiRPA classes, installed by lirpa_adapter's patches.
 * ClipBoundMixin, MaxBoundMixin, MinBoundMixin: bound rules for ONNX Clip / Max / Min.  They
   are mixins so that this module needs no auto_LiRPA import: lirpa_adapter combines each with
   the auto_LiRPA base class (BoundActivation / Bound), which supplies add_linear_relaxation,
@@ -230,6 +232,152 @@ def min_relaxation(xl: torch.Tensor, xu: torch.Tensor, yl: torch.Tensor, yu: tor
     lx, ly, lb, ux, uy, ub = max_relaxation(-xu, -xl, -yu, -yl)
     # lower(min) = -upper(max(-x,-y)) = ux x + uy y - ub ; upper(min) = lx x + ly y - lb
     return ux, uy, -ub, lx, ly, -lb
+
+
+# ---------------------------------------------- replacement methods installed by the patches
+# Plain functions with the signatures of auto_LiRPA 0.3's Bound methods (self = the node);
+# lirpa_adapter assigns them to the auto_LiRPA classes.  They only use torch and the node's
+# own attributes (add_linear_relaxation, get_bias, axis, indices, ...).
+
+def div_interval(self, *v):
+    """BoundDiv IBP (patch I): corner quotients, sound for any sign of x."""
+    (xl, xu), (yl, yu) = v[0], v[1]
+    try:
+        return quotient_interval(xl, xu, yl, yu)
+    except ValueError as e:
+        raise LirpaUnsupported(str(e)) from None
+
+
+def _require(ok: torch.Tensor, what: str) -> None:
+    if not bool(torch.all(ok)):
+        raise LirpaUnsupported(what)
+
+
+def reciprocal_bound_relax(self, x):
+    """BoundReciprocal CROWN (patch J): 1/y convex on y > 0: tangent at the midpoint below,
+    chord above.  Refuses intervals not strictly positive."""
+    _require(x.lower > 0, f"CROWN: reciprocal/division needs a denominator with lower bound "
+                          f"> 0; got min lower bound {float(x.lower.min()):.3g}")
+    l, u = x.lower, x.upper
+    m = (l + u) / 2
+    self.add_linear_relaxation(mask=None, type="lower", k=-1 / (m * m), x0=m, y0=1.0 / m)
+    self.add_linear_relaxation(mask=None, type="upper", k=-1.0 / (l * u), x0=l, y0=1.0 / l)
+
+
+def reciprocal_interval(self, *v):
+    """BoundReciprocal IBP (patch J), kept in the input dtype (0.3 cast to float32)."""
+    lo, hi = v[0][0], v[0][1]
+    _require(lo > 0, f"IBP: reciprocal/division needs a denominator with lower bound > 0; "
+                     f"got min lower bound {float(lo.min()):.3g}")
+    return torch.reciprocal(hi), torch.reciprocal(lo)
+
+
+def softplus_bound_relax(self, x):
+    """BoundSoftplus CROWN (patch L), see softplus_relaxation."""
+    k_l, b_l, k_u, b_u = softplus_relaxation(x.lower, x.upper)
+    # x0 = 0, y0 = b: add_linear_relaxation stores the offset y0 - k * x0
+    self.add_linear_relaxation(mask=None, type="lower", k=k_l, x0=torch.zeros_like(b_l), y0=b_l)
+    self.add_linear_relaxation(mask=None, type="upper", k=k_u, x0=torch.zeros_like(b_u), y0=b_u)
+
+
+def sqrt_interval(self, *v):
+    """BoundSqrt IBP (patch P): refuses inputs that may be negative (NaN in the model)."""
+    _require(v[0][0] >= 0, f"IBP: sqrt of a value whose lower bound is "
+                           f"{float(v[0][0].min()):.3g} < 0 (NaN in the model)")
+    return torch.sqrt(v[0][0]), torch.sqrt(v[0][1])
+
+
+def sqrt_bound_backward(self, last_lA, last_uA, x):
+    """BoundSqrt CROWN (patch P): chord below, tangent above (0.3 had a wrong slope)."""
+    _require(x.lower >= 0, f"CROWN: sqrt of a value whose lower bound is "
+                           f"{float(x.lower.min()):.3g} < 0 (NaN in the model)")
+    k_l, b_l, k_u, b_u = sqrt_relaxation(x.lower, torch.max(x.upper, x.lower))
+
+    def one(last_A, w_pos, b_pos, w_neg, b_neg):
+        if last_A is None:
+            return None, 0
+        pos, neg = last_A.clamp(min=0), last_A.clamp(max=0)
+        return pos * w_pos + neg * w_neg, self.get_bias(pos, b_pos) + self.get_bias(neg, b_neg)
+
+    lA, lb = one(last_lA, k_l, b_l, k_u, b_u)
+    uA, ub = one(last_uA, k_u, b_u, k_l, b_l)
+    return [(lA, uA)], lb, ub
+
+
+def gather_backward_dense(self, last_lA, last_uA):
+    """BoundGather CROWN for a 1-D index list on dense A (patch N): index_add_ sums the
+    coefficients of repeated indices, where 0.3's scatter_ kept only one of them."""
+    def one(A):
+        if A is None:
+            return None
+        ax = self.axis + 1  # A is (spec, batch, ...): the data axis shifts by one
+        shape = list(A.shape)
+        shape[ax] = self.input_shape[self.axis]
+        idx = self.indices.reshape(-1).to(A.device)
+        return torch.zeros(shape, device=A.device, dtype=A.dtype).index_add_(ax, idx, A)
+
+    return [(one(last_lA), one(last_uA)), (None, None)], 0, 0
+
+
+def gather_elements_backward(self, last_lA, last_uA, x, index):
+    """BoundGatherElements CROWN (patch N): scatter_add_ instead of scatter_."""
+    dim = self._get_dim()
+
+    def one(last_A):
+        if last_A is None:
+            return None
+        A = torch.zeros(last_A.shape[0], last_A.shape[1], *x.output_shape[1:],
+                        device=last_A.device, dtype=last_A.dtype)
+        idx = self.index.unsqueeze(0).repeat(A.shape[0], *([1] * (A.ndim - 1)))
+        return A.scatter_add_(dim + 1, idx, last_A)
+
+    return [(one(last_lA), one(last_uA)), (None, None)], 0, 0
+
+
+def const_row_backward(A: torch.Tensor, S) -> Optional[torch.Tensor]:
+    """Patch R: A (spec, N, *out[1:]) for a non-batch constant of shape S = (1, ...) whose
+    leading 1 lines up with (broadcasts over) the batch; returns A shaped (spec, N, *S), or
+    None if that is not the situation (0.3's broadcast_backward then applies)."""
+    if S is None or len(S) < 1 or len(S) != A.ndim - 1 or S[0] != 1:
+        return None
+    dims = [i + 1 for i in range(1, len(S)) if S[i] == 1 and A.shape[i + 1] != 1]
+    if dims:
+        A = A.sum(dim=dims, keepdim=True)
+    return A.unsqueeze(2)
+
+
+def constant_root_terms(lirpa, input_name: str, N: int, m: int) -> Union[torch.Tensor, float]:
+    """Part of the CROWN bias that auto_LiRPA adds only at concretisation: the terms of the
+    non-perturbed roots (e.g. a Linear bias feeding a product), which the 'lbias' recorded
+    with return_A leaves out.  Mirrors 0.3's backward_bound.concretize.  lirpa: the
+    BoundedModule right after compute_bounds.  Returns (N, m), or 0.0 if there are none."""
+    total = None
+    for name in lirpa.root_name:
+        r = lirpa[name]
+        if name == input_name or getattr(r, "lA", None) is None:
+            continue
+        if getattr(r, "perturbation", None) is not None:
+            raise LirpaUnsupported(f"need_A: perturbed parameter root {name} is not supported")
+        if not isinstance(r.lA, torch.Tensor):
+            raise LirpaUnsupported(f"need_A: root {name} has a non-dense A ({type(r.lA).__name__})")
+        lA = r.lA.reshape(m, N, -1).transpose(0, 1)
+        term = lA.matmul(r.forward_value.reshape(-1, 1).to(lA.dtype)).squeeze(-1)
+        total = term if total is None else total + term
+    return 0.0 if total is None else total.detach()
+
+
+def node_intervals(lirpa) -> dict:
+    """{node name: (lower, upper)} of the perturbed non-root nodes of a BoundedModule, right
+    after an IBP compute_bounds (used as CROWN reference bounds)."""
+    roots = set(lirpa.root_name)
+    refs = {}
+    for name, node in lirpa._modules.items():
+        if name in roots or not getattr(node, "perturbed", False):
+            continue
+        lo, hi = getattr(node, "lower", None), getattr(node, "upper", None)
+        if isinstance(lo, torch.Tensor) and isinstance(hi, torch.Tensor):
+            refs[name] = (lo.detach(), hi.detach())
+    return refs
 
 
 # ------------------------------------------------------------------ custom operator bound rules
