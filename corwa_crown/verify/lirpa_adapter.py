@@ -474,8 +474,8 @@ class CrownBounder:
         if lo.dim() != 2 or lo.shape != hi.shape or lo.shape[1] != self.n_in:
             raise ValueError(f"CrownBounder: lo, hi must both be (N, {self.n_in}); "
                              f"got {tuple(lo.shape)} and {tuple(hi.shape)}")
-        lo = lo.to(device=self.device, dtype=self.dtype)
-        hi = hi.to(device=self.device, dtype=self.dtype)
+        lo = lo.detach().to(device=self.device, dtype=self.dtype)
+        hi = hi.detach().to(device=self.device, dtype=self.dtype)
         if not bool(torch.all(torch.isfinite(lo) & torch.isfinite(hi))):
             bad = int((~(torch.isfinite(lo) & torch.isfinite(hi))).any(dim=1).nonzero()[0])
             raise ValueError(f"CrownBounder: box {bad} has a non-finite bound")
@@ -517,18 +517,22 @@ class CrownBounder:
 
     def bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
               method: str = "crown", need_A: bool = False) -> BoundResult:
+        """Sound lower bounds of C @ f(x) over the boxes [lo, hi] (see BoundResult).
+
+        lo, hi: (N, n_in), finite, lo <= hi; C: (N, m, n_out), (m, n_out) or None (identity,
+        m = n_out).  method: "ibp", "crown", "crown+ibp" (elementwise max of both) or
+        "alpha-crown" (20 Adam steps; falls back to CROWN when the graph has nothing alpha can
+        optimise).  need_A: also return the CROWN plane A x + bias (not for "ibp").
+        A NaN bound is returned as -inf (with A = 0, bias = -inf).  Raises ValueError for bad
+        arguments and LirpaUnsupported (a NotImplementedError) where some box of the batch
+        reaches an undefined point (a denominator interval containing 0, log/sqrt of a value
+        that may be <= 0) or an operator we refuse to bound.
+        """
         with default_dtype(self.dtype):
             return self._bound(lo, hi, C, method, need_A)
 
     def _bound(self, lo: torch.Tensor, hi: torch.Tensor, C: Optional[torch.Tensor],
                method: str, need_A: bool) -> BoundResult:
-        """Sound lower bounds of C @ f(x) over the boxes [lo, hi] (see BoundResult).
-
-        lo, hi: (N, n_in); C: (N, m, n_out), (m, n_out) or None (identity, m = n_out).
-        method: "ibp", "crown", "crown+ibp" (elementwise max of both) or "alpha-crown"
-        (falls back to CROWN when the graph has nothing alpha can optimise).
-        need_A: also return the CROWN linear lower bound A x + bias (not for "ibp").
-        """
         if method not in METHODS:
             raise ValueError(f"CrownBounder.bound: method must be one of {METHODS}, got {method!r}")
         if need_A and method == "ibp":
