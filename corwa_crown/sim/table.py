@@ -6,6 +6,7 @@ and the same leader speed sequences are used for every controller.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -26,6 +27,15 @@ COLUMNS = [
     ("goal reached", "goal_reached_runs", "{:d}"),
     ("mean goal time [s]", "goal_time_s_mean", "{:.1f}"),
 ]
+
+
+def leader_profiles(system) -> Dict[str, object]:
+    """The three leader profiles of the system's leader config: "constant" (its
+    speed), "random" (bounded random acceleration) and "trace" (the recorded CSV,
+    checked against the leader assumption)."""
+    from ..systems.leader import make_leader
+    lc = system.cfg.leader
+    return {k: make_leader(dataclasses.replace(lc, kind=k), system.dt) for k in ("constant", "random", "trace")}
 
 
 def _concat(results: Sequence[RolloutResult]) -> RolloutResult:
