@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from corwa_crown.sim import (RolloutResult, compute_metrics, leader_profiles, monte_carlo_check, nets_controller,
-                             nominal_controller, plot_contours, plot_rollout, rollout, rollout_values,
-                             simulate_table)
+                             nominal_controller, plot_contours, plot_rollout, policies_controller, rollout,
+                             rollout_values, simulate_table)
 from corwa_crown.systems import ConstantSpeed, make
 
 torch.set_num_threads(1)
@@ -76,6 +76,8 @@ def test_nets_controller_batched_matches_nominal_at_init():
     a = rollout(s, nets_controller(s, nets), ConstantSpeed(15.0, 0.1), x0, 20)
     b = rollout(s, nominal_controller(s), ConstantSpeed(15.0, 0.1), x0, 20)
     np.testing.assert_allclose(a.states, b.states, atol=1e-4)
+    c = rollout(s, policies_controller(s, list(nets.pi)), ConstantSpeed(15.0, 0.1), x0, 20)
+    np.testing.assert_array_equal(a.states, c.states)
     V, h = rollout_values(s, nets, a)
     assert V.shape == (21, 3) and h.shape == (21, 3) and np.all(np.isfinite(V))
 
@@ -237,3 +239,12 @@ def test_cli_simulate_with_cert_dir(tmp_path, capsys):
     assert data["monte_carlo"]["certified"]["runs"] == 20
     assert (out / "table.md").read_text().count("| certified |") == 3  # 2 table rows + 1 Monte Carlo row
     assert _is_png(out / "rollout_certified.png") and _is_png(out / "contours_certified_agent3.png")
+
+
+def test_extended_ttc_exposure():
+    s1 = make("platoon", n_followers=1)
+    s = np.array([20.0, 4.0, 2.0, 6.0, 1.0])
+    v = np.array([15.0, 17.0, 17.0, 17.0, 15.0])  # TTC: -, 2, 1, 3, - (closing 2 m/s on samples 1..3)
+    m = compute_metrics(s1, _result(s1, s[:, None], v[:, None], np.full(5, 15.0)), ttc_threshold_s=2.5)
+    assert m["tet_s"] == pytest.approx(2 * s1.dt)                       # TTC 2 and 1 are <= 2.5
+    assert m["tit_s2"] == pytest.approx(s1.dt * ((2.5 - 2.0) + (2.5 - 1.0)))

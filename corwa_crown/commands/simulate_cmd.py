@@ -3,7 +3,9 @@
 Controllers compared on the same initial states and leader speeds:
 ``nominal`` (the clipped linear law) always; ``certified`` (the policies in a
 certificate directory, --cert-dir) and ``untrained`` (freshly built nets, whose
-policy starts as the clipped nominal law; --fresh-nets) when asked.
+policy starts as the clipped nominal law; --fresh-nets) and ``imitation`` (small
+MLP policies fitted to the nominal law, the paper's "Original" analogue;
+--imitation) when asked.
 
 A certificate directory must hold ``nets.pt``: a torch state_dict of the
 CertificateNets built by ``build_platoon_nets`` (or a dict holding it under
@@ -42,6 +44,8 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profiles", nargs="+", default=["constant", "random", "trace"],
                    choices=["constant", "random", "trace"], help="leader profiles (default all three)")
     p.add_argument("--fresh-nets", action="store_true", help="also simulate freshly built (untrained) nets")
+    p.add_argument("--imitation", action="store_true",
+                   help="also simulate the imitation-trained neural nominal (fit_nominal_policy, seed 0)")
     p.add_argument("--ttc-cap", type=float, default=None, help="TTC cap in seconds (default 100)")
     p.add_argument("--mc-runs", type=int, default=1000,
                    help="Monte Carlo check runs per controller, configured leader (default 1000; 0 = skip)")
@@ -108,7 +112,8 @@ def run_simulate(args) -> dict:
     import torch
     from ..nets import build_platoon_nets
     from ..sim import (DEFAULT_TTC_CAP_S, monte_carlo_check, nets_controller, nominal_controller, plot_contours,
-                       plot_rollout, rollout, rollout_values, sample_initial_states, simulate_table)
+                       plot_rollout, policies_controller, rollout, rollout_values, sample_initial_states,
+                       simulate_table)
     from ..sim.table import leader_profiles
     from ..systems import make
 
@@ -127,6 +132,11 @@ def run_simulate(args) -> dict:
         nets_by["untrained"] = build_platoon_nets(system, setup.nets).eval()
     for k, n in nets_by.items():
         ctrls[k] = nets_controller(system, n)
+    if args.imitation:
+        from ..nets import fit_nominal_policy
+        torch.manual_seed(0)
+        pols = [fit_nominal_policy(system, i, seed=i)[0].eval() for i in range(system.q)]
+        ctrls["imitation"] = policies_controller(system, pols)
     try:
         profiles = {k: v for k, v in leader_profiles(system).items() if k in args.profiles}
     except (ValueError, FileNotFoundError) as e:

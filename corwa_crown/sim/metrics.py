@@ -14,6 +14,10 @@ Definitions (all over the T+1 sampled states k = 0..T of every run b and followe
   ``avg_ttc_s`` is the mean over all closing samples (pooled over runs, followers,
   steps); samples with c <= closing_eps have no TTC and are left out
   (``ttc_samples`` counts the included ones; avg_ttc_s is None when there are none).
+* **Extended TTC measures** (Minderhoud & Bovy 2001), threshold TTC* =
+  ``ttc_threshold_s`` (default 3 s): time exposed TET = dt * #{samples with
+  TTC <= TTC*} and time integrated TIT = dt * sum (TTC* - TTC) over those samples,
+  summed over followers and averaged over runs (``tet_s``, ``tit_s2``).
 * **Spacing**: ``min_spacing_m``; ``unsafe_samples`` = samples with s < s_min
   (the certificate's unsafe set), ``collision_samples`` = samples with s <= 0.
 * **Goal time** of a run: the first k such that every follower is in the goal box
@@ -30,6 +34,7 @@ from .rollout import RolloutResult
 
 DEFAULT_TTC_CAP_S = 100.0
 DEFAULT_CLOSING_EPS = 1e-6
+DEFAULT_TTC_THRESHOLD_S = 3.0
 
 
 def _pred_speeds(result: RolloutResult) -> np.ndarray:
@@ -62,7 +67,8 @@ def goal_steps(result: RolloutResult, goal_s, goal_v) -> np.ndarray:
 
 
 def compute_metrics(system, result: RolloutResult, ttc_cap_s: float = DEFAULT_TTC_CAP_S,
-                    closing_eps: float = DEFAULT_CLOSING_EPS, per_run: bool = False) -> Dict[str, object]:
+                    closing_eps: float = DEFAULT_CLOSING_EPS, per_run: bool = False,
+                    ttc_threshold_s: float = DEFAULT_TTC_THRESHOLD_S) -> Dict[str, object]:
     """Metrics of a batch of runs (module docstring has the exact definitions).
 
     Returns a JSON-able dict of scalars; with per_run=True also ``per_run``:
@@ -75,6 +81,10 @@ def compute_metrics(system, result: RolloutResult, ttc_cap_s: float = DEFAULT_TT
     err_star = v - float(c.v_star)
     ttc = ttc_samples(result, ttc_cap_s, closing_eps)
     has = ~np.isnan(ttc)
+    with np.errstate(invalid="ignore"):
+        low = has & (ttc <= ttc_threshold_s)
+    tet = result.dt * low.sum(axis=(1, 2))  # (B,)
+    tit = result.dt * np.where(low, ttc_threshold_s - np.nan_to_num(ttc), 0.0).sum(axis=(1, 2))
     unsafe = s < float(c.s_min)
     coll = s <= 0.0
     ks = goal_steps(result, c.goal.s, c.goal.v)
@@ -89,6 +99,9 @@ def compute_metrics(system, result: RolloutResult, ttc_cap_s: float = DEFAULT_TT
         "ttc_cap_s": float(ttc_cap_s),
         "ttc_samples": int(has.sum()),
         "ttc_sample_fraction": float(has.mean()),
+        "ttc_threshold_s": float(ttc_threshold_s),
+        "tet_s": float(tet.mean()),
+        "tit_s2": float(tit.mean()),
         "min_spacing_m": float(s.min()),
         "unsafe_samples": int(unsafe.sum()),
         "unsafe_runs": int(unsafe.any(axis=(1, 2)).sum()),

@@ -105,7 +105,8 @@ def plot_contours(nets, system, agent: int, path, n_grid: int = 81, levels: int 
         cs = ax.contourf(S, Vg, Z, levels=levels, cmap="viridis")
         fig.colorbar(cs, ax=ax)
         ax.axvspan(op.lo[0], c.s_min, color="red", alpha=0.15, label="unsafe s < s_min")
-        for box, col, lab in ((system.initial_box(agent), "white", "initial"), (system.goal_box(agent), "orange", "goal")):
+        boxes = ((system.initial_box(agent), "white", "initial"), (system.goal_box(agent), "orange", "goal"))
+        for box, col, lab in boxes:
             ax.add_patch(plt.Rectangle((box.lo[0], box.lo[1]), box.width[0], box.width[1], fill=False,
                                        ec=col, lw=1.2, ls="--", label=lab))
         ax.plot([c.s_star], [c.v_star], "r*", ms=8, label="(s*, v*)")

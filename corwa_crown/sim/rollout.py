@@ -84,12 +84,17 @@ def _as_x0(system, x0) -> torch.Tensor:
 
 
 def rollout(system, controller: Controller, leader, x0, n_steps: int = 2000, seed: int = 0,
-            v0: Optional[np.ndarray] = None) -> RolloutResult:
+            v0: Optional[np.ndarray] = None, threads: Optional[int] = 1) -> RolloutResult:
     """Simulate ``n_steps`` steps of the true platoon dynamics from x0 (B, q, 2).
 
     Leader speeds come from ``leader.speeds(n_steps, B, seed)`` unless ``v0``
     (B, n_steps+1) is given.  At step k: u_k = controller(x_k, v0_k), x_{k+1} =
     system.step(x_k, v0_k, u_k).  The controller sees states, never the future.
+
+    ``threads``: torch intra-op threads during the loop (restored afterwards;
+    None leaves them alone).  The per-step tensors are tiny (B x 16), so extra
+    threads only add synchronisation: measured on the shared 2-core machine, 1000
+    runs x 2000 steps of the nets policy took 3.2 s with 1 thread, 114 s with 2.
     """
     if n_steps < 0:
         raise ValueError(f"n_steps must be >= 0, got {n_steps}")
@@ -105,8 +110,22 @@ def rollout(system, controller: Controller, leader, x0, n_steps: int = 2000, see
     u_all = torch.empty((B, n_steps, q), dtype=torch.float64)
     states[:, 0] = x
     u_max = float(system.cfg.u_max)
+    old_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        _loop(system, controller, x, v0_t, states, u_all, u_max)
+    finally:
+        torch.set_num_threads(old_threads)
+    return RolloutResult(states.numpy(), v0, u_all.numpy(), float(system.dt), system_info(system))
+
+
+def _loop(system, controller: Controller, x: torch.Tensor, v0_t: torch.Tensor, states: torch.Tensor,
+          u_all: torch.Tensor, u_max: float) -> None:
+    """The time loop of :func:`rollout`; fills states (B, T+1, q, 2) and u_all (B, T, q) in place."""
+    B, q = x.shape[0], system.q
     with torch.no_grad():
-        for k in range(n_steps):
+        for k in range(u_all.shape[1]):
             e = v0_t[:, k]
             u = torch.as_tensor(controller(x, e)).to(torch.float64)
             if u.dim() == 3:
@@ -117,7 +136,6 @@ def rollout(system, controller: Controller, leader, x0, n_steps: int = 2000, see
             x = system.step(x, e, u)
             states[:, k + 1] = x
             u_all[:, k] = u
-    return RolloutResult(states.numpy(), v0, u_all.numpy(), float(system.dt), system_info(system))
 
 
 def sample_initial_states(system, n: int, seed: int = 0) -> torch.Tensor:
@@ -148,6 +166,27 @@ def nets_controller(system, nets) -> Controller:
     def ctrl(x: torch.Tensor, v0: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             return nets.act(system, x.to(dtype), v0.to(dtype))[..., 0].to(torch.float64)
+
+    return ctrl
+
+
+def policies_controller(system, policies) -> Controller:
+    """Per-agent policy modules pi_i(y_i), y_i = (x_i, w_i) (N, n + obs_dim) -> (N, m),
+    as a Controller (e.g. the imitation-trained nominal of ``fit_nominal_policy``).
+    Evaluated in the first policy's parameter dtype (float32 by default)."""
+    if len(policies) != system.q:
+        raise ValueError(f"need {system.q} policies (one per follower), got {len(policies)}")
+    try:
+        dtype = next(policies[0].parameters()).dtype
+    except StopIteration:
+        dtype = torch.float32
+
+    def ctrl(x: torch.Tensor, v0: torch.Tensor) -> torch.Tensor:
+        xd = x.to(dtype)
+        ws = system.observations(xd, v0.to(dtype).unsqueeze(1))
+        with torch.no_grad():
+            u = [policies[i](torch.cat([xd[:, i, :], ws[i]], dim=1))[:, 0] for i in range(system.q)]
+        return torch.stack(u, dim=1).to(torch.float64)
 
     return ctrl
 

@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .metrics import DEFAULT_TTC_CAP_S, compute_metrics, in_box_all_time
+from .metrics import DEFAULT_TTC_CAP_S, DEFAULT_TTC_THRESHOLD_S, compute_metrics, in_box_all_time
 from .rollout import Controller, RolloutResult, rollout, sample_initial_states
 
 # (column title, metrics key, format) of the markdown table
@@ -21,6 +21,7 @@ COLUMNS = [
     ("RMSE vs v* [m/s]", "tracking_rmse_vstar", "{:.4f}"),
     ("avg TTC [s]", "avg_ttc_s", "{:.2f}"),
     ("min TTC [s]", "min_ttc_s", "{:.2f}"),
+    ("TET [s/run]", "tet_s", "{:.2f}"),
     ("min spacing [m]", "min_spacing_m", "{:.2f}"),
     ("unsafe runs", "unsafe_runs", "{:d}"),
     ("collision runs", "collision_runs", "{:d}"),
@@ -51,6 +52,7 @@ def _fmt(v, fmt: str) -> str:
 
 def markdown_table(rows: List[dict], ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> str:
     """Markdown table of ``rows`` (one per controller x profile) with a footnote."""
+    ttc_threshold_s = rows[0].get("ttc_threshold_s", DEFAULT_TTC_THRESHOLD_S) if rows else DEFAULT_TTC_THRESHOLD_S
     head = ["controller", "leader", "runs"] + [c[0] for c in COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -59,8 +61,9 @@ def markdown_table(rows: List[dict], ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> st
     lines.append("")
     lines.append(f"Tracking RMSE: sqrt of the mean of (v_i - v0)^2 over runs, followers and steps (v0 = leader "
                  f"speed); avg TTC: mean of min(s_i / (v_i - v_pred), {ttc_cap_s:g} s) over samples with positive "
-                 f"closing speed; unsafe: s < s_min; collision: s <= 0; goal reached: runs ending with every follower "
-                 f"settled in the goal box.")
+                 f"closing speed; TET: time per run with TTC <= {ttc_threshold_s:g} s (summed over followers); "
+                 f"unsafe: s < s_min; collision: s <= 0; goal reached: runs ending with every follower settled in "
+                 f"the goal box.")
     return "\n".join(lines)
 
 
