@@ -241,6 +241,28 @@ def test_cli_simulate_with_cert_dir(tmp_path, capsys):
     assert _is_png(out / "rollout_certified.png") and _is_png(out / "contours_certified_agent3.png")
 
 
+def test_cli_reads_cegis_checkpoint_and_rejects_bad_args(tmp_path, capsys):
+    from corwa_crown.cli import main
+    from corwa_crown.nets import build_platoon_nets
+    s = make("platoon")
+    nets = build_platoon_nets(s)
+    with torch.no_grad():  # make the certified policy differ from the nominal law
+        for p in nets.pi[0].net.parameters():
+            p.add_(0.3)
+    (tmp_path / "cert" / "checkpoints").mkdir(parents=True)
+    torch.save({"round": 3, "nets": nets.state_dict(), "generator": torch.Generator().get_state()},
+               tmp_path / "cert" / "checkpoints" / "last.pt")
+    out = tmp_path / "o"
+    assert main(["simulate", "--cert-dir", str(tmp_path / "cert"), "--out", str(out), "--steps", "30", "--runs",
+                 "2", "--mc-runs", "0", "--no-plots", "--profiles", "random"]) == 0
+    rows = {r["controller"]: r for r in json.loads((out / "table.json").read_text())["rows"]}
+    assert rows["certified"]["tracking_rmse"] != rows["nominal"]["tracking_rmse"]  # the loaded weights are used
+    assert main(["simulate", "--steps", "0", "--out", str(out)]) == 2
+    assert "--steps must be >= 1" in capsys.readouterr().err
+    assert main(["simulate", "--cert-dir", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
 def test_extended_ttc_exposure():
     s1 = make("platoon", n_followers=1)
     s = np.array([20.0, 4.0, 2.0, 6.0, 1.0])

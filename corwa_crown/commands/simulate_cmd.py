@@ -7,9 +7,10 @@ policy starts as the clipped nominal law; --fresh-nets) and ``imitation`` (small
 MLP policies fitted to the nominal law, the paper's "Original" analogue;
 --imitation) when asked.
 
-A certificate directory must hold ``nets.pt``: a torch state_dict of the
-CertificateNets built by ``build_platoon_nets`` (or a dict holding it under
-"nets" or "state_dict"); an optional ``config.yaml`` (configs/platoon.yaml
+A certificate directory must hold ``nets.pt`` or ``checkpoints/last.pt`` (the
+CEGIS checkpoint): a torch state_dict of the CertificateNets built by
+``build_platoon_nets``, or a dict holding it under "nets" or "state_dict"; an
+optional ``config.yaml`` / ``platoon.yaml`` / ``setup.yaml`` (configs/platoon.yaml
 format) in it takes precedence over --config.
 
 Writes to --out: table.md, table.json (rows + Monte Carlo checks + settings),
@@ -25,8 +26,9 @@ from pathlib import Path
 
 from . import register
 
-CERT_WEIGHTS = ("nets.pt",)
-CERT_CONFIG = ("config.yaml", "platoon.yaml")
+# looked for in this order; checkpoints/last.pt is what corwa_crown.train.cegis writes
+CERT_WEIGHTS = ("nets.pt", "checkpoints/last.pt")
+CERT_CONFIG = ("config.yaml", "platoon.yaml", "setup.yaml")
 
 
 class SimulateError(RuntimeError):
@@ -34,7 +36,8 @@ class SimulateError(RuntimeError):
 
 
 def _add(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--cert-dir", default=None, help="certificate directory with nets.pt (+ optional config.yaml)")
+    p.add_argument("--cert-dir", default=None,
+                   help="certificate directory with nets.pt or checkpoints/last.pt (+ optional config.yaml)")
     p.add_argument("--config", default=None,
                    help="platoon YAML (default: configs/platoon.yaml if present, else built-in defaults)")
     p.add_argument("--out", default="corwa_sim", help="output folder (default corwa_sim)")
@@ -84,9 +87,10 @@ def load_cert_nets(cert_dir, system, nets_cfg):
         sd = torch.load(wpath, map_location="cpu", weights_only=True)
     except Exception as e:  # corrupt / not a torch file: say which file
         raise SimulateError(f"{wpath}: cannot be read as torch weights ({type(e).__name__}: {e})") from e
-    if isinstance(sd, dict) and ("nets" in sd or "state_dict" in sd) and not any(
-            isinstance(v, torch.Tensor) for v in sd.values()):
-        sd = sd.get("nets", sd.get("state_dict"))
+    for key in ("nets", "state_dict"):  # a checkpoint wrapping the nets' state_dict
+        if isinstance(sd, dict) and isinstance(sd.get(key), dict):
+            sd = sd[key]
+            break
     if not isinstance(sd, dict):
         raise SimulateError(f"{wpath}: expected a state_dict (dict of tensors), got {type(sd).__name__}")
     nets = build_platoon_nets(system, nets_cfg)
