@@ -40,10 +40,11 @@ class BabConfig:
     relative_widths: bool = False  # widths for "widest"/aspect guard: relative to the case box or absolute
     method: str = "crown"          # bound method for the float32 search (see CrownBounder.bound)
     max_frontier: int = 200_000    # beyond this many open boxes the search turns depth-first
-    attack_every: int = 8          # PGD on the worst open boxes every this many batches
-    attack_boxes: int = 64
+    attack_every: int = 2          # sample + PGD in the open boxes every this many batches
+    attack_boxes: int = 512        # at most this many boxes per attack (lowest bounds first)
+    attack_samples: int = 16384    # uniform samples per attack, spread over its boxes
     attack_steps: int = 20
-    attack_restarts: int = 4
+    attack_restarts: int = 4       # PGD starts per box (its best samples)
     aspect_guard: float = 16.0     # smart rule: split the relatively widest dim once it is this much wider
     min_width: float = 1e-7        # boxes narrower than this in every dimension are not split
     confirm_float64: bool = True   # re-bound provisionally certified boxes in float64
@@ -105,11 +106,28 @@ class CaseSearch:
         self.cex.extend(found)
         return bool(found)
 
-    def attack(self, lo: torch.Tensor, hi: torch.Tensor, steps: int, restarts: int) -> bool:
-        x, _ = pgd_minimize(self.objective32, lo, hi, steps=steps, restarts=restarts,
-                            seed=int(torch.randint(0, 2**31 - 1, (1,), generator=self._gen)),
-                            early_stop_below=0.0)
-        return self._try_candidates(x)
+    def attack(self, lo: torch.Tensor, hi: torch.Tensor) -> bool:
+        """Uniform samples in each box (N, n), then PGD from the best few per box.
+
+        Violations confined to tiny regions are found by dense sampling far more
+        often than by a few gradient restarts; over a long search the open boxes
+        accumulate many samples where the bounds are still undecided.
+        """
+        cfg = self.cfg
+        N, n = lo.shape
+        R = max(2, cfg.attack_samples // max(1, N))
+        u = torch.rand((N, R, n), generator=self._gen, dtype=lo.dtype)
+        x = lo.unsqueeze(1) + u * (hi - lo).unsqueeze(1)
+        with torch.no_grad():
+            f = self.objective32(x.reshape(-1, n)).view(N, R)
+        k = min(cfg.attack_restarts, R)
+        idx = f.topk(k, dim=1, largest=False).indices
+        starts = torch.gather(x, 1, idx.unsqueeze(2).expand(N, k, n))
+        if self._try_candidates(starts.reshape(-1, n)):
+            return True
+        xb, _ = pgd_minimize(self.objective32, lo, hi, steps=cfg.attack_steps, starts=starts,
+                             early_stop_below=0.0)
+        return self._try_candidates(xb)
 
     # -- bounding ------------------------------------------------------------
     def _bound(self, bounder, lo, hi, dtype, need_A):
@@ -190,6 +208,15 @@ class CaseSearch:
         strict = Frontier(max_boxes=cfg.max_frontier)   # float64-only boxes
         self._pending: List[tuple] = []                  # provisionally certified (float32)
         sink = self._pending if cfg.confirm_float64 else None
+        try:
+            return self._search(lo0, hi0, main, strict, sink)
+        except NotImplementedError as exc:
+            # the bounder refuses (e.g. a denominator interval containing 0): nothing is
+            # claimed for the open boxes
+            return self._outcome(UNKNOWN, f"bound refused: {exc}")
+
+    def _search(self, lo0, hi0, main: Frontier, strict: Frontier, sink) -> CaseOutcome:
+        cfg = self.cfg
         vol0 = torch.ones(1, dtype=torch.float64)
         if self._classify(lo0, hi0, vol0, self.b32, torch.float32, main, sink):
             return self._outcome(SAT)
@@ -250,7 +277,7 @@ class CaseSearch:
         lo, hi, vol = box["lo"], box["hi"], box["vol"]
         if self._batches % cfg.attack_every == 0:
             worst = torch.argsort(box["val"])[: cfg.attack_boxes]
-            if self.attack(lo[worst].float(), hi[worst].float(), cfg.attack_steps, cfg.attack_restarts):
+            if self.attack(lo[worst].float(), hi[worst].float()):
                 return True
         splittable = (hi - lo).max(dim=1).values > cfg.min_width
         if not bool(splittable.all()):
