@@ -396,6 +396,9 @@ class ClipBoundMixin:
 
     def _limits(self) -> Tuple[Optional[float], Optional[float]]:
         lo, hi = self.clip_min, self.clip_max
+        seen = getattr(self, "_seen_limits", None)
+        if seen is not None:
+            return seen
         if len(self.inputs) > 1 and getattr(self.inputs[1], "value", None) is not None:
             lo = float(self.inputs[1].value)
         if len(self.inputs) > 2 and getattr(self.inputs[2], "value", None) is not None:
@@ -403,6 +406,16 @@ class ClipBoundMixin:
         return lo, hi
 
     def forward(self, x, *limits):
+        # Limits that reach us as inputs (e.g. through a Cast of a constant) have no
+        # ``value`` attribute; the values passed here are the ones the graph computes,
+        # and every compute_bounds runs forward first, so the relaxation uses them.
+        if limits:
+            lo = limits[0] if len(limits) > 0 else None
+            hi = limits[1] if len(limits) > 1 else None
+            self._seen_limits = (None if lo is None or (isinstance(lo, torch.Tensor) and lo.numel() == 0)
+                                 else float(lo),
+                                 None if hi is None or (isinstance(hi, torch.Tensor) and hi.numel() == 0)
+                                 else float(hi))
         lo, hi = self._limits()
         return torch.clamp(x, min=lo, max=hi)
 
