@@ -166,3 +166,40 @@ def set_couplings(source: SourceCertificate, lam_diag: float, lam_off: float, mu
                              np.full(q, float(c_hat)), dict(source.verdicts), list(source.net_keys),
                              nets=source.nets, kinds=tuple(source.kinds), origin=source.origin,
                              source_seconds=source.source_seconds, info=dict(source.info))
+
+
+def load_source(cert_dir) -> SourceCertificate:
+    """A :class:`SourceCertificate` from a certificate directory written by
+    ``corwa_crown.certify`` (config.yaml, train.yaml, nets.pt, report.json).
+
+    Coefficients are re-frozen from the weights exactly as the verified modules
+    were (``freeze_coefficients``) and compared with report.json's
+    checks.coefficients; verdicts come from report.json's queries.  Errors name
+    the file and the field."""
+    from pathlib import Path
+
+    from ..certify import load_certificate
+
+    d = Path(cert_dir)
+    cert = load_certificate(d)
+    rep, where = cert.report, d / "report.json"
+    queries = rep.get("queries")
+    if not isinstance(queries, list):
+        raise ValueError(f"{where}: field 'queries' must be a list of per-query records")
+    verdicts = {}
+    for n, qr in enumerate(queries):
+        if not isinstance(qr, dict) or "name" not in qr or "verdict" not in qr:
+            raise ValueError(f"{where}: queries[{n}] needs 'name' and 'verdict'")
+        verdicts[str(qr["name"])] = str(qr["verdict"])
+    src = source_from_nets(cert.system, cert.nets, verdicts, cert.config.certificate, origin=str(d),
+                           source_seconds=(rep.get("times") or {}).get("total_s"))
+    co = ((rep.get("checks") or {}).get("coefficients")) or {}
+    for key, mine in (("Lambda", src.Lambda), ("Upsilon", src.Upsilon), ("delta", src.delta), ("b", src.b),
+                      ("c", src.c_hat)):
+        if key in co:
+            theirs = np.asarray(co[key], dtype=np.float64)
+            if theirs.shape != mine.shape or not np.allclose(theirs, mine, rtol=1e-12, atol=1e-15):
+                raise ValueError(f"{where}: checks.coefficients.{key} does not match the coefficients frozen "
+                                 f"from nets.pt ({theirs.tolist()} vs {mine.tolist()})")
+    src.info.update(report_ok=rep.get("ok"), report_all_unsat=rep.get("all_unsat"))
+    return src

@@ -1,0 +1,61 @@
+"""``corwa reuse CERT_DIR --agents N --out DIR``: certify an N-follower platoon by
+reusing a verified certificate directory (corwa_crown.reuse, the paper's RedVer).
+
+Writes DIR/report.json (mapping summary, checks, verdict 'certified' or
+'refused' with reasons, seconds, peak memory) and DIR/mapping.npy.  Exit code 0
+if certified, 1 if refused, 2 for unusable input (message names the file).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import register
+
+
+def _add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("cert_dir", help="certificate directory written by corwa certify (config.yaml, nets.pt, report.json)")
+    p.add_argument("--agents", type=int, required=True, help="number of followers N of the target platoon")
+    p.add_argument("--out", required=True, help="output directory for report.json")
+    p.add_argument("--topology", choices=("chain", "ring"), default="chain",
+                   help="target graph: predecessor chain behind the leader (default) or a ring road")
+    p.add_argument("--trace-memory", action="store_true",
+                   help="also report the tracemalloc peak of the reuse step (slower)")
+
+
+def _run(args) -> int:
+    from ..reuse import PlatoonTarget, load_source, reuse_certificate
+    from ..systems.platoon import PlatoonSystem
+    import dataclasses
+
+    d = Path(args.cert_dir)
+    if not d.is_dir():
+        print(f"corwa reuse: error: {d}: not a directory", file=sys.stderr)
+        return 2
+    if args.agents < 1:
+        print(f"corwa reuse: error: --agents must be >= 1, got {args.agents}", file=sys.stderr)
+        return 2
+    try:
+        src = load_source(d)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"corwa reuse: error: {e}", file=sys.stderr)
+        return 2
+    if args.topology == "ring":
+        if not isinstance(src.system, PlatoonSystem):
+            print("corwa reuse: error: --topology ring needs a platoon certificate", file=sys.stderr)
+            return 2
+        target = PlatoonTarget(dataclasses.replace(src.system.cfg, n_followers=args.agents), topology="ring")
+        rep = reuse_certificate(src, target=target, trace_memory=args.trace_memory)
+    else:
+        rep = reuse_certificate(src, n_agents=args.agents, trace_memory=args.trace_memory)
+    path = rep.write(args.out)
+    print(json.dumps({"verdict": rep.verdict, "n_agents": rep.n_agents, "mapping": rep.mapping["counts"],
+                      "seconds": round(rep.seconds.get("total", 0.0), 4), "report": str(path)}))
+    for r in rep.reasons:
+        print(f"refused: {r}")
+    return 0 if rep.certified else 1
+
+
+register("reuse", "certify an N-agent platoon by reusing a verified certificate (RedVer)", _add_args, _run)
