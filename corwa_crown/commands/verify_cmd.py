@@ -33,7 +33,9 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=116.0, help="seconds, start-up included (default 116)")
     p.add_argument("--result-file", default=None,
                    help="write the VNN-COMP result (verdict line, counterexample for sat) here")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on 2 shared cores, 2 threads were up to 9x "
+                        "slower than 1 when the other core was busy; see README)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verify_options(p)
 
