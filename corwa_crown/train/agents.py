@@ -1,0 +1,115 @@
+"""Which parameters belong to which certified agent, and freezing them.
+
+Agent i owns V_i, h_i, pi_i, row i of Lambda and Upsilon (diagonal entry and the
+off-diagonal entries of edges (i, j)) and delta_i.  With a lower-triangular
+graph, agent i's conditions depend only on the parameters of i and of the agents
+it reads (and, through the levels c = (-Lambda)^-1 delta, on the rows of those
+agents' predecessors); :func:`condition_fingerprint` hashes exactly the numbers a
+frozen condition module uses, so a stored proof is reused only when it is still
+about the same function.
+"""
+from __future__ import annotations
+
+import hashlib
+from typing import Dict, List, Set
+
+import numpy as np
+import torch
+
+from ..certificate.conditions import Condition
+
+
+def depends_on(system, i: int) -> List[int]:
+    """Certified agents whose nets appear in agent i's conditions: i and its
+    certified neighbours."""
+    return [i] + [nb.index for nb in system.neighbours(i) if not nb.exogenous]
+
+
+def _edge_mask(cm, i: int) -> torch.Tensor:
+    return torch.tensor([r == i for r, _ in cm.edges], dtype=torch.bool)
+
+
+class AgentFreezer:
+    """Keeps the parameters of frozen agents fixed: restore() after each optimiser
+    step writes the stored values back (robust against Adam's momentum, which
+    moves parameters even with zero gradient)."""
+
+    def __init__(self, nets) -> None:
+        self.nets = nets
+        self.frozen: Set[int] = set()
+        self._saved: Dict[int, dict] = {}
+
+    def _coupling_state(self, i: int) -> dict:
+        n = self.nets
+        out = {"delta": n.delta.param.detach()[i].clone()}
+        for key in ("Lambda", "Upsilon"):
+            cm = getattr(n, key)
+            out[key + "_diag"] = cm.diag_param.detach()[i].clone()
+            m = _edge_mask(cm, i)
+            out[key + "_off"] = cm.off_param.detach()[m].clone()
+        return out
+
+    def freeze(self, i: int) -> None:
+        if i in self.frozen:
+            return
+        n = self.nets
+        self._saved[i] = {
+            "nets": {k: {p: t.detach().clone() for p, t in getattr(n, k)[i].state_dict().items()}
+                     for k in ("V", "h", "pi")},
+            "coupling": self._coupling_state(i),
+        }
+        self.frozen.add(i)
+
+    @torch.no_grad()
+    def restore(self) -> None:
+        n = self.nets
+        for i in self.frozen:
+            s = self._saved[i]
+            for k in ("V", "h", "pi"):
+                getattr(n, k)[i].load_state_dict(s["nets"][k])
+            c = s["coupling"]
+            n.delta.param[i] = c["delta"]
+            for key in ("Lambda", "Upsilon"):
+                cm = getattr(n, key)
+                cm.diag_param[i] = c[key + "_diag"]
+                m = _edge_mask(cm, i)
+                if m.any():
+                    cm.off_param[m] = c[key + "_off"]
+
+    def trainable_conditions(self, conditions: List[Condition], system) -> List[Condition]:
+        """Conditions some non-frozen agent's parameters can change."""
+        return [c for c in conditions if not set(depends_on(system, c.agent)) <= self.frozen]
+
+    def state_dict(self) -> dict:
+        return {"frozen": sorted(self.frozen), "saved": self._saved}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.frozen = set(int(i) for i in state["frozen"])
+        self._saved = state["saved"]
+
+
+def condition_fingerprint(cond: Condition, system) -> str:
+    """sha1 over every number the frozen module ``cond`` computes with: the nets of
+    the agents it reads, its coupling rows, delta_i, the levels b, c of those
+    agents, the margins and the guard flag."""
+    mod = cond.module
+    h = hashlib.sha1()
+    h.update(f"{cond.name}|{cond.kind}|{mod.guard}|{sorted(vars(mod.margins).items())}".encode())
+    deps = depends_on(system, cond.agent)
+    for j in deps:
+        for k in ("V", "h", "pi"):
+            for name, t in sorted(getattr(mod, k)[str(j)].state_dict().items()):
+                h.update(name.encode())
+                h.update(t.detach().cpu().double().numpy().tobytes())
+    C = mod.coeffs.get()
+    arr = lambda v: np.asarray(v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
+    i = cond.agent
+    for key in ("Lambda", "Upsilon"):
+        h.update(arr(C[key])[i].tobytes())
+    h.update(arr(C["delta"])[i:i + 1].tobytes())
+    for key in ("b", "c"):
+        h.update(arr(C[key])[deps].tobytes())
+    for lo, hi in cond.boxes:
+        h.update(np.asarray(lo, dtype=np.float64).tobytes())
+        h.update(np.asarray(hi, dtype=np.float64).tobytes())
+    return h.hexdigest()

@@ -1,0 +1,342 @@
+"""Counterexample-guided training and verification (CEGIS) of a certificate.
+
+One round:
+ 1. train (<= ``epochs`` passes over the uniform samples, plus a batch of the
+    counterexample buffer per step) on the conditions of non-frozen agents;
+ 2. for every condition without a still-valid proof (cheap queries first):
+    falsify by sampling + PGD on the frozen module; if that finds y <= 0, the
+    worst points go to the buffer; otherwise run the verifier under the
+    per-query timeout; its counterexamples go to the buffer too;
+ 3. freeze agents whose conditions (and whose neighbours) are all proven
+    (``freeze_certified``), save a checkpoint.
+Stops when every condition is ``unsat`` or the round / time budget ends.
+Proofs are cached by :func:`agents.condition_fingerprint`, so a proof is only
+reused for exactly the function it was made for.  Re-running with the same
+``out`` directory resumes from the last checkpoint.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+
+from ..certificate.conditions import CertificateConfig, Condition, build_conditions, condition_spec
+from ..nets.factory import local_box
+from .agents import AgentFreezer, condition_fingerprint
+from .config import TrainConfig
+from .data import ConditionData, CounterexampleBuffer
+from .losses import total_loss
+
+CHECKPOINT_DIR = "checkpoints"
+
+
+@dataclass
+class QueryRecord:
+    """Outcome of one query in one round.  source: 'attack' (falsified by our own
+    sampling / PGD, no verifier call), 'verify', or 'cached' (an earlier proof of
+    the identical function)."""
+
+    name: str
+    agent: int
+    kind: str
+    verdict: str
+    seconds: float
+    boxes: int
+    certified_fraction: float
+    round: int
+    source: str
+    fingerprint: str
+    n_counterexamples: int = 0
+    message: str = ""
+
+
+@dataclass
+class CegisResult:
+    records: Dict[str, QueryRecord]
+    rounds: int
+    all_unsat: bool
+    history: List[dict] = field(default_factory=list)
+    train_seconds: float = 0.0
+    verify_seconds: float = 0.0
+    seconds: float = 0.0
+    resumed_from: Optional[int] = None
+
+
+def query_cost(cond: Condition) -> tuple:
+    """Sort key: few inputs and few boxes first (cheap proofs / quick falsification)."""
+    return (cond.n_in, len(cond.boxes), cond.n_out, cond.agent)
+
+
+def attack(cond: Condition, cfg: TrainConfig, seed: int = 0) -> torch.Tensor:
+    """Points (k, n_in) where the frozen condition fails (min output <= 0), the
+    worst first (at most cfg.cex_per_query); empty if none found."""
+    from ..verify.attack import pgd_minimize
+
+    g = torch.Generator().manual_seed(seed)
+
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        return cond.module(x).min(dim=1).values
+
+    los, his, starts, bad_x, bad_f = [], [], [], [], []
+    R = int(cfg.attack_restarts)
+    for lo, hi in cond.boxes:
+        lo_t = torch.as_tensor(lo, dtype=torch.float32)
+        hi_t = torch.as_tensor(hi, dtype=torch.float32)
+        x = lo_t + torch.rand((cfg.attack_samples, lo_t.numel()), generator=g) * (hi_t - lo_t)
+        with torch.no_grad():
+            f = fn(x)
+        idx = torch.topk(f, min(R, f.numel()), largest=False).indices
+        starts.append(x[idx])
+        bad = f <= 0
+        bad_x.append(x[bad])
+        bad_f.append(f[bad])
+        los.append(lo_t)
+        his.append(hi_t)
+    lo_b, hi_b = torch.stack(los), torch.stack(his)
+    st = torch.stack([s if s.shape[0] == R else s[torch.arange(R) % s.shape[0]] for s in starts])
+    xs, fs = pgd_minimize(fn, lo_b, hi_b, steps=cfg.attack_steps, restarts=R, seed=seed, starts=st)
+    keep = fs <= 0
+    bad_x.append(xs[keep].detach())
+    bad_f.append(fs[keep].detach())
+    X, F = torch.cat(bad_x), torch.cat(bad_f)
+    if X.shape[0] == 0:
+        return X
+    order = torch.argsort(F)[: max(1, cfg.cex_per_query)]
+    return X[order]
+
+
+class Cegis:
+    """The loop for one (system, nets, certificate config, train config).
+
+    out: directory for checkpoints (None: no checkpoints, no resume)."""
+
+    def __init__(self, system, nets, cert: CertificateConfig, cfg: TrainConfig,
+                 out: Optional[Path] = None, verify_config=None,
+                 log: Optional[Callable[[str], None]] = None) -> None:
+        self.system, self.nets, self.cert, self.cfg = system, nets, cert, cfg
+        self.out = Path(out) if out is not None else None
+        self.verify_config = verify_config
+        self.log = log or (lambda s: None)
+        torch.manual_seed(cfg.seed)
+        self.live = build_conditions(system, nets, cert, live=True)
+        self.data = ConditionData(self.live, cfg.n_samples, cfg.val_fraction, cfg.seed)
+        self.buffer = CounterexampleBuffer(cfg.cex_variants, cfg.cex_sigma, cfg.buffer_cap, cfg.seed + 1)
+        self.freezer = AgentFreezer(nets)
+        self.params = [p for p in nets.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.round = 0
+        self.records: Dict[str, QueryRecord] = {}
+        self.proofs: Dict[str, QueryRecord] = {}   # fingerprint -> unsat record
+        self.history: List[dict] = []
+        self.train_seconds = 0.0
+        self.verify_seconds = 0.0
+        self.gen = torch.Generator().manual_seed(cfg.seed + 2)
+        self.resumed_from: Optional[int] = None
+
+    # -- checkpoints -------------------------------------------------------------
+    def checkpoint_path(self) -> Optional[Path]:
+        return None if self.out is None else self.out / CHECKPOINT_DIR / "last.pt"
+
+    def save(self) -> None:
+        if self.out is None:
+            return
+        d = self.out / CHECKPOINT_DIR
+        d.mkdir(parents=True, exist_ok=True)
+        state = {"round": self.round, "nets": self.nets.state_dict(), "optimizer": self.opt.state_dict(),
+                 "buffer": self.buffer.state_dict(), "freezer": self.freezer.state_dict(),
+                 "records": {k: asdict(v) for k, v in self.records.items()},
+                 "proofs": {k: asdict(v) for k, v in self.proofs.items()}, "history": self.history,
+                 "train_seconds": self.train_seconds, "verify_seconds": self.verify_seconds,
+                 "generator": self.gen.get_state()}
+        tmp = d / f"round_{self.round:03d}.pt"
+        torch.save(state, tmp)
+        # last.pt written via a temporary name so a crash never leaves it torn
+        part = d / "last.pt.part"
+        torch.save(state, part)
+        part.replace(d / "last.pt")
+
+    def try_resume(self) -> bool:
+        p = self.checkpoint_path()
+        if p is None or not p.is_file():
+            return False
+        state = torch.load(p, weights_only=False)
+        self.nets.load_state_dict(state["nets"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.freezer.load_state_dict(state["freezer"])
+        self.records = {k: QueryRecord(**v) for k, v in state["records"].items()}
+        self.proofs = {k: QueryRecord(**v) for k, v in state["proofs"].items()}
+        self.history = list(state["history"])
+        self.train_seconds = float(state["train_seconds"])
+        self.verify_seconds = float(state["verify_seconds"])
+        self.gen.set_state(state["generator"])
+        self.round = int(state["round"])
+        self.resumed_from = self.round
+        self.log(f"resumed from {p} (round {self.round})")
+        return True
+
+    # -- training ----------------------------------------------------------------
+    def _violations(self, conds: List[Condition]) -> int:
+        """Validation + buffer points with y < margin / 2 (early-stop test)."""
+        n = 0
+        with torch.no_grad():
+            for c in conds:
+                m = 0.5 * self.cfg.loss.margin(c.kind)
+                for z in (self.data.val.get(c.name), self.buffer.get(c.name)):
+                    if z is not None and z.shape[0]:
+                        n += int((c(z).min(dim=1).values < m).sum())
+        return n
+
+    def train_round(self) -> dict:
+        cfg = self.cfg
+        conds = self.freezer.trainable_conditions(self.live, self.system)
+        lr = cfg.lr * cfg.lr_decay ** self.round
+        for gparam in self.opt.param_groups:
+            gparam["lr"] = lr
+        info = {"epochs": 0, "lr": lr, "loss": None, "val_violations": None}
+        if not conds:
+            return info
+        agents = sorted({c.agent for c in conds})
+        boxes = {i: local_box(self.system, i) for i in agents}
+        n = min(int(self.data.train[c.name].shape[0]) for c in conds)
+        B = min(cfg.batch_size, n)
+        steps = max(1, n // B)
+        bar = _bar(range(cfg.epochs), cfg.progress, f"round {self.round + 1} train")
+        for ep in bar:
+            perms = {c.name: torch.randperm(int(self.data.train[c.name].shape[0]), generator=self.gen)
+                     for c in conds}
+            tot = 0.0
+            for s in range(steps):
+                batches = {c.name: self.data.train[c.name][perms[c.name][s * B:(s + 1) * B]] for c in conds}
+                cex = {}
+                for c in conds:
+                    pts = self.buffer.get(c.name)
+                    if pts is not None and pts.shape[0]:
+                        k = torch.randint(0, pts.shape[0], (min(cfg.buffer_batch, pts.shape[0]),),
+                                          generator=self.gen)
+                        cex[c.name] = pts[k]
+                ctrl = {i: boxes[i].sample(B, self.gen) for i in agents}
+                loss, parts = total_loss(conds, batches, cfg.loss, cex, self.system, self.nets, ctrl)
+                self.opt.zero_grad()
+                if loss.requires_grad:
+                    loss.backward()
+                    self.opt.step()
+                self.freezer.restore()
+                tot += parts["total"]
+            info["epochs"] = ep + 1
+            info["loss"] = tot / steps
+            if cfg.early_stop or ep == cfg.epochs - 1:
+                nv = self._violations(conds)
+                info["val_violations"] = nv
+                if hasattr(bar, "set_postfix"):
+                    bar.set_postfix(loss=f"{info['loss']:.4g}", viol=nv)
+                if cfg.early_stop and nv == 0:
+                    break
+        if hasattr(bar, "close"):
+            bar.close()
+        return info
+
+    # -- verification ----------------------------------------------------------------
+    def verify_condition(self, cond: Condition, timeout: float, allow_attack: bool = True) -> QueryRecord:
+        """Verdict for one frozen condition (cached proof, own attack, or verifier)."""
+        fp = condition_fingerprint(cond, self.system)
+        if fp in self.proofs:
+            r = self.proofs[fp]
+            return QueryRecord(**{**asdict(r), "source": "cached"})
+        t0 = time.monotonic()
+        if allow_attack:
+            bad = attack(cond, self.cfg, seed=self.cfg.seed + self.round)
+            if bad.shape[0]:
+                self.buffer.add(cond, bad)
+                return QueryRecord(cond.name, cond.agent, cond.kind, "sat", time.monotonic() - t0, 0, 0.0,
+                                   self.round, "attack", fp, int(bad.shape[0]), "falsified by sampling/PGD")
+        from ..verify.api import verify
+
+        res = verify(cond.module, condition_spec(cond), timeout=max(1.0, timeout), config=self.verify_config)
+        ncex = 0
+        if res.counterexamples:
+            xs = torch.as_tensor(np.stack([np.asarray(c.x, dtype=np.float64) for c in res.counterexamples]),
+                                 dtype=torch.float32)
+            self.buffer.add(cond, xs[: max(1, self.cfg.cex_per_query)])
+            ncex = int(xs.shape[0])
+        rec = QueryRecord(cond.name, cond.agent, cond.kind, res.verdict, float(res.time_s), int(res.boxes),
+                          float(res.certified_fraction), self.round, "verify", fp, ncex, res.message)
+        if res.verdict == "unsat":
+            self.proofs[fp] = rec
+        return rec
+
+    def verify_all(self, timeout: float, deadline: Optional[float] = None,
+                   allow_attack: bool = True) -> Dict[str, QueryRecord]:
+        frozen = build_conditions(self.system, self.nets, self.cert, live=False)
+        out: Dict[str, QueryRecord] = {}
+        t0 = time.monotonic()
+        for c in _bar(sorted(frozen, key=query_cost), self.cfg.progress, f"round {self.round + 1} verify"):
+            left = timeout if deadline is None else min(timeout, deadline - time.monotonic())
+            if left <= 0 and condition_fingerprint(c, self.system) not in self.proofs:
+                out[c.name] = QueryRecord(c.name, c.agent, c.kind, "timeout", 0.0, 0, 0.0, self.round, "skipped",
+                                          condition_fingerprint(c, self.system), 0, "time budget exhausted")
+                continue
+            out[c.name] = self.verify_condition(c, left, allow_attack)
+        self.verify_seconds += time.monotonic() - t0
+        order = [c.name for c in frozen]
+        return {k: out[k] for k in order}
+
+    def update_freeze(self) -> None:
+        if not self.cfg.freeze_certified:
+            return
+        changed = True
+        while changed:
+            changed = False
+            for i in range(self.system.q):
+                if i in self.freezer.frozen:
+                    continue
+                mine = [r for r in self.records.values() if r.agent == i]
+                nbrs = [nb.index for nb in self.system.neighbours(i) if not nb.exogenous]
+                if mine and all(r.verdict == "unsat" for r in mine) and all(j in self.freezer.frozen for j in nbrs):
+                    self.freezer.freeze(i)
+                    self.log(f"agent {i + 1} certified: frozen")
+                    changed = True
+
+    # -- the loop ----------------------------------------------------------------------
+    def run(self, resume: bool = True) -> CegisResult:
+        cfg = self.cfg
+        t_start = time.monotonic()
+        torch.set_num_threads(int(cfg.threads))
+        if resume:
+            self.try_resume()
+        spent_before = self.train_seconds + self.verify_seconds
+        deadline = t_start + max(0.0, cfg.time_budget - spent_before)
+        done = bool(self.records) and all(r.verdict == "unsat" for r in self.records.values())
+        while not done and self.round < cfg.max_rounds and time.monotonic() < deadline:
+            t0 = time.monotonic()
+            info = self.train_round()
+            self.train_seconds += time.monotonic() - t0
+            self.records = self.verify_all(cfg.verify_timeout, deadline)
+            verdicts = {k: r.verdict for k, r in self.records.items()}
+            self.round += 1
+            self.update_freeze()
+            n_ok = sum(v == "unsat" for v in verdicts.values())
+            self.history.append({"round": self.round, **info, "unsat": n_ok, "total": len(verdicts),
+                                 "buffer": len(self.buffer), "frozen": sorted(self.freezer.frozen),
+                                 "failed": sorted(k for k, v in verdicts.items() if v != "unsat"),
+                                 "seconds": time.monotonic() - t0})
+            self.log(f"round {self.round}: {n_ok}/{len(verdicts)} unsat, buffer {len(self.buffer)}, "
+                     f"failing {self.history[-1]['failed']}")
+            self.save()
+            done = n_ok == len(verdicts)
+        return CegisResult(dict(self.records), self.round, bool(self.records) and done, self.history,
+                           self.train_seconds, self.verify_seconds, time.monotonic() - t_start, self.resumed_from)
+
+
+def _bar(it, enabled: bool, desc: str):
+    if not enabled:
+        return it
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        return it
+    return tqdm(it, desc=desc, leave=False)
