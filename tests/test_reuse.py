@@ -131,7 +131,7 @@ def test_refuse_source_query_not_unsat():
     src = _source(verdicts=v)
     rep = reuse_certificate(src, n_agents=10)
     assert rep.verdict == "refused"
-    assert any("barrier_3: 'unknown'" in r for r in rep.reasons), rep.reasons
+    assert any("barrier_3: 'unknown'" in r and "(8 in all)" in r for r in rep.reasons), rep.reasons
     # a 2-follower target never uses follower 3, so its proofs suffice
     assert reuse_certificate(src, n_agents=2).certified
 

@@ -125,7 +125,7 @@ def check_hurwitz(M: sp.csr_matrix, metzler: Optional[bool] = None) -> Dict[str,
     try:
         p = splu(sp.csc_matrix(M)).solve(-np.ones(N))
     except RuntimeError as e:  # exactly singular factor
-        out.update(hurwitz=False, message=f"sparse LU failed: {e} (M is singular, so not Hurwitz)")
+        out.update(hurwitz=False, message=f"sparse LU failed: {e} (a zero pivot: M is singular or numerically singular; no certificate)")
         return out
     if not np.all(np.isfinite(p)):
         out.update(hurwitz=False, message="solve of M p = -1 gave non-finite entries (singular or ill-conditioned)")

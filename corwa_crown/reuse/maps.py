@@ -201,14 +201,19 @@ class _Grouper:
 
     def __init__(self) -> None:
         self.groups: Dict[str, List[int]] = {}
+        self.totals: Dict[str, int] = {}
 
-    def add(self, k: int, msg: str) -> None:
-        self.groups.setdefault(msg, []).append(k)
+    def add(self, ks: Sequence[int], msg: str, total: Optional[int] = None) -> None:
+        """Record ``msg`` for target agents ``ks`` (the first few are named);
+        ``total``: how many agents it applies to in all (default len(ks))."""
+        self.groups.setdefault(msg, []).extend(int(k) for k in ks[:5])
+        self.totals[msg] = self.totals.get(msg, 0) + (len(ks) if total is None else int(total))
 
     def lines(self, limit: int = 20) -> List[str]:
         out = []
         for msg, ks in list(self.groups.items())[:limit]:
-            who = ", ".join(str(k + 1) for k in ks[:5]) + (f", ... ({len(ks)} in all)" if len(ks) > 5 else "")
+            n = self.totals[msg]
+            who = ", ".join(str(k + 1) for k in ks[:5]) + (f", ... ({n} in all)" if n > len(ks[:5]) else "")
             out.append(f"target follower(s) {who}: {msg}")
         if len(self.groups) > limit:
             out.append(f"... and {len(self.groups) - limit} more distinct reasons")
@@ -261,8 +266,9 @@ def find_map(source: SourceCertificate, target: InterconnectedSystem,
     bad = _Grouper()
     for c, k in enumerate(reps):
         if cand_mask[c] == 0:
-            for kk in np.flatnonzero(cls_idx == c)[:1000]:
-                bad.add(int(kk), "no verified source agent with the same local structure (" + " | ".join(why[c]) + ")")
+            members = np.flatnonzero(cls_idx == c)
+            bad.add(members[:5].tolist(), "no verified source agent with the same local structure (" + " | ".join(why[c]) + ")",
+                    total=members.size)
     if bad.groups:
         res.reasons = bad.lines()
         return res
@@ -287,8 +293,8 @@ def find_map(source: SourceCertificate, target: InterconnectedSystem,
             succs[p].append((k, s))
     empty = _arc_consistency(D, preds, succs, compat)
     if empty:
-        for k in empty[:1000]:
-            bad.add(k, _rule4_reason(k, source, src, tgt, cand_mask[cls_idx[k]], cand_mask, cls_idx, preds, compat))
+        for k in empty:
+            bad.add([k], _rule4_reason(k, source, src, tgt, cand_mask[cls_idx[k]], cand_mask, cls_idx, preds, compat))
         res.reasons = bad.lines()
         return res
     phi = _assign(D, preds, succs, compat, q)

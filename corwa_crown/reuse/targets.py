@@ -109,6 +109,15 @@ class PlatoonTarget(PlatoonSystem):
         s, v = x[:, 0:1], x[:, 1:2]
         return torch.cat([s + T * (w[:, 0:1] - v), v + T * u], dim=1)
 
+    def clip_control(self, u: torch.Tensor) -> torch.Tensor:
+        """u (B, q, 1) clipped to each follower's [-u_max, u_max] (vectorised)."""
+        um = torch.full((self.q,), float(self.cfg.u_max), dtype=u.dtype)
+        for i, ov in self.overrides.items():
+            if "u_max" in ov:
+                um[i] = float(ov["u_max"])
+        um = um.reshape(1, -1, 1)
+        return torch.max(torch.min(u, um), -um)
+
     def step(self, x: torch.Tensor, e: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """As PlatoonSystem.step with per-agent dt / u_max; in a ring e is ignored."""
         if x.dim() != 3 or x.shape[1:] != (self.q, 2):

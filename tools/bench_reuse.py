@@ -1,0 +1,235 @@
+"""Benchmark of certificate reuse (paper Table 2 analogue): RedVer vs full retraining.
+
+    python tools/bench_reuse.py [--cert-dir DIR] [--sizes 3,6,30,300,10000,100000]
+                                [--full-cap SECONDS --full-sizes 3,6,30] [--sim] [--out DIR]
+
+RedVer (reuse) time for each N: ``reuse_certificate`` wall time (map + assembly +
+checks) after the source exists; the one-off source cost is added from the
+source's report.json when --cert-dir is given.  Without --cert-dir the source is
+SYNTHETIC: 3 followers from ``build_platoon_nets`` (followers 2-3 with tied nets,
+uniform couplings) with FAKE all-unsat verdicts, i.e. only the reuse step is
+timed and nothing is verified.
+
+Full retraining (``corwa_crown.certify.certify`` on the N-follower platoon from
+scratch) runs in a subprocess per N under a hard wall-clock cap (--full-cap,
+seconds; the CEGIS time budget is set to the cap too); a run still going at the
+cap is killed and reported as ``timeout``.  --full-cap 0 (default) skips it.
+
+--sim: 300-vehicle closed-loop simulation with the transferred controllers
+(corwa_crown.sim.rollout), reporting collisions (s < s_min) and spacing-error
+statistics, plus a PNG of |s - s*| over vehicle index and time.
+
+Prints a JSON document and a markdown table; --out writes bench.json, table.md
+(and sim_spacing.png).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+
+def synthetic_source():
+    from corwa_crown.nets import build_platoon_nets
+    from corwa_crown.reuse import fake_verdicts, set_couplings, source_from_nets, tie_agents
+    from corwa_crown.systems import PlatoonConfig, PlatoonSystem
+
+    torch.manual_seed(0)
+    system = PlatoonSystem(PlatoonConfig(n_followers=3))
+    nets = build_platoon_nets(system)
+    tie_agents(nets, 1, [2])
+    src = source_from_nets(system, nets, fake_verdicts(system), origin="synthetic (FAKE verdicts, nothing verified)")
+    return set_couplings(src, -0.2, 0.1, -1.0, 0.1, 0.05, 1.0, 1.0)
+
+
+def bench_reuse(src, sizes, repeat: int, trace_memory: bool) -> list:
+    from corwa_crown.reuse import reuse_certificate
+
+    rows = []
+    for n in sizes:
+        best, rep = None, None
+        for _ in range(repeat):
+            t = time.perf_counter()
+            rep = reuse_certificate(src, n_agents=n)
+            w = time.perf_counter() - t
+            best = w if best is None else min(best, w)
+        row = {"N": n, "verdict": rep.verdict, "reuse_s": best, "steps_s": rep.seconds,
+               "mapping": rep.mapping["counts"], "peak_rss_mib_process": rep.memory["peak_rss_mib_process"],
+               "reasons": rep.reasons[:3]}
+        if trace_memory:
+            row["traced_peak_mib"] = reuse_certificate(src, n_agents=n, trace_memory=True).memory["traced_peak_mib"]
+        if src.source_seconds is not None:
+            row["reuse_plus_source_s"] = best + float(src.source_seconds)
+        rows.append(row)
+        print(f"reuse N={n}: {rep.verdict} in {best:.4f} s", file=sys.stderr)
+    return rows
+
+
+def _full_child(n: int, cap: float, out: str) -> None:
+    """Subprocess body: certify the n-follower platoon from scratch (CEGIS)."""
+    from corwa_crown.certify import CertifyConfig, certify
+    from corwa_crown.systems import make
+
+    torch.set_num_threads(1)
+    cfg = CertifyConfig()
+    cfg.system = dataclasses.replace(cfg.system, n_followers=n)
+    cfg.train.time_budget = float(cap)
+    cfg.train.progress = False
+    cfg.train.final_timeout = min(cfg.train.final_timeout, max(5.0, cap / 20.0))
+    cfg.export.onnx = False
+    t = time.perf_counter()
+    cert = certify(make("platoon", config=cfg.system), cfg, out=out)
+    q = cert.report["queries"]
+    print(json.dumps({"ok": cert.ok, "all_unsat": cert.all_unsat, "seconds": time.perf_counter() - t,
+                      "unsat": sum(r["verdict"] == "unsat" for r in q), "queries": len(q)}))
+
+
+def bench_full(sizes, cap: float, workdir: Path) -> list:
+    rows = []
+    for n in sizes:
+        out = workdir / f"full_{n}"
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--_full-child", str(n), str(cap), str(out)]
+        t = time.perf_counter()
+        try:
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=cap, cwd=str(ROOT),
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+            wall = time.perf_counter() - t
+            last = (p.stdout.strip().splitlines() or [""])[-1]
+            if p.returncode != 0:
+                rows.append({"N": n, "status": "error", "seconds": wall, "message": p.stderr.strip()[-500:]})
+            else:
+                info = json.loads(last)
+                status = "certified" if info["ok"] else f"not certified ({info['unsat']}/{info['queries']} unsat)"
+                rows.append({"N": n, "status": status, "seconds": wall, **info})
+        except subprocess.TimeoutExpired:
+            rows.append({"N": n, "status": "timeout", "seconds": cap, "cap_s": cap})
+        print(f"full N={n}: {rows[-1]['status']} ({rows[-1]['seconds']:.1f} s)", file=sys.stderr)
+    return rows
+
+
+def simulate(src, n: int, steps: int, runs: int, png) -> dict:
+    from corwa_crown.reuse import reuse_certificate, transferred_controller
+    from corwa_crown.sim import rollout, sample_initial_states
+    from corwa_crown.systems.leader import make_leader
+
+    rep = reuse_certificate(src, n_agents=n)
+    if not rep.certified:
+        return {"ran": False, "why": "reuse refused: " + "; ".join(rep.reasons[:2])}
+    if src.nets is None:
+        return {"ran": False, "why": "source carries no nets"}
+    system = rep.target
+    ctrl = transferred_controller(src, system, rep.phi)
+    leader = make_leader(dataclasses.replace(system.cfg.leader, kind="random"), system.dt)
+    x0 = sample_initial_states(system, runs, seed=0)
+    t = time.perf_counter()
+    res = rollout(system, ctrl, leader, x0, n_steps=steps, seed=0)
+    wall = time.perf_counter() - t
+    s, c = res.states[..., 0], system.cfg
+    err = s - c.s_star
+    op = system.operating_box(0)
+    inside = (res.states[..., 0] >= op.lo[0]) & (res.states[..., 0] <= op.hi[0]) & \
+             (res.states[..., 1] >= op.lo[1]) & (res.states[..., 1] <= op.hi[1])
+    per_vehicle_rms = np.sqrt((err ** 2).mean(axis=(0, 1)))
+    out = {"ran": True, "N": n, "runs": runs, "steps": steps, "dt": system.dt, "leader": "random", "seconds": wall,
+           "collisions_runs": int(np.any(s < c.s_min, axis=(1, 2)).sum()),
+           "min_spacing_m": float(s.min()), "max_abs_spacing_error_m": float(np.abs(err).max()),
+           "rms_spacing_error_m": float(np.sqrt((err ** 2).mean())),
+           "rms_spacing_error_first_last_vehicle_m": [float(per_vehicle_rms[0]), float(per_vehicle_rms[-1])],
+           "fraction_states_in_operating_box": float(inside.mean()),
+           "policy_note": src.origin}
+    if png is not None:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, (a0, a1) = plt.subplots(1, 2, figsize=(12, 4.5))
+        im = a0.imshow(np.abs(err[0]).T, aspect="auto", origin="lower", cmap="viridis",
+                       extent=[0, steps * system.dt, 1, n])
+        a0.set_xlabel("time [s]")
+        a0.set_ylabel("vehicle index")
+        a0.set_title(f"|s - s*| [m], run 0 of {runs}")
+        fig.colorbar(im, ax=a0)
+        a1.plot(np.arange(1, n + 1), per_vehicle_rms)
+        a1.set_xlabel("vehicle index")
+        a1.set_ylabel("RMS spacing error [m]")
+        a1.set_title("RMS over runs and time")
+        fig.tight_layout()
+        fig.savefig(png, dpi=110)
+        plt.close(fig)
+        out["png"] = str(png)
+    return out
+
+
+def table(reuse_rows, full_rows, cap) -> str:
+    full = {r["N"]: r for r in full_rows}
+    lines = ["| N | RedVer reuse [s] | RedVer verdict | reuse + source [s] | Full retraining |",
+             "|---|---|---|---|---|"]
+    for r in reuse_rows:
+        f = full.get(r["N"])
+        ftxt = "not run" if f is None else (f"timeout (cap {cap:g} s)" if f["status"] == "timeout"
+                                            else f"{f['status']} in {f['seconds']:.1f} s")
+        both = f"{r['reuse_plus_source_s']:.1f}" if "reuse_plus_source_s" in r else "n/a"
+        lines.append(f"| {r['N']} | {r['reuse_s']:.4f} | {r['verdict']} | {both} | {ftxt} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--_full-child":
+        _full_child(int(argv[1]), float(argv[2]), argv[3])
+        return 0
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cert-dir", default=None, help="verified source certificate directory (else synthetic)")
+    p.add_argument("--sizes", default="3,6,30,300,10000,100000")
+    p.add_argument("--repeat", type=int, default=1, help="reuse repetitions per N (best time kept)")
+    p.add_argument("--trace-memory", action="store_true", help="extra traced run per N for the tracemalloc peak")
+    p.add_argument("--full-cap", type=float, default=0.0, help="wall cap per full retraining run [s]; 0 skips")
+    p.add_argument("--full-sizes", default="3,6,30")
+    p.add_argument("--sim", action="store_true", help="simulate the 300-vehicle platoon with transferred controllers")
+    p.add_argument("--sim-steps", type=int, default=600)
+    p.add_argument("--sim-runs", type=int, default=8)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from corwa_crown.reuse import load_source
+
+    src = load_source(a.cert_dir) if a.cert_dir else synthetic_source()
+    sizes = [int(s) for s in a.sizes.split(",") if s]
+    out = Path(a.out) if a.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    doc = {"source": {"origin": src.origin, "q": src.q, "source_seconds": src.source_seconds},
+           "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()},
+           "reuse": bench_reuse(src, sizes, a.repeat, a.trace_memory)}
+    full_rows = []
+    if a.full_cap > 0:
+        work = out if out else Path("bench_reuse_full")
+        full_rows = bench_full([int(s) for s in a.full_sizes.split(",") if s], a.full_cap, work)
+    doc["full_retraining"] = {"cap_s": a.full_cap, "rows": full_rows} if a.full_cap > 0 else \
+        {"cap_s": 0, "rows": [], "note": "not run (--full-cap 0)"}
+    if a.sim:
+        doc["simulation"] = simulate(src, 300, a.sim_steps, a.sim_runs, (out / "sim_spacing.png") if out else None)
+    md = table(doc["reuse"], full_rows, a.full_cap)
+    doc["table_md"] = md
+    print(json.dumps(doc, indent=2, default=float))
+    print(md)
+    if out:
+        (out / "bench.json").write_text(json.dumps(doc, indent=2, default=float))
+        (out / "table.md").write_text(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
