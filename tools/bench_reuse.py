@@ -41,16 +41,39 @@ import torch  # noqa: E402
 
 
 def synthetic_source():
+    """3 followers, freshly built nets (policies = the clipped nominal law),
+    followers 2-3 tied, couplings as initialised (all rows equal), explicit
+    uniform levels b = c_hat = 1; FAKE all-unsat verdicts."""
     from corwa_crown.nets import build_platoon_nets
-    from corwa_crown.reuse import fake_verdicts, set_couplings, source_from_nets, tie_agents
+    from corwa_crown.reuse import fake_verdicts, source_from_nets, tie_agents
     from corwa_crown.systems import PlatoonConfig, PlatoonSystem
 
     torch.manual_seed(0)
     system = PlatoonSystem(PlatoonConfig(n_followers=3))
     nets = build_platoon_nets(system)
     tie_agents(nets, 1, [2])
-    src = source_from_nets(system, nets, fake_verdicts(system), origin="synthetic (FAKE verdicts, nothing verified)")
-    return set_couplings(src, -0.2, 0.1, -1.0, 0.1, 0.05, 1.0, 1.0)
+    return source_from_nets(system, nets, fake_verdicts(system), b=np.ones(3), c_hat=np.ones(3),
+                            origin="synthetic (FAKE verdicts, nothing verified)")
+
+
+def falsify_source(src, n: int = 20000) -> dict:
+    """Sample every local query of the source (built with its frozen levels):
+    how many are violated somewhere on the samples (a lower bound on how many
+    are false).  Only meaningful for sources with nets."""
+    from corwa_crown.certificate import CertificateConfig, build_conditions
+
+    if src.nets is None:
+        return {"ran": False}
+    g = torch.Generator().manual_seed(0)
+    bad = {}
+    for c in build_conditions(src.system, src.nets, CertificateConfig(), b=src.b, c=src.c_hat):
+        with torch.no_grad():
+            y = c(c.sample(n, g))
+        frac = float((~c.holds(y)).double().mean())
+        if frac > 0:
+            bad[c.name] = frac
+    return {"ran": True, "samples_per_query": n, "violated_queries": bad,
+            "n_violated": len(bad)}
 
 
 def bench_reuse(src, sizes, repeat: int, trace_memory: bool) -> list:
@@ -213,6 +236,8 @@ def main(argv=None) -> int:
     doc = {"source": {"origin": src.origin, "q": src.q, "source_seconds": src.source_seconds},
            "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()},
            "reuse": bench_reuse(src, sizes, a.repeat, a.trace_memory)}
+    if not a.cert_dir:
+        doc["source"]["sampling_check"] = falsify_source(src)
     full_rows = []
     if a.full_cap > 0:
         work = out if out else Path("bench_reuse_full")
