@@ -259,3 +259,18 @@ def test_cli_on_certificate_directory(tmp_path):
     r7 = json.loads((tmp_path / "r7" / "report.json").read_text())
     assert r7["verdict"] == "refused" and r7["reasons"]
     assert run(p.parse_args([str(tmp_path / "nope"), "--agents", "3", "--out", str(tmp_path / "x")])) == 2
+
+
+def test_fingerprint_sees_prior_constants_and_weights():
+    from corwa_crown.reuse import agent_net_key
+
+    src = _source()
+    nets = src.nets
+    k2, k3 = agent_net_key(nets, 1), agent_net_key(nets, 2)
+    assert k2 == k3  # tied
+    nets.h[2].prior.s_min += 1.0  # a Python-float constant outside the state_dict
+    assert agent_net_key(nets, 2) != k2
+    nets.h[2].prior.s_min -= 1.0
+    with torch.no_grad():
+        nets.pi[2].net.body[0].weight[0, 0] += 1e-6
+    assert agent_net_key(nets, 2) != k2
