@@ -274,3 +274,17 @@ def test_fingerprint_sees_prior_constants_and_weights():
     with torch.no_grad():
         nets.pi[2].net.body[0].weight[0, 0] += 1e-6
     assert agent_net_key(nets, 2) != k2
+
+
+def test_hurwitz_hint_and_lu_agree():
+    """A ring certified via the levels b as p (hint) and via the LU solve."""
+    n = 40
+    M = sp.diags([np.full(n, -0.2), np.full(n - 1, 0.1)], [0, -1], format="lil")
+    M[0, n - 1] = 0.1
+    M = M.tocsr()
+    a = check_hurwitz(M, p_hint=np.ones(n))
+    b = check_hurwitz(M)
+    assert a["hurwitz"] and "hint" in a["method"]
+    assert b["hurwitz"] and "LU" in b["method"]
+    bad_hint = check_hurwitz(M, p_hint=-np.ones(n))  # an invalid hint is ignored, not trusted
+    assert bad_hint["hurwitz"] and "LU" in bad_hint["method"]

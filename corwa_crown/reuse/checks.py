@@ -101,10 +101,14 @@ def check_order_preserving(M: sp.csr_matrix, dt: np.ndarray) -> Dict[str, object
             "min_I_plus_TM_diag": float(val.min()) if val.size else 1.0, "min_TM_offdiag": off_min}
 
 
-def check_hurwitz(M: sp.csr_matrix, metzler: Optional[bool] = None) -> Dict[str, object]:
+def check_hurwitz(M: sp.csr_matrix, metzler: Optional[bool] = None,
+                  p_hint: Optional[np.ndarray] = None) -> Dict[str, object]:
     """Hurwitz test by structure (module docstring).  Keys: hurwitz, method,
     diag_max, and for the p-vector method p_min, p_max, residual (affine_sign of
-    M p < 0) or a failure message."""
+    M p < 0) or a failure message.
+
+    ``p_hint`` (N,): a candidate p tried before the LU solve, e.g. the levels b
+    (Lambda b + delta <= 0 with delta > 0 makes b itself a certificate)."""
     M = sp.csr_matrix(M)
     N = M.shape[0]
     d = M.diagonal()
@@ -122,6 +126,14 @@ def check_hurwitz(M: sp.csr_matrix, metzler: Optional[bool] = None) -> Dict[str,
     if not metzler:
         out.update(hurwitz=False, message="cyclic graph and not Metzler: no p-vector certificate applies")
         return out
+    if p_hint is not None:
+        ph = np.asarray(p_hint, dtype=np.float64)
+        if ph.shape == (N,) and np.all(np.isfinite(ph)) and ph.min() > 0:
+            res = affine_sign(M, ph, np.zeros(N), strict=True)
+            if res["ok"]:
+                out.update(hurwitz=True, method="p-vector: p = the given hint (the levels b) has M p < 0, M Metzler",
+                           p_min=float(ph.min()), p_max=float(ph.max()), residual=res)
+                return out
     try:
         p = splu(sp.csc_matrix(M)).solve(-np.ones(N))
     except RuntimeError as e:  # exactly singular factor

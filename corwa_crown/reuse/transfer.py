@@ -147,7 +147,8 @@ def reuse_certificate(source: SourceCertificate, n_agents: Optional[int] = None,
                "n_runs": len(mres.runs()), "n_structure_classes": mres.n_classes,
                "candidates": mres.candidates_per_class}
     verdict = "certified" if mres.ok and not reasons else "refused"
-    src = {"origin": source.origin, "q": source.q, "source_seconds": source.source_seconds}
+    src = {"origin": source.origin, "q": source.q, "source_seconds": source.source_seconds,
+           "info": {k: v for k, v in source.info.items() if isinstance(v, (bool, int, float, str, list, type(None)))}}
     return ReuseReport(verdict, int(tgt.q), reasons, mapping, checks, sec, mem, src,
                        phi=mres.phi, assembled=asm, target=tgt)
 
@@ -159,7 +160,7 @@ def run_checks(asm: Assembled, dt: np.ndarray) -> Dict[str, object]:
         c = check_metzler(M)
         c.update(check_order_preserving(M, dt))
         out[name] = c
-    hz = check_hurwitz(asm.Lambda, out["Lambda"]["metzler"])
+    hz = check_hurwitz(asm.Lambda, out["Lambda"]["metzler"], p_hint=asm.b)
     out["Lambda"].update(hz)
     out["levels"] = check_levels(asm.Lambda, asm.delta, asm.b)
     out["goal_level"] = check_goal_level(asm.Lambda, asm.delta, asm.c_hat,
