@@ -52,18 +52,19 @@ nets:
   - 16
   act: tanh
   V_features: 8
-  V_eps: 0.05
+  V_eps: 0.005
   V_quad_rank: 2
+  V_quad: square
   h_net_scale: 0.1
   pi_bound: clamp
   pi_net_scale: 0.0
-  lambda_diag_init: -0.2
+  lambda_diag_init: -0.3
   lambda_diag_hi: -0.01
-  lambda_offdiag_init: 0.1
+  lambda_offdiag_init: 0.05
   upsilon_diag_init: -1.0
   upsilon_diag_hi: 0.0
   upsilon_offdiag_init: 0.1
-  delta_init: 0.05
+  delta_init: 0.015
   headway_tau: 1.0
   headway_margin: 0.5
   headway_unit: 10.0

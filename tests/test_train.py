@@ -207,3 +207,35 @@ def test_train_config_validation():
     with pytest.raises(ValueError):
         LossConfig(margins={"nope": 0.1})
     assert TrainConfig().n_samples == 30000 and TrainConfig().cex_variants == 20
+
+
+def test_square_lyapunov_option_and_eigen_prior():
+    """V_quad = square: V(x*) = 0, V > 0 elsewhere, second order at x* once phi = 0;
+    the eigen prior's directions contract under the linearised nominal loop."""
+    from corwa_crown.nets import LyapunovNet, NetsConfig
+    from corwa_crown.train import apply_lyapunov_prior, closed_loop_jacobian, eigen_lyapunov_directions
+    with pytest.raises(ValueError):
+        LyapunovNet([20.0, 15.0], [20.0, 6.0], quad="cube")
+    system = small_system(1)
+    nets = build_platoon_nets(system, NetsConfig(V_quad="square", V_eps=0.005))
+    apply_lyapunov_prior(system, nets, 1.0, 0.0)
+    V = nets.V[0]
+    xs = torch.tensor([[20.0, 15.0]])
+    assert float(V(xs)) == 0.0
+    g = torch.Generator().manual_seed(0)
+    x = system.operating_box(0).sample(2000, g)
+    assert torch.all(V(x) > 0)
+    # quadratic part dominates away from the eps term: V(x* + t h) - eps|.|  scales like t^2
+    h = torch.tensor([[1.0, 0.5]])
+    eps_part = lambda t: 0.005 * float((t * h / torch.tensor([20.0, 6.0])).abs().sum())
+    r = (float(V(xs + 0.2 * h)) - eps_part(0.2)) / (float(V(xs + 0.1 * h)) - eps_part(0.1))
+    assert r == pytest.approx(4.0, rel=1e-3)
+    A = closed_loop_jacobian(system, 0)
+    inv = V.norm.inv_scale.detach().double().numpy()
+    R = eigen_lyapunov_directions(A, inv)
+    Az = np.diag(inv) @ A @ np.diag(1 / inv)
+    assert np.all(np.abs(np.linalg.eigvals(A)) < 1)
+    for row in R:   # each direction is a left eigenvector: row A_z = mu row
+        y = row @ Az
+        mu = float(y @ row / (row @ row))
+        assert np.allclose(y, mu * row, atol=1e-9) and abs(mu) < 1

@@ -1,11 +1,15 @@
 """Lyapunov network, positive definite and radially unbounded by construction.
 
     z = (x - x*) / scale
-    V(x) = |phi(z)|_1 + |R z|_1 + eps |z|_1          (N, n) -> (N, 1)
+    V(x) = |phi(z)|_1 + |R z|_1 + eps |z|_1          (N, n) -> (N, 1)     (quad="abs")
+    V(x) = |phi(z)|_1 + |R z|_2^2 + eps |z|_1        (quad="square")
 
 phi is a bias-free tanh/ReLU MLP, so phi(0) = 0 exactly and V(x*) = 0 with no
 constant subgraph; eps > 0 makes V(x) >= eps |z|_1 > 0 for x != x*, and radially
-unbounded.  Only Linear, Tanh/ReLU, abs, sum and constant ops appear.
+unbounded.  Only Linear, Tanh/ReLU, abs, square, sum and constant ops appear.
+quad="square" makes the R part smooth at x* (no kink), so a small disturbance
+at the equilibrium raises V only to second order; useful when the Lyapunov
+condition must absorb a bounded disturbance with a small slack.
 """
 from __future__ import annotations
 
@@ -20,11 +24,15 @@ from .mlp import MLP, Normalize
 
 class LyapunovNet(nn.Module):
     def __init__(self, x_star: Sequence[float], scale: Sequence[float], hidden: Sequence[int] = (16, 16),
-                 features: int = 8, act: str = "tanh", eps: float = 0.05, quad_rank: int = 2) -> None:
+                 features: int = 8, act: str = "tanh", eps: float = 0.05, quad_rank: int = 2,
+                 quad: str = "abs") -> None:
         super().__init__()
         n = len(x_star)
         if eps <= 0:
             raise ValueError(f"eps must be > 0 for positive definiteness, got {eps}")
+        if quad not in ("abs", "square"):
+            raise ValueError(f"quad must be 'abs' or 'square', got {quad!r}")
+        self.quad = quad
         self.state_dim = n
         self.eps = float(eps)
         self.norm = Normalize(n, centre=x_star, scale=scale)
@@ -35,5 +43,6 @@ class LyapunovNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         z = self.norm(x)
         v = self.phi.body(z).abs().sum(dim=1, keepdim=True)
-        v = v + self.R(z).abs().sum(dim=1, keepdim=True)
+        r = self.R(z)
+        v = v + (r * r if self.quad == "square" else r.abs()).sum(dim=1, keepdim=True)
         return v + self.eps * z.abs().sum(dim=1, keepdim=True)
