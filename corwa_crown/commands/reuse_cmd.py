@@ -8,8 +8,10 @@ if certified, 1 if refused, 2 for unusable input (message names the file).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 from . import register
@@ -28,7 +30,6 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 def _run(args) -> int:
     from ..reuse import PlatoonTarget, load_source, reuse_certificate
     from ..systems.platoon import PlatoonSystem
-    import dataclasses
 
     d = Path(args.cert_dir)
     if not d.is_dir():
@@ -37,11 +38,13 @@ def _run(args) -> int:
     if args.agents < 1:
         print(f"corwa reuse: error: --agents must be >= 1, got {args.agents}", file=sys.stderr)
         return 2
+    t0 = time.perf_counter()
     try:
         src = load_source(d)
     except (OSError, ValueError, KeyError) as e:
         print(f"corwa reuse: error: {e}", file=sys.stderr)
         return 2
+    load_s = time.perf_counter() - t0
     if args.topology == "ring":
         if not isinstance(src.system, PlatoonSystem):
             print("corwa reuse: error: --topology ring needs a platoon certificate", file=sys.stderr)
@@ -50,6 +53,7 @@ def _run(args) -> int:
         rep = reuse_certificate(src, target=target, trace_memory=args.trace_memory)
     else:
         rep = reuse_certificate(src, n_agents=args.agents, trace_memory=args.trace_memory)
+    rep.seconds["load_source"] = load_s  # reading the directory, not part of the reuse step
     path = rep.write(args.out)
     print(json.dumps({"verdict": rep.verdict, "n_agents": rep.n_agents, "mapping": rep.mapping["counts"],
                       "seconds": round(rep.seconds.get("total", 0.0), 4), "report": str(path)}))
