@@ -26,7 +26,7 @@ import torch
 
 from ..certificate.conditions import CertificateConfig, Condition, build_conditions, condition_spec
 from ..nets.factory import local_box
-from .agents import AgentFreezer, condition_fingerprint
+from .agents import AgentFreezer, condition_fingerprint, depends_on
 from .config import TrainConfig
 from .data import ConditionData, CounterexampleBuffer
 from .losses import total_loss
@@ -271,16 +271,44 @@ class Cegis:
 
     def verify_all(self, timeout: float, deadline: Optional[float] = None,
                    allow_attack: bool = True) -> Dict[str, QueryRecord]:
+        """Verdicts for every frozen condition.  With allow_attack (the CEGIS
+        rounds), all conditions are attacked first and the verifier only runs for
+        agents none of whose conditions was falsified (the others will change in
+        the next round anyway: a proof now would be wasted); their remaining
+        queries are recorded as 'deferred'.  allow_attack=False (final pass):
+        verify() on everything without a proof of the identical function."""
         frozen = build_conditions(self.system, self.nets, self.cert, live=False)
         out: Dict[str, QueryRecord] = {}
         t0 = time.monotonic()
-        for c in _bar(sorted(frozen, key=query_cost), self.cfg.progress, f"round {self.round + 1} verify"):
-            left = timeout if deadline is None else min(timeout, deadline - time.monotonic())
-            if left <= 0 and condition_fingerprint(c, self.system) not in self.proofs:
-                out[c.name] = QueryRecord(c.name, c.agent, c.kind, "timeout", 0.0, 0, 0.0, self.round, "skipped",
-                                          condition_fingerprint(c, self.system), 0, "time budget exhausted")
+        order = sorted(frozen, key=query_cost)
+        failing_agents = set()
+        if allow_attack and self.cfg.lazy_verify:
+            for c in order:
+                fp = condition_fingerprint(c, self.system)
+                if fp in self.proofs:
+                    continue
+                t1 = time.monotonic()
+                bad = attack(c, self.cfg, seed=self.cfg.seed + self.round)
+                if bad.shape[0]:
+                    self.buffer.add(c, bad)
+                    failing_agents.add(c.agent)
+                    out[c.name] = QueryRecord(c.name, c.agent, c.kind, "sat", time.monotonic() - t1, 0, 0.0,
+                                              self.round, "attack", fp, int(bad.shape[0]),
+                                              "falsified by sampling/PGD")
+        for c in _bar(order, self.cfg.progress, f"round {self.round + 1} verify"):
+            if c.name in out:
                 continue
-            out[c.name] = self.verify_condition(c, left, allow_attack)
+            fp = condition_fingerprint(c, self.system)
+            if fp not in self.proofs and set(depends_on(self.system, c.agent)) & failing_agents:
+                out[c.name] = QueryRecord(c.name, c.agent, c.kind, "deferred", 0.0, 0, 0.0, self.round, "skipped",
+                                          fp, 0, "not verified: a query of this agent or one it reads was falsified")
+                continue
+            left = timeout if deadline is None else min(timeout, deadline - time.monotonic())
+            if left <= 0 and fp not in self.proofs:
+                out[c.name] = QueryRecord(c.name, c.agent, c.kind, "timeout", 0.0, 0, 0.0, self.round, "skipped",
+                                          fp, 0, "time budget exhausted")
+                continue
+            out[c.name] = self.verify_condition(c, left, allow_attack and not self.cfg.lazy_verify)
         self.verify_seconds += time.monotonic() - t0
         order = [c.name for c in frozen]
         return {k: out[k] for k in order}

@@ -98,6 +98,7 @@ class TrainConfig:
     cooperative: bool = True
     freeze_certified: bool = True
     early_stop: bool = True          # leave the epoch loop once no sample violates any margin
+    lazy_verify: bool = True         # run the verifier only for agents that survive the attacks
     threads: int = 1
     progress: bool = True
     loss: LossConfig = field(default_factory=LossConfig)
