@@ -118,9 +118,9 @@ def _full_child(n: int, cap: float, out: str) -> None:
                       "unsat": sum(r["verdict"] == "unsat" for r in q), "queries": len(q)}))
 
 
-def bench_full(sizes, cap: float, workdir: Path) -> list:
+def bench_full(sizes, caps, workdir: Path) -> list:
     rows = []
-    for n in sizes:
+    for n, cap in zip(sizes, caps):
         out = workdir / f"full_{n}"
         cmd = [sys.executable, str(Path(__file__).resolve()), "--_full-child", str(n), str(cap), str(out)]
         t = time.perf_counter()
@@ -130,11 +130,12 @@ def bench_full(sizes, cap: float, workdir: Path) -> list:
             wall = time.perf_counter() - t
             last = (p.stdout.strip().splitlines() or [""])[-1]
             if p.returncode != 0:
-                rows.append({"N": n, "status": "error", "seconds": wall, "message": p.stderr.strip()[-500:]})
+                rows.append({"N": n, "status": "error", "seconds": wall, "cap_s": cap,
+                         "message": p.stderr.strip()[-500:]})
             else:
                 info = json.loads(last)
                 status = "certified" if info["ok"] else f"not certified ({info['unsat']}/{info['queries']} unsat)"
-                rows.append({"N": n, "status": status, "seconds": wall, **info})
+                rows.append({"N": n, "status": status, "seconds": wall, "cap_s": cap, **info})
         except subprocess.TimeoutExpired:
             rows.append({"N": n, "status": "timeout", "seconds": cap, "cap_s": cap})
         print(f"full N={n}: {rows[-1]['status']} ({rows[-1]['seconds']:.1f} s)", file=sys.stderr)
@@ -194,13 +195,13 @@ def simulate(src, n: int, steps: int, runs: int, png) -> dict:
     return out
 
 
-def table(reuse_rows, full_rows, cap) -> str:
+def table(reuse_rows, full_rows) -> str:
     full = {r["N"]: r for r in full_rows}
     lines = ["| N | RedVer reuse [s] | RedVer verdict | reuse + source [s] | Full retraining |",
              "|---|---|---|---|---|"]
     for r in reuse_rows:
         f = full.get(r["N"])
-        ftxt = "not run" if f is None else (f"timeout (cap {cap:g} s)" if f["status"] == "timeout"
+        ftxt = "not run" if f is None else (f"timeout (cap {f['cap_s']:g} s)" if f["status"] == "timeout"
                                             else f"{f['status']} in {f['seconds']:.1f} s")
         both = f"{r['reuse_plus_source_s']:.1f}" if "reuse_plus_source_s" in r else "n/a"
         lines.append(f"| {r['N']} | {r['reuse_s']:.4f} | {r['verdict']} | {both} | {ftxt} |")
@@ -218,7 +219,8 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", default="3,6,30,300,10000,100000")
     p.add_argument("--repeat", type=int, default=1, help="reuse repetitions per N (best time kept)")
     p.add_argument("--trace-memory", action="store_true", help="extra traced run per N for the tracemalloc peak")
-    p.add_argument("--full-cap", type=float, default=0.0, help="wall cap per full retraining run [s]; 0 skips")
+    p.add_argument("--full-cap", default="0",
+                   help="wall cap per full retraining run [s], one value or one per --full-sizes entry; 0 skips")
     p.add_argument("--full-sizes", default="3,6,30")
     p.add_argument("--sim", action="store_true", help="simulate the 300-vehicle platoon with transferred controllers")
     p.add_argument("--sim-steps", type=int, default=600)
@@ -239,14 +241,21 @@ def main(argv=None) -> int:
     if not a.cert_dir:
         doc["source"]["sampling_check"] = falsify_source(src)
     full_rows = []
-    if a.full_cap > 0:
+    fsizes = [int(s) for s in a.full_sizes.split(",") if s]
+    caps = [float(c) for c in a.full_cap.split(",") if c]
+    caps = caps * len(fsizes) if len(caps) == 1 else caps
+    if len(caps) != len(fsizes):
+        p.error(f"--full-cap needs 1 or {len(fsizes)} values, got {len(caps)}")
+    if any(c > 0 for c in caps):
         work = out if out else Path("bench_reuse_full")
-        full_rows = bench_full([int(s) for s in a.full_sizes.split(",") if s], a.full_cap, work)
-    doc["full_retraining"] = {"cap_s": a.full_cap, "rows": full_rows} if a.full_cap > 0 else \
-        {"cap_s": 0, "rows": [], "note": "not run (--full-cap 0)"}
+        keep = [(n, c) for n, c in zip(fsizes, caps) if c > 0]
+        full_rows = bench_full([n for n, _ in keep], [c for _, c in keep], work)
+        doc["full_retraining"] = {"rows": full_rows}
+    else:
+        doc["full_retraining"] = {"rows": [], "note": "not run (--full-cap 0)"}
     if a.sim:
         doc["simulation"] = simulate(src, 300, a.sim_steps, a.sim_runs, (out / "sim_spacing.png") if out else None)
-    md = table(doc["reuse"], full_rows, a.full_cap)
+    md = table(doc["reuse"], full_rows)
     doc["table_md"] = md
     print(json.dumps(doc, indent=2, default=float))
     print(md)
