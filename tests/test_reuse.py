@@ -288,3 +288,19 @@ def test_hurwitz_hint_and_lu_agree():
     assert b["hurwitz"] and "LU" in b["method"]
     bad_hint = check_hurwitz(M, p_hint=-np.ones(n))  # an invalid hint is ignored, not trusted
     assert bad_hint["hurwitz"] and "LU" in bad_hint["method"]
+
+
+def test_shared_modules_give_equal_keys_and_one_parameter_set():
+    from corwa_crown.reuse import agent_net_key, share_agents
+
+    torch.manual_seed(0)
+    system = PlatoonSystem(PlatoonConfig(n_followers=4))
+    nets = build_platoon_nets(system)
+    n_before = sum(p.numel() for p in nets.parameters())
+    share_agents(nets, 1, [2, 3])
+    assert len({agent_net_key(nets, i) for i in (1, 2, 3)}) == 1
+    assert agent_net_key(nets, 0) != agent_net_key(nets, 1)
+    assert sum(p.numel() for p in nets.parameters()) < n_before
+    with torch.no_grad():
+        nets.V[1].R.weight.add_(0.5)  # a change through one agent is seen by all sharers
+    assert agent_net_key(nets, 3) == agent_net_key(nets, 1)

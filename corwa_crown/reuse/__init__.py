@@ -6,7 +6,7 @@ from .assemble import Assembled, assemble, edge_arrays
 from .checks import affine_sign, check_goal_level, check_hurwitz, check_levels, check_metzler, check_order_preserving
 from .maps import AgentStructure, MapResult, agent_structure, agent_structures, find_map, local_mismatch
 from .source import (SourceCertificate, agent_net_key, fake_verdicts, load_source, module_fingerprint, set_couplings,
-                     source_from_nets, tie_agents)
+                     share_agents, source_from_nets, tie_agents)
 from .targets import PlatoonTarget
 from .transfer import ReuseReport, chain_target, reuse_certificate, run_checks, transferred_controller
 
@@ -14,5 +14,5 @@ __all__ = ["Assembled", "assemble", "edge_arrays", "affine_sign", "check_goal_le
            "check_levels", "check_metzler", "check_order_preserving", "AgentStructure", "MapResult",
            "agent_structure", "agent_structures", "find_map", "local_mismatch", "SourceCertificate",
            "agent_net_key", "fake_verdicts", "module_fingerprint", "set_couplings", "source_from_nets",
-           "tie_agents", "load_source", "PlatoonTarget", "ReuseReport", "chain_target", "reuse_certificate", "run_checks",
+           "tie_agents", "share_agents", "load_source", "PlatoonTarget", "ReuseReport", "chain_target", "reuse_certificate", "run_checks",
            "transferred_controller"]

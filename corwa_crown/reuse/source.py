@@ -151,6 +151,17 @@ def tie_agents(nets, src: int, dst: Sequence[int]) -> None:
                 getattr(nets, k)[j].load_state_dict(getattr(nets, k)[src].state_dict())
 
 
+def share_agents(nets, src: int, dst: Sequence[int]) -> None:
+    """Make agents ``dst`` use the very same V, h, pi module objects as ``src``
+    (in place), so training updates them together and they stay identical:
+    the weight sharing a reusable source needs (followers 2..q sharing nets).
+    Coupling rows stay per agent.  ``nets.parameters()`` lists shared
+    parameters once, so optimisers are unaffected."""
+    for j in dst:
+        for k in ("V", "h", "pi"):
+            getattr(nets, k)[j] = getattr(nets, k)[src]
+
+
 def set_couplings(source: SourceCertificate, lam_diag: float, lam_off: float, mu_diag: float, mu_off: float,
                   delta: float, b: float, c_hat: float) -> SourceCertificate:
     """The same source with uniform coupling values on its own graph (diagonal,
