@@ -110,6 +110,7 @@ train:
   attack_steps: 30
   verify_timeout: 10.0
   final_timeout: 20.0
+  final_budget: 90.0
   time_budget: 200.0
   cooperative: true
   freeze_certified: true
@@ -121,6 +122,11 @@ train:
     sigma_clf: 1.0
     sigma_cbf: 1.0
     cex_weight: 1.0
+    scales:
+      lyapunov: 0.01
+      barrier: 0.01
+      goal: 0.05
+      init_level: 0.05
 prior:
   lyapunov: true
   V_scale: 1.0

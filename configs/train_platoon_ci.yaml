@@ -106,6 +106,7 @@ train:
   attack_steps: 10
   verify_timeout: 2.0
   final_timeout: 3.0
+  final_budget: 40.0
   time_budget: 30.0
   cooperative: true
   freeze_certified: true
@@ -117,6 +118,11 @@ train:
     sigma_clf: 1.0
     sigma_cbf: 1.0
     cex_weight: 1.0
+    scales:
+      lyapunov: 0.01
+      barrier: 0.01
+      goal: 0.05
+      init_level: 0.05
 prior:
   lyapunov: true
   V_scale: 1.0

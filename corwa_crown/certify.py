@@ -202,7 +202,7 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     cg = Cegis(system, nets, cfg.certificate, cfg.train, outp, verify_config=verify_config, log=log)
     res = cg.run(resume=True)
     t1 = time.monotonic()
-    final = cg.verify_all(cfg.train.final_timeout, deadline=None, allow_attack=False)
+    final = cg.verify_all(cfg.train.final_timeout, deadline=t1 + cfg.train.final_budget, allow_attack=False)
     t2 = time.monotonic()
     checks = side_checks(system, nets, cfg.certificate)
     all_unsat = all(r.verdict == "unsat" for r in final.values())

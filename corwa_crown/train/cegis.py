@@ -350,10 +350,11 @@ class Cegis:
             n_ok = sum(v == "unsat" for v in verdicts.values())
             self.history.append({"round": self.round, **info, "unsat": n_ok, "total": len(verdicts),
                                  "buffer": len(self.buffer), "frozen": sorted(self.freezer.frozen),
-                                 "failed": sorted(k for k, v in verdicts.items() if v != "unsat"),
+                                 "failed": sorted(k for k, v in verdicts.items() if v not in ("unsat", "deferred")),
+                                 "deferred": sorted(k for k, v in verdicts.items() if v == "deferred"),
                                  "seconds": time.monotonic() - t0})
-            self.log(f"round {self.round}: {n_ok}/{len(verdicts)} unsat, buffer {len(self.buffer)}, "
-                     f"failing {self.history[-1]['failed']}")
+            self.log(f"round {self.round}: {n_ok}/{len(verdicts)} unsat, {len(self.history[-1]['deferred'])} "
+                     f"deferred, buffer {len(self.buffer)}, not proven {self.history[-1]['failed']}")
             self.save()
             done = n_ok == len(verdicts)
         return CegisResult(dict(self.records), self.round, bool(self.records) and done, self.history,

@@ -94,6 +94,7 @@ class TrainConfig:
     attack_steps: int = 30
     verify_timeout: float = 30.0
     final_timeout: float = 60.0      # per-query timeout of the last verification pass
+    final_budget: float = 900.0      # total seconds of the last verification pass
     time_budget: float = 3600.0
     cooperative: bool = True
     freeze_certified: bool = True
@@ -115,5 +116,5 @@ class TrainConfig:
             raise ValueError(f"train.lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}")
         if self.cex_variants < 0 or self.cex_sigma < 0 or self.cex_per_query < 0:
             raise ValueError("train.cex_variants, cex_sigma, cex_per_query must be >= 0")
-        if not (self.verify_timeout > 0 and self.final_timeout > 0 and self.time_budget > 0):
-            raise ValueError("train.verify_timeout, final_timeout, time_budget must be > 0")
+        if not (self.verify_timeout > 0 and self.final_timeout > 0 and self.time_budget > 0 and self.final_budget > 0):
+            raise ValueError("train.verify_timeout, final_timeout, final_budget, time_budget must be > 0")
