@@ -12,8 +12,9 @@ timed and nothing is verified.
 
 Full retraining (``corwa_crown.certify.certify`` on the N-follower platoon from
 scratch) runs in a subprocess per N under a hard wall-clock cap (--full-cap,
-seconds; the CEGIS time budget is set to the cap too); a run still going at the
-cap is killed and reported as ``timeout``.  --full-cap 0 (default) skips it.
+seconds; config --full-config, default configs/train_platoon.yaml; the CEGIS
+time budget becomes cap - final_budget - 30 s); a run still going at the cap is
+killed and reported as ``timeout``.  --full-cap 0 (default) skips it.
 
 --sim: 300-vehicle closed-loop simulation with the transferred controllers
 (corwa_crown.sim.rollout), reporting collisions (s < s_min) and spacing-error
@@ -99,17 +100,20 @@ def bench_reuse(src, sizes, repeat: int, trace_memory: bool) -> list:
     return rows
 
 
-def _full_child(n: int, cap: float, out: str) -> None:
-    """Subprocess body: certify the n-follower platoon from scratch (CEGIS)."""
-    from corwa_crown.certify import CertifyConfig, certify
+def _full_child(n: int, cap: float, out: str, config: str) -> None:
+    """Subprocess body: certify the n-follower platoon from scratch (CEGIS) with
+    the YAML ``config`` ("" = CertifyConfig defaults), n_followers = n, the CEGIS
+    time budget capped at ``cap``."""
+    from corwa_crown.certify import CertifyConfig, certify, load_certify_config
     from corwa_crown.systems import make
 
     torch.set_num_threads(1)
-    cfg = CertifyConfig()
+    cfg = load_certify_config(config) if config else CertifyConfig()
     cfg.system = dataclasses.replace(cfg.system, n_followers=n)
-    cfg.train.time_budget = float(cap)
+    # CEGIS may use the cap minus the final verification pass and writing (the
+    # subprocess is killed at the cap regardless)
+    cfg.train.time_budget = max(30.0, float(cap) - float(cfg.train.final_budget) - 30.0)
     cfg.train.progress = False
-    cfg.train.final_timeout = min(cfg.train.final_timeout, max(5.0, cap / 20.0))
     cfg.export.onnx = False
     t = time.perf_counter()
     cert = certify(make("platoon", config=cfg.system), cfg, out=out)
@@ -118,11 +122,11 @@ def _full_child(n: int, cap: float, out: str) -> None:
                       "unsat": sum(r["verdict"] == "unsat" for r in q), "queries": len(q)}))
 
 
-def bench_full(sizes, caps, workdir: Path) -> list:
+def bench_full(sizes, caps, workdir: Path, config: str) -> list:
     rows = []
     for n, cap in zip(sizes, caps):
         out = workdir / f"full_{n}"
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--_full-child", str(n), str(cap), str(out)]
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--_full-child", str(n), str(cap), str(out), config]
         t = time.perf_counter()
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=cap, cwd=str(ROOT),
@@ -212,7 +216,7 @@ def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[1:]
     if argv and argv[0] == "--_full-child":
-        _full_child(int(argv[1]), float(argv[2]), argv[3])
+        _full_child(int(argv[1]), float(argv[2]), argv[3], argv[4])
         return 0
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cert-dir", default=None, help="verified source certificate directory (else synthetic)")
@@ -222,6 +226,8 @@ def main(argv=None) -> int:
     p.add_argument("--full-cap", default="0",
                    help="wall cap per full retraining run [s], one value or one per --full-sizes entry; 0 skips")
     p.add_argument("--full-sizes", default="3,6,30")
+    p.add_argument("--full-config", default=str(ROOT / "configs" / "train_platoon.yaml"),
+                   help="certify config YAML for full retraining ('' = CertifyConfig defaults)")
     p.add_argument("--sim", action="store_true", help="simulate the 300-vehicle platoon with transferred controllers")
     p.add_argument("--sim-steps", type=int, default=600)
     p.add_argument("--sim-runs", type=int, default=8)
@@ -249,8 +255,8 @@ def main(argv=None) -> int:
     if any(c > 0 for c in caps):
         work = out if out else Path("bench_reuse_full")
         keep = [(n, c) for n, c in zip(fsizes, caps) if c > 0]
-        full_rows = bench_full([n for n, _ in keep], [c for _, c in keep], work)
-        doc["full_retraining"] = {"rows": full_rows}
+        full_rows = bench_full([n for n, _ in keep], [c for _, c in keep], work, a.full_config)
+        doc["full_retraining"] = {"rows": full_rows, "config": a.full_config or "CertifyConfig defaults"}
     else:
         doc["full_retraining"] = {"rows": [], "note": "not run (--full-cap 0)"}
     if a.sim:
