@@ -168,7 +168,8 @@ def local_mismatch(t: AgentStructure, s: AgentStructure) -> List[str]:
 @dataclass
 class MapResult:
     """phi (N,) int64 source agent per target agent (None if refused); reasons:
-    grouped refusal messages; classes: number of distinct target structures."""
+    grouped refusal messages; n_classes: number of distinct target structures;
+    candidates_per_class: the locally matching source followers (1-based) per class."""
 
     phi: Optional[np.ndarray]
     reasons: List[str] = field(default_factory=list)
