@@ -122,6 +122,14 @@ train:
     sigma_clf: 1.0
     sigma_cbf: 1.0
     cex_weight: 1.0
+    margins:        # hinge slacks; lyapunov must stay << T * delta
+      lyapunov: 0.0002
+      barrier: 0.0005
+      barrier_init: 0.02
+      barrier_unsafe: 0.01
+      domain: 0.05
+      init_level: 0.01
+      goal: 0.005
     scales:
       lyapunov: 0.01
       barrier: 0.01

@@ -14,8 +14,10 @@ from ..certificate.conditions import KINDS
 # Hinge margins (the paper's slacks eps_1..eps_5): training asks y >= margin so
 # that the verifier, which needs y > 0, has room.  One-step conditions are ~T
 # times smaller than the level conditions, hence the smaller defaults.
-_DEFAULT_MARGINS = {"lyapunov": 0.002, "barrier": 0.002, "barrier_init": 0.02, "barrier_unsafe": 0.02,
-                    "domain": 0.05, "init_level": 0.02, "goal": 0.02}
+# The Lyapunov margin must stay well below T * delta: at x* the output is at most
+# T * delta (V(x*) = 0), so a larger margin asks for the impossible there.
+_DEFAULT_MARGINS = {"lyapunov": 0.0002, "barrier": 0.0005, "barrier_init": 0.02, "barrier_unsafe": 0.01,
+                    "domain": 0.05, "init_level": 0.01, "goal": 0.005}
 # Which family of the paper's loss each kind belongs to (sigma_2: DL-VCLF, sigma_3: DL-VCBF).
 FAMILY = {"lyapunov": "clf", "init_level": "clf", "goal": "clf", "domain": "clf",
           "barrier": "cbf", "barrier_init": "cbf", "barrier_unsafe": "cbf"}
