@@ -48,7 +48,7 @@ from corwa_crown.verify import lirpa_ops as rules
 from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsupported,
                                           MaxBoundMixin, MinBoundMixin, default_dtype, no_nan)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRS")
+ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRST")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -372,10 +372,39 @@ def _patch_S() -> bool:
     return True
 
 
+_TABLES: dict = {}
+
+
+def _patch_T() -> bool:
+    """T (speed, not soundness): S-shaped activations (Tanh, Sigmoid, Atan) rebuild the same
+    tangent tables in every node (~0.4 s each, ~90% of building a condition module with six
+    tanh layers).  The tables depend only on the function, x_limit, dtype and device, so
+    compute them once per key and hand each node its own copy."""
+    from auto_LiRPA.operators.activation import BoundTanh
+    if getattr(BoundTanh, "_corwa_cached_tables", False):
+        return False
+    orig = BoundTanh.precompute_relaxation
+
+    def precompute_relaxation(self, name, func, dfunc, x_limit=500):
+        key = (type(self).__name__, name, float(x_limit), torch.get_default_dtype(), str(self.device))
+        if key not in _TABLES:
+            orig(self, name, func, dfunc, x_limit)
+            _TABLES[key] = (self.x_limit, self.step_pre, self.num_points_pre,
+                            self.d_lower.clone(), self.d_upper.clone())
+            return
+        self.x_limit, self.step_pre, self.num_points_pre, dl, du = _TABLES[key]
+        self.d_lower, self.d_upper = dl.clone(), du.clone()
+
+    BoundTanh.precompute_relaxation = precompute_relaxation
+    BoundTanh._corwa_cached_tables = True
+    BoundTanh._corwa_uncached_precompute = orig  # for the test that compares both
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
 _POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "K": _patch_K, "L": _patch_L, "N": _patch_N, "O": _patch_O,
          "P": _patch_P, "Q": _patch_Q,
-         "R": _patch_R, "S": _patch_S}
+         "R": _patch_R, "S": _patch_S, "T": _patch_T}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
