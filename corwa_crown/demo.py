@@ -35,22 +35,31 @@ def find_config(config_path: Optional[Path], quick: bool) -> Path:
                             f"{CONFIG_DIR} or ./configs; pass config_path")
 
 
-def _simulate(system, nets, out: Path, quick: bool) -> dict:
-    """Nominal vs certified rollouts (table + Monte Carlo check + one plot)."""
-    from .sim import markdown_table, monte_carlo_check, nets_controller, nominal_controller, plot_rollout, rollout
+def _label(kind: str, certified: bool) -> str:
+    return f"{kind} ({'certified' if certified else 'NOT certified'})"
+
+
+def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=None) -> dict:
+    """Nominal vs learned rollouts (table + Monte Carlo check + one plot);
+    noncoop: optional (nets, certified) of the non-cooperative baseline."""
+    from .sim import monte_carlo_check, nets_controller, nominal_controller, plot_rollout, rollout
     from .sim import leader_profiles, sample_initial_states, simulate_table
 
     t0 = time.monotonic()
     steps, runs = (300, 10) if quick else (1000, 50)
-    ctrls = {"nominal": nominal_controller(system), "certified (cooperative)": nets_controller(system, nets)}
+    coop = _label("cooperative", certified)
+    ctrls = {"nominal": nominal_controller(system)}
+    if noncoop is not None:
+        ctrls[_label("non-cooperative", noncoop[1])] = nets_controller(system, noncoop[0])
+    ctrls[coop] = nets_controller(system, nets)
     profiles = leader_profiles(system)
     rows, table = simulate_table(system, ctrls, profiles, seeds=[0], n_steps=steps, n_runs=runs)
-    mc = monte_carlo_check(system, ctrls["certified (cooperative)"], n_runs=100 if quick else 500, n_steps=steps)
+    mc = monte_carlo_check(system, ctrls[coop], n_runs=100 if quick else 500, n_steps=steps)
     files = []
     try:
         x0 = sample_initial_states(system, 1, seed=0)
-        res = rollout(system, ctrls["certified (cooperative)"], profiles["random"], x0, min(steps, 600), 0)
-        files.append(str(plot_rollout(res, system, out / "plots" / "rollout_certified.png")))
+        res = rollout(system, ctrls[coop], profiles["random"], x0, min(steps, 600), 0)
+        files.append(str(plot_rollout(res, system, out / "plots" / "rollout_cooperative.png")))
     except Exception as e:  # plotting is a convenience; the table is the result
         files.append(f"plot failed: {type(e).__name__}: {e}")
     return {"rows": rows, "table_md": table, "monte_carlo": mc, "files": files,
@@ -58,8 +67,10 @@ def _simulate(system, nets, out: Path, quick: bool) -> dict:
 
 
 def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
-             simulate: bool = True) -> dict:
-    """Train, verify and write the platoon certificate under ``out``; see module doc."""
+             simulate: bool = True, noncooperative: bool = False) -> dict:
+    """Train, verify and write the platoon certificate under ``out``; see module doc.
+    noncooperative=True also trains the diagonal-coupling baseline (same config,
+    train.cooperative = false) into ``out/noncooperative`` and adds it to the table."""
     import torch
 
     from .certify import _jsonable, _write_report, certify, load_certify_config
@@ -81,12 +92,20 @@ def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
     cert = certify(system, cfg, out=out, log=log)
     rep = cert.report
     t_cert = time.monotonic() - t0
+    nc = None
+    if noncooperative:
+        import dataclasses
+        nc_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, cooperative=False))
+        nc_cert = certify(system, nc_cfg, out=out / "noncooperative", log=log)
+        nc = (nc_cert.nets, nc_cert.ok)
+        rep["noncooperative"] = {"ok": nc_cert.ok, "unsat": sum(q["verdict"] == "unsat" for q in nc_cert.report["queries"]),
+                                 "queries": len(nc_cert.report["queries"]), "dir": str(out / "noncooperative")}
     sim = None
     if simulate:
         try:
             import importlib
             importlib.import_module("corwa_crown.sim")
-            sim = _simulate(system, cert.nets, out, quick)
+            sim = _simulate(system, cert.nets, out, quick, bool(rep["ok"]), nc)
             rep["simulation"] = sim
         except ImportError as e:
             rep["simulation"] = {"skipped": f"corwa_crown.sim not available ({e})"}
@@ -110,6 +129,7 @@ def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
         "verdicts": verdicts,
         "times_s": {"certify": round(t_cert, 1), "total": round(time.monotonic() - t0, 1),
                     **{k: round(float(v), 1) for k, v in rep["times"].items()}},
+        "noncooperative": rep.get("noncooperative"),
         "simulation": None if sim is None else {"table_md": sim["table_md"], "monte_carlo": sim["monte_carlo"]},
     }
     return _jsonable(result)
