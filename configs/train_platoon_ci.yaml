@@ -58,13 +58,13 @@ nets:
   h_net_scale: 0.1
   pi_bound: clamp
   pi_net_scale: 0.0
-  lambda_diag_init: -0.45
+  lambda_diag_init: -0.18
   lambda_diag_hi: -0.01
   lambda_offdiag_init: 0.05
   upsilon_diag_init: -1.0
   upsilon_diag_hi: 0.0
   upsilon_offdiag_init: 0.1
-  delta_init: 0.02
+  delta_init: 0.009
   headway_tau: 1.0
   headway_margin: 0.5
   headway_unit: 10.0

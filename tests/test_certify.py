@@ -154,3 +154,16 @@ def test_bad_config_names_the_field(tmp_path):
     p.write_text("trian:\n  epochs: 3\n")
     with pytest.raises(ConfigError, match="trian"):
         load_certify_config(p)
+
+
+def test_reverify_from_exported_files_is_consistent(cert_dir):
+    """verify() again from the ONNX / VNN-LIB files: a query refuted on the torch
+    module is never proven from its file, and vice versa."""
+    from corwa_crown.certify import reverify_from_files
+    out, cert = cert_dir
+    res = reverify_from_files(out, timeout=3.0)
+    verdicts = {q["name"]: q["verdict"] for q in json.loads((out / "report.json").read_text())["queries"]}
+    assert set(res) == set(verdicts)
+    for name, r in res.items():
+        assert r["verdict"] in ("unsat", "sat", "timeout", "unknown")
+        assert not {r["verdict"], verdicts[name]} == {"sat", "unsat"}, name
