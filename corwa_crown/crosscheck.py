@@ -7,7 +7,8 @@ compares its answer with ``root/expected.csv``:
   agree         both give the same definite verdict (sat / unsat)
   disagree      one says sat, the other unsat: a real conflict, always reported
   inconclusive  Marabou (or we) gave no definite verdict (timeout, unknown, error)
-  skipped       the network is not ReLU-only (Marabou is exact only on piecewise-linear nets)
+  skipped       the network is not ReLU-only (Marabou is exact only on piecewise-linear nets;
+                measured: Tanh gives UNKNOWN)
 
 A Marabou ``sat`` is re-checked: its input must lie in the box and onnxruntime on
 the ONNX file must give a violating output; otherwise it counts as ``error``.
@@ -23,7 +24,7 @@ from typing import Callable, List, Optional
 
 import numpy as np
 
-from .spec.onnx_standard import RELU_OPS, op_types
+from .spec.onnx_standard import is_piecewise_linear
 
 
 class MarabouUnavailable(RuntimeError):
@@ -55,7 +56,8 @@ def import_marabou():
 
 
 def relu_only(onnx_path) -> bool:
-    return set(op_types(str(onnx_path))) <= set(RELU_OPS)
+    """ReLU-only (piecewise-linear) network: see onnx_standard.is_piecewise_linear."""
+    return is_piecewise_linear(str(onnx_path))
 
 
 def _check_sat(onnx_path: Path, vnnlib_path: Path, x) -> str:

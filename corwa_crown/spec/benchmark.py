@@ -32,7 +32,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 import torch
 
-from .onnx_standard import RELU_OPS, STANDARD_OPS, check_ops, op_types, standardize_file
+from .onnx_standard import STANDARD_OPS, check_ops, is_piecewise_linear, standardize_file
 from .spec import Spec
 from .splits import centred_hole, grid_split, hole_split, widest_dims_counts
 from .vnnlib import format_vnnlib, read_vnnlib
@@ -147,7 +147,7 @@ def certificate_sources(cert_dir, seed: int) -> List[Source]:
 def export_condition(module: torch.nn.Module, n_in: int, path, boxes: Sequence[tuple], opset: int = OPSET,
                      seed: int = 0, n_check: int = 256, tol: float = 1e-5) -> str:
     """Export ``module`` to ``path`` in the standard operator set; return its
-    flavour ("relu" if every op is in RELU_OPS, else "tanh").
+    flavour ("relu" if the graph is piecewise linear (ReLU-only), else "tanh": smooth).
 
     Checks: onnx.checker (in standardize_file), op types within STANDARD_OPS, and
     onnxruntime equal to the float32 module within tol * max(1, |y|) on n_check
@@ -172,7 +172,7 @@ def export_condition(module: torch.nn.Module, n_in: int, path, boxes: Sequence[t
     err = float(np.max(np.abs(got - ref) / np.maximum(1.0, np.abs(ref))))
     if not np.all(np.isfinite(got)) or err > tol:
         raise OnnxError(f"{path}: onnxruntime differs from the torch module by {err:.3g} (tolerance {tol})")
-    return "relu" if set(op_types(path)) <= set(RELU_OPS) else "tanh"
+    return "relu" if is_piecewise_linear(path) else "tanh"
 
 
 # -- instances -----------------------------------------------------------------------------

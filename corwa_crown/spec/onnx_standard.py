@@ -65,6 +65,21 @@ def check_ops(model_or_path, allowed: Iterable[str], where: str = "") -> None:
         raise OnnxError(f"{where or model_or_path}: operators {bad} are outside the allowed set {sorted(allowed)}")
 
 
+def is_piecewise_linear(model_or_path) -> bool:
+    """True iff every node is in RELU_OPS and every Mul / Gemm / MatMul has a constant
+    operand (so the network is piecewise linear: what Marabou / nnenum solve exactly)."""
+    import onnx
+
+    m = onnx.load(str(model_or_path)) if isinstance(model_or_path, (str, Path)) else model_or_path
+    consts = _const_values(m.graph)
+    for n in m.graph.node:
+        if n.op_type not in RELU_OPS:
+            return False
+        if n.op_type in ("Mul", "MatMul", "Gemm") and not any(x in consts for x in n.input[:2]):
+            return False
+    return True
+
+
 def _const_values(graph) -> Dict[str, np.ndarray]:
     from onnx import numpy_helper
 
@@ -168,6 +183,60 @@ def _fold_shifts(g) -> None:
             raise OnnxError(f"graph output {o.name} would be renamed")
 
 
+def _fuse_affine(g) -> None:
+    """Fourth pass: a constant-weight MatMul / Gemm whose input comes from another
+    one (used nowhere else) becomes a single Gemm(x, W1 W2, b1 W2 + b2).
+
+    Why: Marabou 2.0 lost the bias of Gemm(x, I, c) followed by MatMul(., D)
+    (measured: outputs off by c D, hence a spurious sat on a Lyapunov query).
+    Fusing changes float32 rounding slightly (checked against torch within 1e-5)."""
+    from onnx import helper, numpy_helper
+
+    inits = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    outputs = {o.name for o in g.output}
+    uses: Counter = Counter(x for n in g.node for x in n.input)
+
+    def affine(n):
+        """(x, W, b or None) for an attribute-free MatMul / Gemm with constant W (and b)."""
+        if n.op_type not in ("MatMul", "Gemm") or n.attribute or n.input[0] in inits:
+            return None
+        W = inits.get(n.input[1])
+        if W is None or W.ndim != 2:
+            return None
+        b = None
+        if n.op_type == "Gemm" and len(n.input) > 2:
+            if n.input[2] not in inits:
+                return None
+            b = np.broadcast_to(inits[n.input[2]], (W.shape[1],)).astype(np.float64)
+        return n.input[0], W.astype(np.float64), b
+
+    producer, count = {}, [0]
+    for n in g.node:
+        cur = affine(n)
+        prev = producer.get(n.input[0]) if cur is not None else None
+        if prev is not None and uses[n.input[0]] == 1 and n.input[0] not in outputs:
+            x, W1, b1 = affine(prev)
+            _, W2, b2 = cur
+            W = W1 @ W2
+            b = None if b1 is None and b2 is None else \
+                (b1 @ W2 if b1 is not None else 0.0) + (b2 if b2 is not None else 0.0)
+            count[0] += 1
+            wn = f"/fuse/W_{count[0]}"
+            g.initializer.append(numpy_helper.from_array(W.astype(np.float32), wn))
+            inits[wn] = W.astype(np.float32)
+            ins = [x, wn]
+            if b is not None:
+                bn = f"/fuse/b_{count[0]}"
+                g.initializer.append(numpy_helper.from_array(np.asarray(b, dtype=np.float32), bn))
+                inits[bn] = np.asarray(b, dtype=np.float32)
+                ins.append(bn)
+            new = helper.make_node("Gemm" if b is not None else "MatMul", ins, [n.output[0]], name=n.name + "/fused")
+            n.CopyFrom(new)
+            uses[x] += 1  # prev becomes dead (dropped later)
+        if affine(n) is not None:
+            producer[n.output[0]] = n
+
+
 def _drop_dead_nodes(g) -> None:
     """Remove nodes (e.g. Constant nodes whose value was copied into a rewrite)
     whose outputs nothing reads; in place, keeping the order."""
@@ -264,6 +333,7 @@ def standardize(model):
     g.initializer.extend(new_inits)
     _linear_form(model, _const_values(g), _static_shapes(model))
     _fold_shifts(g)
+    _fuse_affine(g)
     _drop_dead_nodes(g)
     used = {x for n in g.node for x in n.input}
     keep_inits = [t for t in g.initializer if t.name in used]
@@ -332,7 +402,8 @@ def _linear_form(model, consts: Dict[str, np.ndarray], shapes: Dict[str, List]):
                 nodes.append(helper.make_node("Add", [a, neg(b, node.name)], [out], name=node.name + "/as_add"))
             continue
         if not (ca or cb):
-            raise OnnxError(f"node {node.name}: Mul of two computed tensors is not linear")
+            nodes.append(node)  # a product of two computed tensors (e.g. a square): smooth, kept as is
+            continue
         var, c = (b, consts[a]) if ca else (a, consts[b])
         if c.size == 1:
             nodes.append(helper.make_node("Mul", [var, const("scale", np.float32(c.reshape(())))], [out],
