@@ -32,6 +32,10 @@ done because Marabou 2.0's ONNX parser has no Slice (measured: "Operation Slice
 not implemented"), while every tool reads MatMul.
 
 and strips doc strings, so that the same weights always give the same bytes.
+Finally chains of constant affine maps are fused (:func:`_fuse_affine`) and
+"x + 0" nodes dropped; fusion is the one step that is not bit-exact (float32
+rounding of W1 W2), which is why benchmark export compares onnxruntime with
+torch afterwards.
 """
 from __future__ import annotations
 
