@@ -161,9 +161,12 @@ def _patch_E() -> bool:
 
 def _is_const(node) -> bool:
     from auto_LiRPA.bound_ops import BoundBuffers, BoundConstant, BoundParams
+    from auto_LiRPA.operators.constant import BoundPrimConstant
     from auto_LiRPA.operators.dtype import BoundCast
     if isinstance(node, BoundCast):  # torch.clamp exports its limits as Cast(Constant)
         return all(_is_const(i) for i in node.inputs)
+    if isinstance(node, BoundPrimConstant):  # an absent optional input (clamp without max)
+        return True
     return isinstance(node, (BoundConstant, BoundBuffers)) or (
         isinstance(node, BoundParams) and node.perturbation is None)
 
