@@ -198,6 +198,17 @@ def test_generate_with_split_and_verify(tmp_path):
         assert r["result"] in ("sat", "unsat", "unknown", "timeout") and float(r["time_s"]) > 0
 
 
+def test_generate_with_hole(tmp_path):
+    cfg = BenchmarkConfig(seed=0, kinds=["lyapunov"], agents=[0], hole=0.2, verify=False)
+    insts = generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)
+    assert len(insts) == 6  # 2n boxes around the hole, n = 3 inputs
+    from corwa_crown.spec.vnnlib import read_vnnlib
+    cases = [read_vnnlib(tmp_path / i.vnnlib).cases[0] for i in insts]
+    vols = [float(np.prod(c.upper - c.lower)) for c in cases]
+    full = np.array([40.0, 12.0, 3.0])  # the lyapunov_1 box widths (s_1, v_1, v_0)
+    assert sum(vols) == pytest.approx(np.prod(full) * (1 - 0.2 ** 3), rel=1e-9)
+
+
 def _fake_certificate(d: Path, act: str = "relu") -> None:
     """A certificate directory as corwa_crown.certify writes it (nets untrained)."""
     from corwa_crown.certify import CertifyConfig, build_certificate_nets, certify_config_to_mapping
