@@ -199,7 +199,7 @@ def simulate(src, n: int, steps: int, runs: int, png) -> dict:
     return out
 
 
-def table(reuse_rows, full_rows) -> str:
+def table(reuse_rows, full_rows, origin: str = "") -> str:
     full = {r["N"]: r for r in full_rows}
     lines = ["| N | RedVer reuse [s] | RedVer verdict | reuse + source [s] | Full retraining |",
              "|---|---|---|---|---|"]
@@ -209,6 +209,8 @@ def table(reuse_rows, full_rows) -> str:
                                             else f"{f['status']} in {f['seconds']:.1f} s")
         both = f"{r['reuse_plus_source_s']:.1f}" if "reuse_plus_source_s" in r else "n/a"
         lines.append(f"| {r['N']} | {r['reuse_s']:.4f} | {r['verdict']} | {both} | {ftxt} |")
+    if origin:
+        lines.append(f"\nRedVer source: {origin}")
     return "\n".join(lines)
 
 
@@ -261,7 +263,7 @@ def main(argv=None) -> int:
         doc["full_retraining"] = {"rows": [], "note": "not run (--full-cap 0)"}
     if a.sim:
         doc["simulation"] = simulate(src, 300, a.sim_steps, a.sim_runs, (out / "sim_spacing.png") if out else None)
-    md = table(doc["reuse"], full_rows)
+    md = table(doc["reuse"], full_rows, src.origin)
     doc["table_md"] = md
     print(json.dumps(doc, indent=2, default=float))
     print(md)
