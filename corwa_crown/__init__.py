@@ -7,6 +7,9 @@ on first use):
     read_vnnlib, write_vnnlib, VnnlibError   VNN-LIB 1.0 (VNN-COMP subset)
     load_onnx, export_onnx, OnnxError    ONNX <-> torch modules the verifier bounds
     verify, Verifier, VerifyConfig, BabConfig, VerifyResult, Counterexample
+    make, register                       the system registry (systems.registry)
+    certify, CertifyConfig, Certificate, load_certificate, load_certify_config
+    reuse_certificate                    certificate transfer to larger systems
 """
 from .spec.spec import Case, Spec, SpecError, Term
 from .spec.vnnlib import VnnlibError, parse_vnnlib, read_vnnlib, write_vnnlib
@@ -16,6 +19,9 @@ from .spec.onnx_export import export_onnx
 from .verify.api import Verifier, VerifyConfig, verify
 from .verify.bab import BabConfig
 from .verify.result import Counterexample, VerifyResult
+from .systems.registry import make, register
+from .certify import Certificate, CertifyConfig, certify, load_certificate, load_certify_config
+from .reuse import reuse_certificate
 
 __version__ = "0.1.0"
 
@@ -24,4 +30,6 @@ __all__ = [
     "VnnlibError", "parse_vnnlib", "read_vnnlib", "write_vnnlib",
     "OnnxError", "load_onnx", "export_onnx",
     "Verifier", "VerifyConfig", "verify", "BabConfig", "Counterexample", "VerifyResult",
+    "make", "register", "Certificate", "CertifyConfig", "certify", "load_certificate",
+    "load_certify_config", "reuse_certificate",
 ]
