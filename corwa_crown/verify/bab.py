@@ -150,6 +150,11 @@ class CaseSearch:
         est = row_lb.unsqueeze(2) + 0.5 * A.abs() * w.unsqueeze(1).to(A.dtype)
         score = self.rows.reduce_split(est).to(torch.float64)
         score = torch.where(w > self.cfg.min_width, score, torch.full_like(score, -torch.inf))
+        # Break ties towards the wider dimension, explicitly: argmax and topk break ties
+        # differently, and with a flat estimate (e.g. A = 0 when a guard term gives a
+        # constant bound) an implicit tie-break kept splitting one narrow dimension
+        # forever while the aspect guard below looked at another.
+        score = score + 1e-9 * (1.0 + score.abs().nan_to_num(0.0, 0.0, 0.0)) * rel / rel.max(dim=1, keepdim=True).values
         # |A| w is blind to dimensions that loosen the relaxation without showing in
         # the lower bound's slope (e.g. a dead-ReLU direction): such a dimension would
         # never be split and the box would never shrink.  Cap the aspect ratio of
