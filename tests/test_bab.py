@@ -165,3 +165,18 @@ def test_certified_fraction_counts_only_certified_volume():
     res = verify(Half(), spec, timeout=10)
     assert res.verdict == "sat"
     assert res.certified_fraction <= 0.5 + 1e-12
+
+
+def test_flat_estimate_splits_the_widest_dimension():
+    """With a flat estimate (A = 0, e.g. a constant guard bound) the smart rule must pick the
+    widest dimension; an implicit tie-break once kept splitting a narrow one forever."""
+    from corwa_crown.verify.bab import CaseSearch
+    spec = Spec.all_nonnegative(np.zeros(4), np.array([40.0, 12.0, 3.0, 2.0]), 1)
+    net = torch.nn.Linear(4, 1)
+    search = CaseSearch(spec.cases[0], net, None, None, None, BabConfig(), deadline=0.0)
+    lo = torch.zeros(5, 4)
+    hi = torch.tensor([[40.0, 12.0, 3.0, 2.0]] * 5)
+    hi[1] = torch.tensor([40.0, 12.0, 0.75, 2.0])
+    hi[2] = torch.tensor([1.0, 12.0, 0.75, 2.0])
+    dims = search._candidate_dims(lo, hi, torch.full((5, 1), -0.44), torch.zeros(5, 1, 4))
+    assert dims[:, 0].tolist() == [0, 0, 1, 0, 0]
