@@ -119,7 +119,9 @@ class Verifier:
             raise SpecError(f"spec has {spec.n_out} outputs but the model gives shape {tuple(y.shape)}")
         settings = {"method": cfg.bab.method, "branching": cfg.bab.branching,
                     "batch_size": cfg.bab.batch_size, "threads": torch.get_num_threads(),
-                    "confirmed_by": conf.name}
+                    "confirmed_by": conf.name,
+                    # False only on request: then unsat rests on float32 bounds alone
+                    "unsat_confirmed_in_float64": cfg.bab.confirm_float64}
 
         def result(verdict, boxes, frac, cex=(), msg="", mlb=None):
             return VerifyResult(verdict=verdict, time_s=time.monotonic() - t0, boxes=boxes,
