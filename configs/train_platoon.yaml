@@ -62,6 +62,7 @@ nets:
   h_net_scale: 0.1
   pi_bound: clamp
   pi_net_scale: 0.0
+  pi_anchor: true
   lambda_diag_init: -0.18
   lambda_diag_hi: -0.01
   lambda_offdiag_init: 0.05

@@ -170,3 +170,23 @@ def test_fit_nominal_policy_tracks_platoon_in_closed_loop():
             x = sys.step(x, v0, u)
             assert not bool(sys.is_unsafe(x).any())
     assert float((x[..., 0] - 20).abs().max()) < 1.5 and float((x[..., 1] - 15).abs().max()) < 0.5
+
+
+def test_anchored_policy_is_exact_at_the_equilibrium():
+    """pi_anchor: pi(y*) equals the clipped prior at y* for any weights (here random, large)."""
+    import torch
+    from corwa_crown.nets.factory import NetsConfig, build_platoon_nets
+    from corwa_crown.systems import make
+    system = make("platoon")
+    torch.manual_seed(3)
+    free = build_platoon_nets(system, NetsConfig(pi_net_scale=1.0))
+    nets = build_platoon_nets(system, NetsConfig(pi_net_scale=1.0, pi_anchor=True))
+    for pol in list(nets.pi) + list(free.pi):
+        with torch.no_grad():
+            for p in pol.net.parameters():
+                p.add_(torch.randn_like(p))
+    y_star = torch.tensor([[system.cfg.s_star, system.cfg.v_star, system.cfg.v_star]])
+    for i in range(system.q):
+        target = system.nominal_local(i, y_star)
+        assert torch.equal(nets.pi[i](y_star), target)
+        assert not torch.equal(free.pi[i](y_star), target)  # the anchor is what makes it exact

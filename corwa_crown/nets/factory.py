@@ -33,6 +33,7 @@ class NetsConfig:
     h_net_scale: float = 0.1
     pi_bound: str = "clamp"
     pi_net_scale: float = 0.0
+    pi_anchor: bool = False   # pi(y*) = clip(prior(y*)) by construction (y* = equilibrium observation)
     lambda_diag_init: float = -0.2  # the nominal law contracts ~2.5 %/step (slow pole -0.25)
     lambda_diag_hi: float = -0.01
     lambda_offdiag_init: float = 0.1
@@ -100,8 +101,10 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
         h.append(BarrierNet(yb.dim, barrier_prior(i) if barrier_prior else None, cfg.hidden, cfg.act,
                             yb.centre, half, cfg.h_net_scale))
         ub = system.control_box(i)
+        anchor = (np.concatenate([system.equilibrium(i), system.equilibrium_observation(i)])
+                  if cfg.pi_anchor else None)
         pi.append(BoundedPolicy(yb.dim, ub.lo, ub.hi, policy_prior(i) if policy_prior else None, cfg.hidden,
-                                cfg.act, cfg.pi_bound, yb.centre, half, cfg.pi_net_scale))
+                                cfg.act, cfg.pi_bound, yb.centre, half, cfg.pi_net_scale, anchor=anchor))
     edges = coupling_edges(system)
     Lam = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.lambda_diag_hi,
                          diag_init=cfg.lambda_diag_init, offdiag_init=cfg.lambda_offdiag_init)

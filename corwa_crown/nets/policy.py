@@ -24,7 +24,8 @@ from ..systems.base import Box
 class BoundedPolicy(nn.Module):
     def __init__(self, in_dim: int, u_lo: Sequence[float], u_hi: Sequence[float],
                  prior: Optional[nn.Module] = None, hidden: Sequence[int] = (16, 16), act: str = "tanh",
-                 bound: str = "clamp", centre=None, scale=None, net_scale: float = 0.0) -> None:
+                 bound: str = "clamp", centre=None, scale=None, net_scale: float = 0.0,
+                 anchor=None) -> None:
         super().__init__()
         lo = torch.as_tensor(np.asarray(u_lo, dtype=np.float64), dtype=torch.float32).reshape(-1)
         hi = torch.as_tensor(np.asarray(u_hi, dtype=np.float64), dtype=torch.float32).reshape(-1)
@@ -37,9 +38,16 @@ class BoundedPolicy(nn.Module):
         self.prior = prior
         self.net = MLP(in_dim, self.control_dim, hidden, act=act, bias=True, centre=centre, scale=scale,
                        last_scale=net_scale)
+        # anchor y* (d,): the learned part is net(y) - net(y*), so pi(y*) = clip(prior(y*))
+        # exactly, whatever the weights (e.g. zero acceleration at the platoon's
+        # equilibrium, where a Lyapunov decrease with a small slack cannot absorb any drift).
+        self.anchor = None if anchor is None else frozen(
+            torch.as_tensor(np.asarray(anchor, dtype=np.float64), dtype=torch.float32).reshape(1, -1))
 
     def raw(self, y: torch.Tensor) -> torch.Tensor:
         r = self.net(y)
+        if self.anchor is not None:
+            r = r - self.net(self.anchor)
         return r + self.prior(y) if self.prior is not None else r
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:

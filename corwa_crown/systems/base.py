@@ -223,6 +223,11 @@ class InterconnectedSystem(abc.ABC):
 
     # -- control -------------------------------------------------------------
     @abc.abstractmethod
+    def equilibrium_observation(self, i: int) -> np.ndarray:
+        """w_i (obs_dim(i),) when every agent sits at its equilibrium (used to anchor
+        policies); systems without a single equilibrium need not define it."""
+        raise NotImplementedError(f"{type(self).__name__} defines no equilibrium observation")
+
     def nominal_local(self, i: int, y: torch.Tensor) -> torch.Tensor:
         """Nominal decentralised law of agent i on y = (x_i, w_i) (N, n + obs_dim) -> u (N, m) in U_i."""
 

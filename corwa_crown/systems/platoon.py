@@ -202,6 +202,10 @@ class PlatoonSystem(InterconnectedSystem):
     def equilibrium(self, i: int) -> np.ndarray:
         return np.array([self.cfg.s_star, self.cfg.v_star])
 
+    def equilibrium_observation(self, i: int) -> np.ndarray:
+        """The predecessor (or the leader) cruises at v*."""
+        return np.array([self.cfg.v_star])
+
     # control
     def nominal_local(self, i: int, y: torch.Tensor) -> torch.Tensor:
         """Clipped linear law on y = (s, v, v_pred) (N, 3) -> u (N, 1)."""
