@@ -180,3 +180,24 @@ def test_flat_estimate_splits_the_widest_dimension():
     hi[2] = torch.tensor([1.0, 12.0, 0.75, 2.0])
     dims = search._candidate_dims(lo, hi, torch.full((5, 1), -0.44), torch.zeros(5, 1, 4))
     assert dims[:, 0].tolist() == [0, 0, 1, 0, 0]
+
+
+def test_float64_model_is_judged_as_given_not_rounded():
+    """y = w x + b with w = 1 + 2^-26, b = -(1 + 2^-25) on x = 1: y = -2^-26 <= -2^-27, a
+    violation.  Rounded to float32 both weights become +-1 and y = 0 > -2^-27, which once
+    came back ``unsat``: the float64 checks must use the float64 weights."""
+    net = torch.nn.Linear(1, 1).double()
+    with torch.no_grad():
+        net.weight.fill_(1.0 + 2.0 ** -26)
+        net.bias.fill_(-(1.0 + 2.0 ** -25))
+    spec = Spec.all_nonnegative(np.ones(1), np.ones(1), 1, threshold=-(2.0 ** -27))
+    res = verify(net, spec, timeout=20)
+    assert res.verdict == "sat", res.summary()
+    assert res.counterexample.y[0] <= -(2.0 ** -27)
+    # and the mirror case: the float64 model satisfies the property, rounding would not
+    with torch.no_grad():
+        net.weight.fill_(1.0 + 2.0 ** -25)
+        net.bias.fill_(-(1.0 + 2.0 ** -26))
+    spec = Spec.all_nonnegative(np.ones(1), np.ones(1), 1, threshold=2.0 ** -28)
+    res = verify(net, spec, timeout=20)
+    assert res.verdict != "sat", res.summary()

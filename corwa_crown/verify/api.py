@@ -75,6 +75,10 @@ class Verifier:
         else:
             m32 = copy.deepcopy(model)
             onnx_path = None
+        # The float32 copy only steers the search.  The float64 bounds that certify and
+        # the float64 evaluation that confirms counterexamples must see the model as
+        # given: a float64 module rounded to float32 is a different function.
+        reference = (copy.deepcopy(model).eval() if onnx_path is None else m32)
         if onnx_path is not None and getattr(m32, "n_in", n_in) != n_in:
             raise SpecError(f"the spec has {n_in} inputs but {onnx_path} takes {m32.n_in}")
         m32 = m32.to(torch.float32).eval()
@@ -82,8 +86,8 @@ class Verifier:
             p.requires_grad_(False)
         dev = self.config.device
         b32 = CrownBounder(m32, n_in, device=dev, dtype=torch.float32)
-        b64 = _Lazy(lambda: CrownBounder(m32, n_in, device=dev, dtype=torch.float64))
-        conf = Confirmer(m32 if onnx_path is None else m32, onnx_path=onnx_path)
+        b64 = _Lazy(lambda: CrownBounder(reference, n_in, device=dev, dtype=torch.float64))
+        conf = Confirmer(reference, onnx_path=onnx_path)
         entry = (m32, b32, b64, conf)
         if onnx_path is not None:
             self._models[key] = entry
