@@ -68,8 +68,8 @@ class Verifier:
             self._models.move_to_end(key)
             return self._models[key]
         from .lirpa_adapter import CrownBounder
+        from ..spec.onnx_load import load_onnx
         if isinstance(model, (str, Path)):
-            from ..spec.onnx_load import load_onnx
             m32 = loaded if loaded is not None else load_onnx(str(model))
             onnx_path = str(model)
         else:
@@ -78,7 +78,9 @@ class Verifier:
         # The float32 copy only steers the search.  The float64 bounds that certify and
         # the float64 evaluation that confirms counterexamples must see the model as
         # given: a float64 module rounded to float32 is a different function.
-        reference = (copy.deepcopy(model).eval() if onnx_path is None else m32)
+        # (An ONNX file with float64 initializers is reloaded in float64 for the same reason.)
+        reference = (copy.deepcopy(model).eval() if onnx_path is None
+                     else load_onnx(onnx_path, check=False, dtype=torch.float64))
         if onnx_path is not None and getattr(m32, "n_in", n_in) != n_in:
             raise SpecError(f"the spec has {n_in} inputs but {onnx_path} takes {m32.n_in}")
         m32 = m32.to(torch.float32).eval()
