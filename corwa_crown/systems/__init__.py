@@ -27,6 +27,8 @@ def load_platoon_config(path: str, section: str = "system") -> PlatoonConfig:
 
 
 register("platoon", _platoon_factory)
+from .robots import robots_factory as _robots_factory  # noqa: E402  (robot team, issue #6)
+register("robots", _robots_factory)
 
 __all__ = ["Box", "ExogenousAgent", "InterconnectedSystem", "Neighbour", "ConfigError", "from_mapping",
            "load_section", "load_yaml", "ConstantSpeed", "LeaderConfig", "LeaderProfile",

@@ -1,0 +1,51 @@
+# Team of omnidirectional robots: a leader (index 0) heading for a target and
+# three followers holding a triangle around it, past three disc obstacles.
+# Paper: "System Dynamics" and "Simulation Settings" (multi-robot setup).
+# Units: m, rad, s, rad/s.  Sections map onto dataclasses:
+#   system -> corwa_crown.systems.robots.RobotTeamConfig (the "name" key picks the registry entry)
+# Load with corwa_crown.systems.robots.load_robots_config("configs/robots.yaml").
+system:
+  name: robots
+  n_robots: 4               # leader + 3 followers
+  dt: 0.05                  # forward-Euler period
+  n_steps: 600              # 30 s episodes
+  wheel_radius: 0.02        # r (R_i = r I_3 turns rad/s into rim m/s)
+  wheel_distance: 0.2       # L
+  u_max: 40.0               # |u_k| <= u_max [rad/s] per wheel
+  v_max: 1.0                # wheel-induced translational speed clipped to this [m/s]
+  sensing_radius: 2.0       # R_c: neighbours within this centre distance
+  max_neighbours: 2         # M - 1 slots (Top-(M-1) nearest); the paper does not give M
+  interaction_gain: 0.05    # k_i of the interaction drift f_i [m/s per neighbour] (not given in the paper)
+  interaction_eps: 0.05     # eps_i of f_i [m] (not given in the paper)
+  pad_state: [0.0, 0.0, 0.0]  # constant in empty slots
+  communicable: null        # null: everyone may talk to everyone; else one list of indices per robot
+  target: [20.0, 0.0]       # leader's goal p_1*
+  formation_offsets:        # follower k's goal = leader + offset
+    - [-1.0, 1.0]
+    - [-1.0, -1.0]
+    - [-2.0, 0.0]
+  obstacles:
+    - {centre: [6.0, 1.0], radius: 1.0}
+    - {centre: [10.0, -1.5], radius: 1.2}
+    - {centre: [14.0, 1.0], radius: 1.1}
+  start: [0.0, 0.0]         # leader's nominal start; followers start at start + offset
+  initial_spread: 0.2       # initial boxes: +- this around each start position
+  initial_heading: [-0.1, 0.1]
+  goal_tolerance: 0.5       # goal boxes: +- this around each equilibrium position
+  goal_heading_tolerance: 0.3
+  operating:                # X_i, the same for every robot
+    x: [-4.0, 24.0]
+    y: [-5.0, 5.0]
+    theta: [-3.141592653589793, 3.141592653589793]
+  nominal:                  # artificial potential fields (paper's gains; k_heading, d_floor ours)
+    k_target: 0.8
+    k_form: 0.8
+    k_obs: 6.0
+    k_agent: 1.2
+    d_obs: 2.5
+    d_agent: 0.1
+    k_cpl: 0.1
+    eps_cpl: 0.1
+    k_heading: 1.0
+    d_floor: 0.02
+    compensate_drift: true

@@ -1,0 +1,306 @@
+"""Robot team (issue #6, system layer): neighbourhoods, dynamics, config, APF
+nominal law, rollout metrics, encoders over neighbour slots, surrogate error."""
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from corwa_crown.systems import ConfigError, InterconnectedSystem, make, registered
+from corwa_crown.systems.base import Box
+from corwa_crown.systems.neighbourhood import (communicable_matrix, gather_slots, pairwise_distances,
+                                               top_k_neighbours)
+from corwa_crown.systems.robots import (RobotTeamConfig, RobotTeamSystem, body_from_wheels, load_robots_config,
+                                        wheel_matrix, wheels_from_body)
+from corwa_crown.systems.robots_nominal import apf_local, wheel_speeds
+
+ROOT = Path(__file__).resolve().parents[1]
+torch.set_num_threads(1)
+
+
+# -- neighbourhoods ----------------------------------------------------------
+def _line(xs):
+    """(1, q, 2) positions on the x axis."""
+    return torch.tensor([[[float(v), 0.0] for v in xs]], dtype=torch.float64)
+
+
+def test_top_k_radius_order_and_padding_by_hand():
+    # agent 0 at 0; 1 at +1 and 2 at -1 tie; 3 at exactly the radius 2.0; 4 far away
+    pos = _line([0.0, 1.0, -1.0, 2.0, 9.0])
+    nb = top_k_neighbours(pos, k=3, radius=2.0)
+    assert nb.index.shape == (1, 5, 3)
+    assert nb.index[0, 0].tolist() == [1, 2, 3]          # tie 1/2 -> lower index first; radius inclusive
+    np.testing.assert_allclose(nb.dist[0, 0].numpy(), [1.0, 1.0, 2.0])
+    assert nb.index[0, 4].tolist() == [-1, -1, -1]       # nobody within 2 m of agent 4
+    assert nb.valid[0, 4].tolist() == [False, False, False]
+    assert nb.index[0, 3].tolist() == [1, 0, -1]         # 1 at 1 m, 0 at 2 m, 2 at 3 m is out
+    # Top-2 keeps the two nearest
+    assert top_k_neighbours(pos, k=2, radius=2.0).index[0, 0].tolist() == [1, 2]
+    # just inside / outside the radius
+    assert top_k_neighbours(pos, k=3, radius=1.999).index[0, 0].tolist() == [1, 2, -1]
+
+
+def test_gather_pads_with_the_constant_and_masks_follow_the_slots():
+    pos = _line([0.0, 1.0, -1.0, 2.0, 9.0])
+    states = torch.cat([pos, torch.arange(5, dtype=torch.float64).reshape(1, 5, 1)], dim=2)  # theta = index
+    nb = top_k_neighbours(pos, k=3, radius=2.0)
+    pad = [7.0, 8.0, 9.0]
+    sl = gather_slots(states, nb, pad)
+    assert sl.shape == (1, 5, 3, 3)
+    assert sl[0, 0, :, 2].tolist() == [1.0, 2.0, 3.0]     # slot k holds agent index[k]'s state
+    assert sl[0, 4].tolist() == [pad] * 3
+    assert sl[0, 3, 2].tolist() == pad
+    m = nb.slot_mask()
+    assert m[0, 3].tolist() == [1.0, 1.0, 0.0]
+    A = nb.agent_mask(torch.float64)[0]
+    assert A.shape == (5, 5)
+    assert torch.all(torch.diagonal(A) == 1)
+    assert A[0].tolist() == [1.0, 1.0, 1.0, 1.0, 0.0]
+    assert A[4].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]
+    assert A[3].tolist() == [1.0, 1.0, 0.0, 1.0, 0.0]
+    # A_i has exactly 1 + (#present slots) ones
+    np.testing.assert_array_equal(A.sum(1).numpy(), 1 + nb.valid[0].sum(1).numpy())
+
+
+def _reference(pos: np.ndarray, k: int, radius: float, comm: np.ndarray):
+    """Plain-Python Top-k: sort candidates by (distance, index)."""
+    q = pos.shape[0]
+    out = []
+    for i in range(q):
+        cand = []
+        for j in range(q):
+            d = math.sqrt(sum((pos[i, a] - pos[j, a]) ** 2 for a in range(pos.shape[1])))
+            if j != i and comm[i, j] and d <= radius:
+                cand.append((d, j))
+        cand.sort()
+        sel = [j for _, j in cand[:k]]
+        out.append(sel + [-1] * (k - len(sel)))
+    return out
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 6])
+def test_top_k_matches_a_plain_reference_with_many_ties(k):
+    g = torch.Generator().manual_seed(k)
+    # integer grid positions: many exactly equal distances
+    pos = torch.randint(-2, 3, (40, 6, 2), generator=g).to(torch.float64)
+    comm = torch.rand((6, 6), generator=g) < 0.7
+    nb = top_k_neighbours(pos, k=k, radius=2.0, communicable=comm)
+    assert nb.index.shape == (40, 6, k)
+    for b in range(40):
+        assert nb.index[b].tolist() == _reference(pos[b].numpy(), k, 2.0, comm.numpy()), b
+    # padded slots come last
+    v = nb.valid.to(torch.int64)
+    assert torch.all(v[..., 1:] <= v[..., :-1])
+
+
+def test_communicable_lists_restrict_candidates_and_reject_bad_entries():
+    pos = _line([0.0, 0.5, 1.0])
+    c = communicable_matrix(3, [[2], [0, 2], [0]])
+    nb = top_k_neighbours(pos, k=2, radius=5.0, communicable=c)
+    assert nb.index[0, 0].tolist() == [2, -1]            # 1 is nearer but not communicable
+    assert nb.index[0, 1].tolist() == [0, 2]
+    with pytest.raises(ValueError, match="other agents"):
+        communicable_matrix(3, [[0], [], []])
+    with pytest.raises(ValueError, match="one communicable list"):
+        communicable_matrix(3, [[1]])
+
+
+def test_pairwise_distances_symmetric_bitwise():
+    g = torch.Generator().manual_seed(0)
+    d = pairwise_distances(torch.randn((5, 7, 2), generator=g, dtype=torch.float64))
+    assert torch.equal(d, d.transpose(1, 2))
+
+
+# -- dynamics ------------------------------------------------------------------
+def _far_apart(sys: RobotTeamSystem, B: int, g: torch.Generator) -> torch.Tensor:
+    """(B, q, 3) states with robots 5 m apart (no neighbours, so no interaction drift)."""
+    x = torch.zeros((B, sys.q, 3), dtype=torch.float64)
+    x[..., 0] = torch.arange(sys.q, dtype=torch.float64) * 5.0
+    x[..., 2] = (torch.rand((B, sys.q), generator=g, dtype=torch.float64) - 0.5) * 2 * math.pi
+    return x
+
+
+def test_wheel_matrix_is_the_papers_J_and_g_rotates_it():
+    c, s = math.cos(math.pi / 6), math.sin(math.pi / 6)
+    J = np.array([[0, c, -c], [-1, s, s], [0.2, 0.2, 0.2]])
+    np.testing.assert_allclose(wheel_matrix(0.2), J, atol=1e-15)
+    Bw = body_from_wheels(0.02, 0.2)
+    np.testing.assert_allclose(Bw, np.linalg.inv(J.T) * 0.02, atol=1e-15)
+    np.testing.assert_allclose(wheels_from_body(0.02, 0.2) @ Bw, np.eye(3), atol=1e-12)
+    sys = RobotTeamSystem()
+    th = torch.tensor([0.0, 0.7, -2.0], dtype=torch.float64)
+    x = torch.stack([torch.zeros(3), torch.zeros(3), th], 1).to(torch.float64)
+    G = sys.input_matrix(x)
+    for k in range(3):
+        R = np.array([[math.cos(th[k]), -math.sin(th[k]), 0], [math.sin(th[k]), math.cos(th[k]), 0], [0, 0, 1]])
+        np.testing.assert_allclose(G[k].numpy(), R @ Bw, atol=1e-14)
+    # equal wheel speeds spin in place: omega = r u / L
+    tw = sys.wheel_velocity(x[:1], torch.full((1, 3), 10.0, dtype=torch.float64))
+    np.testing.assert_allclose(tw[0].numpy(), [0.0, 0.0, 0.02 * 10 / 0.2], atol=1e-14)
+
+
+def test_step_shapes_saturation_and_speed_clip():
+    sys = make("robots")
+    g = torch.Generator().manual_seed(0)
+    x = _far_apart(sys, 16, g)
+    u = (torch.rand((16, sys.q, 3), generator=g, dtype=torch.float64) - 0.5) * 400  # mostly beyond 40
+    xn = sys.step(x, None, u)
+    assert xn.shape == (16, sys.q, 3)
+    torch.testing.assert_close(xn, sys.step(x, None, torch.clamp(u, -40, 40)), rtol=0, atol=0)
+    disp = torch.linalg.norm(xn[..., :2] - x[..., :2], dim=-1) / sys.dt
+    assert float(disp.max()) <= sys.cfg.v_max + 1e-12
+    # wheel pattern (-40, 40, 40) drives straight at 1.0667 m/s: clipped to exactly v_max
+    x1 = _far_apart(sys, 1, g)
+    u1 = torch.tensor([-40.0, 40.0, 40.0], dtype=torch.float64).expand(1, sys.q, 3)
+    raw = torch.linalg.norm(sys.wheel_velocity(x1, u1)[..., :2], dim=-1)
+    assert float(raw.min()) > 1.06
+    v = torch.linalg.norm(sys.step(x1, None, u1)[..., :2] - x1[..., :2], dim=-1) / sys.dt
+    np.testing.assert_allclose(v.numpy(), sys.cfg.v_max, rtol=1e-12)
+    with pytest.raises(ValueError, match="u must be"):
+        sys.step(x, None, u[:, :, :2])
+
+
+def test_control_affine_form_and_generic_step_agree_below_the_clip():
+    sys = make("robots")
+    ua = sys.affine_wheel_limit()
+    assert 37.4 < ua < 37.6  # v_max / max ||(g u)_xy|| = 1 / (1.0667 / 40)
+    g = torch.Generator().manual_seed(3)
+    B = 64
+    # clustered robots so neighbours and the interaction drift are active
+    x = torch.randn((B, sys.q, 3), generator=g, dtype=torch.float64)
+    u = (torch.rand((B, sys.q, 3), generator=g, dtype=torch.float64) * 2 - 1) * ua
+    fast = sys.step(x, None, u)
+    generic = InterconnectedSystem.step(sys, x, torch.zeros((B, 0), dtype=torch.float64), u)
+    torch.testing.assert_close(fast, generic, rtol=1e-12, atol=1e-12)
+    ws = sys.observations(x)
+    for i in range(sys.q):
+        affine = sys.f(i, x[:, i], ws[i]) + torch.bmm(sys.g(i, x[:, i], ws[i]), u[:, i].unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(affine, fast[:, i], rtol=1e-12, atol=1e-12)
+    assert sys.agent_mask(x).shape == (B, sys.q, sys.q)
+
+
+def test_interaction_drift_by_hand_and_switched_by_the_mask():
+    sys = make("robots", interaction_gain=0.5, interaction_eps=0.1)
+    x = torch.zeros((1, 4, 3), dtype=torch.float64)
+    x[0, :, 0] = torch.tensor([0.0, 1.0, 10.0, 20.0])   # only robots 0 and 1 are neighbours
+    u = torch.zeros_like(x)
+    xn = sys.step(x, None, u)
+    push = 0.5 * 1.0 / (1.0 + 0.1)                        # k (p_i - p_j) / (||p_i - p_j|| + eps)
+    np.testing.assert_allclose(xn[0, :, 0].numpy(), [-sys.dt * push, 1 + sys.dt * push, 10.0, 20.0], atol=1e-15)
+    np.testing.assert_allclose(xn[0, :, 1:].numpy(), 0.0, atol=1e-15)
+    w = sys.observations(x)[0]
+    assert w[0, 3 * sys.n_slots:4 * sys.n_slots].tolist() == [1.0, 0.0]
+    w_off = w.clone()
+    w_off[0, 3 * sys.n_slots] = 0.0                        # mask the neighbour off: no drift
+    np.testing.assert_allclose(sys.drift(0, x[:, 0], w_off).numpy(), 0.0, atol=0)
+
+
+def test_observation_layout_boxes_and_observe_refusal():
+    sys = make("robots")
+    K = sys.n_slots
+    assert sys.obs_dim(0) == 4 * K and sys.obs_dim(1) == 4 * K + 2
+    assert len(sys.obs_labels(2)) == sys.obs_dim(2)
+    assert [nb.index for nb in sys.neighbours(1)] == [0, 2, 3]
+    x = sys.initial_states(32, torch.Generator().manual_seed(0))
+    ws = sys.observations(x)
+    for i in range(sys.q):
+        assert sys.initial_observation_box(i).contains(ws[i].numpy()).all()
+        assert sys.observation_box(i).contains(ws[i].numpy()).all()
+        np.testing.assert_array_equal(ws[i].numpy(), sys.observe_local(i, x[:, i], x).numpy())
+        assert sys.operating_box(i).contains_box(sys.initial_box(i))
+        assert sys.goal_box(i).contains(sys.equilibrium(i))[0]
+    np.testing.assert_array_equal(ws[2][:, -2:].numpy(), x[:, 0, :2].numpy())  # leader position broadcast
+    with pytest.raises(NotImplementedError, match="own state"):
+        sys.observe(0, [x[:, 1]])
+    # each obstacle lies inside its unsafe box
+    ub = sys.unsafe_boxes(0)
+    assert len(ub) == 3
+    for c, r, b in zip(sys.obstacle_centres, sys.obstacle_radii, ub):
+        ang = np.linspace(0, 2 * np.pi, 50)
+        rim = np.stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang), np.zeros(50)], 1)
+        assert b.contains(rim, tol=1e-12).all()
+    # equilibrium observation: the leader sees followers 1 and 2 (tie at sqrt 2, index order)
+    w0 = sys.equilibrium_observation(0)
+    np.testing.assert_allclose(w0[:6], [19.0, 1.0, 0.0, 19.0, -1.0, 0.0])
+
+
+def test_config_yaml_registry_and_field_errors(tmp_path):
+    assert "robots" in registered()
+    cfg = load_robots_config(str(ROOT / "configs" / "robots.yaml"))
+    assert cfg == RobotTeamConfig()   # the shipped file spells out the defaults
+    assert isinstance(make("robots", config=cfg), RobotTeamSystem)
+    with pytest.raises(ConfigError, match="formation_offsets"):
+        make("robots", n_robots=3)
+    with pytest.raises(ConfigError, match=r"obstacles\[0\]\.radius"):
+        make("robots", obstacles=[{"centre": [1.0, 2.0], "radius": "big"}])
+    with pytest.raises(ConfigError, match="radius must be > 0"):
+        make("robots", obstacles=[{"centre": [1.0, 2.0], "radius": -1.0}])
+    with pytest.raises(ConfigError, match="unknown field"):
+        make("robots", wheel_radiuss=0.02)
+    p = tmp_path / "bad.yaml"
+    p.write_text("system:\n  name: robots\n  nominal: {k_obs: -1.0}\n")
+    with pytest.raises(ConfigError, match="bad.yaml: system.*k_obs"):
+        load_robots_config(str(p))
+
+
+# -- nominal APF -----------------------------------------------------------------
+def test_apf_wheel_mapping_is_exact_inside_limits_and_scaled_outside():
+    sys = make("robots")
+    th = torch.tensor([0.3, -1.0], dtype=torch.float64)
+    tw = torch.tensor([[0.2, -0.1, 0.05], [3.0, 0.0, 0.0]], dtype=torch.float64)
+    u = wheel_speeds(sys, th, tw)
+    x = torch.stack([torch.zeros(2), torch.zeros(2), th], 1).to(torch.float64)
+    got = sys.wheel_velocity(x, u)
+    torch.testing.assert_close(got[0], tw[0], rtol=1e-12, atol=1e-12)      # reachable: exact
+    assert float(u[1].abs().max()) == pytest.approx(40.0)                  # too fast: scaled to the limit
+    d = got[1, :2] / torch.linalg.norm(got[1, :2])
+    torch.testing.assert_close(d, torch.tensor([1.0, 0.0], dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_apf_team_reaches_the_target_without_collisions():
+    from corwa_crown.sim.robots_metrics import robot_metrics, simulate
+    sys = make("robots")
+    r = simulate(sys, batch=3, seed=1)                       # 600 steps, nominal start + 2 random starts
+    assert r.states.shape == (3, 601, 4, 3)
+    assert np.abs(r.u).max() <= 40.0
+    m = robot_metrics(sys, r)
+    assert m.leader_reached.all(), m.leader_final_distance
+    assert (m.min_obstacle_distance > 0.3).all(), m.min_obstacle_distance
+    assert (m.min_inter_agent_distance > sys.cfg.nominal.d_agent).all(), m.min_inter_agent_distance
+    assert (m.final_formation_error < 0.5).all(), m.final_formation_error
+    assert 0.5 < m.summary()["mean_speed"] <= sys.cfg.v_max + 0.1
+    # the same law through nominal_local on y = (x_i, w_i)
+    x = torch.as_tensor(r.states[:, 123], dtype=torch.float64)
+    ws = sys.observations(x)
+    for i in range(sys.q):
+        torch.testing.assert_close(apf_local(sys, i, torch.cat([x[:, i], ws[i]], 1)),
+                                   torch.as_tensor(r.u[:, 123, i]), rtol=1e-12, atol=1e-12)
+
+
+def test_formation_is_an_equilibrium_of_the_apf_loop():
+    sys = make("robots")
+    x = torch.as_tensor(sys.equilibrium_state(), dtype=torch.float64).unsqueeze(0)
+    xn = sys.step(x, None, sys.nominal_control(x))
+    torch.testing.assert_close(xn, x, rtol=0, atol=1e-12)   # drift compensation cancels f_i exactly
+
+
+def test_metrics_and_plot_on_a_hand_made_rollout(tmp_path):
+    from corwa_crown.sim.robots_metrics import RobotRollout, plot_robots, robot_metrics
+    sys = make("robots")
+    eq = sys.equilibrium_state()
+    st = np.repeat(eq[None, None], 3, axis=1)               # (1, 3, q, 3): parked at the formation
+    st[0, 0, 0, 0] = 15.0                                   # leader starts 5 m short of the target
+    r = RobotRollout(states=st, u=np.zeros((1, 2, 4, 3)), dt=0.05)
+    m = robot_metrics(sys, r)
+    assert m.leader_reached[0] and m.reach_step[0] == 1
+    assert m.final_formation_error[0] == pytest.approx(0.0, abs=1e-12)
+    assert m.mean_speed[0] == pytest.approx(5.0 / 0.05 / (2 * 4))
+    # nearest approach: the leader at (15, 0) to obstacle 3 at (14, 1), radius 1.1
+    assert m.min_obstacle_distance[0] == pytest.approx(math.sqrt(2) - 1.1)
+    assert m.min_inter_agent_distance[0] == pytest.approx(math.sqrt(2))
+    out = plot_robots(sys, r, tmp_path / "team.png")
+    assert out.stat().st_size > 10_000
