@@ -304,3 +304,93 @@ def test_metrics_and_plot_on_a_hand_made_rollout(tmp_path):
     assert m.min_inter_agent_distance[0] == pytest.approx(math.sqrt(2))
     out = plot_robots(sys, r, tmp_path / "team.png")
     assert out.stat().st_size > 10_000
+
+
+# -- encoders over neighbour slots ---------------------------------------------------
+from corwa_crown.nets.encoders import ENCODERS, SlotLayout, make_encoder  # noqa: E402
+
+LAYOUT = SlotLayout(self_dim=3, slot_dim=3, n_slots=3, ctx_dim=2)
+
+
+def _slot_inputs(n: int, seed: int, masks=None) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    y = torch.randn((n, LAYOUT.in_dim), generator=g)
+    m = (torch.rand((n, LAYOUT.n_slots), generator=g) < 0.6).float() if masks is None else \
+        torch.as_tensor(masks, dtype=torch.float32).expand(n, LAYOUT.n_slots)
+    a = LAYOUT.self_dim + LAYOUT.n_slots * LAYOUT.slot_dim
+    y[:, a:a + LAYOUT.n_slots] = m
+    return y
+
+
+def _enc(name: str, seed: int = 0):
+    torch.manual_seed(seed)
+    enc = make_encoder(name, LAYOUT, 4, hidden=(16, 16))
+    enc.requires_grad_(False)
+    return enc
+
+
+@pytest.mark.parametrize("name", ["deepsets", "gnn"])
+def test_set_encoders_are_invariant_to_slot_order(name):
+    enc = _enc(name)
+    y = _slot_inputs(64, 1)
+    out = enc(y)
+    assert out.shape == (64, 4)
+    for perm in itertools.permutations(range(LAYOUT.n_slots)):
+        torch.testing.assert_close(enc(LAYOUT.permute(y, perm)), out, rtol=1e-5, atol=1e-5)
+
+
+def test_mlp_encoder_depends_on_slot_order_so_the_invariance_test_can_fail():
+    enc = _enc("mlp")
+    y = _slot_inputs(64, 1, masks=[1.0, 1.0, 1.0])
+    diff = (enc(LAYOUT.permute(y, [1, 0, 2])) - enc(y)).abs().max()
+    assert float(diff) > 1e-3
+
+
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_padded_slot_content_is_ignored(name):
+    enc = _enc(name)
+    y = _slot_inputs(32, 2, masks=[1.0, 0.0, 1.0])
+    z = y.clone()
+    z[:, LAYOUT.self_dim + 3:LAYOUT.self_dim + 6] = 100.0 * torch.randn(32, 3)   # slot 1 is padding
+    torch.testing.assert_close(enc(z), enc(y), rtol=1e-5, atol=1e-5)
+    w = y.clone()
+    w[:, LAYOUT.self_dim:LAYOUT.self_dim + 3] += 1.0                            # slot 0 is real
+    assert float((enc(w) - enc(y)).abs().max()) > 1e-4
+
+
+def test_encoder_registry_and_robot_layout():
+    sys = make("robots")
+    lay = SlotLayout(3, 3, sys.n_slots, 2)
+    assert lay.in_dim == 3 + sys.obs_dim(1)
+    x = sys.initial_states(8, torch.Generator().manual_seed(0))
+    y = torch.cat([x[:, 1], sys.observations(x)[1]], 1).float()
+    torch.testing.assert_close(lay.masks(y), torch.ones(8, sys.n_slots))          # formation: 2 neighbours
+    torch.testing.assert_close(lay.ctx(y), x[:, 0, :2].float())
+    for name in ENCODERS:
+        assert make_encoder(name, lay, 3)(y).shape == (8, 3)
+    with pytest.raises(KeyError, match="unknown encoder"):
+        make_encoder("transformer", lay, 3)
+    with pytest.raises(ValueError, match="rounds"):
+        make_encoder("gnn", lay, 3, rounds=3)
+
+
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_crown_bounds_of_encoders_are_sound_with_a_fixed_mask(name):
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    enc = _enc(name).eval()
+    mask = [1.0, 0.0, 1.0]
+    centre = _slot_inputs(1, 3, masks=mask)[0]
+    half = torch.full_like(centre, 0.3)
+    a = LAYOUT.self_dim + LAYOUT.n_slots * LAYOUT.slot_dim
+    half[a:a + LAYOUT.n_slots] = 0.0                                           # the mask is a constant
+    lo, hi = (centre - half).unsqueeze(0), (centre + half).unsqueeze(0)
+    bd = CrownBounder(enc, LAYOUT.in_dim)
+    C = torch.cat([torch.eye(4), -torch.eye(4)]).unsqueeze(0)
+    lb = bd.bound(lo, hi, C=C, method="crown").lower[0]
+    g = torch.Generator().manual_seed(0)
+    pts = lo + (hi - lo) * torch.rand((4000, LAYOUT.in_dim), generator=g)
+    with torch.no_grad():
+        out = enc(pts)
+    assert torch.all(out.min(0).values >= lb[:4] - 1e-5)
+    assert torch.all(out.max(0).values <= -lb[4:] + 1e-5)
+    assert torch.all(-lb[4:] - lb[:4] < 10.0)                                   # finite, not vacuous
