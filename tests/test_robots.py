@@ -394,3 +394,98 @@ def test_crown_bounds_of_encoders_are_sound_with_a_fixed_mask(name):
     assert torch.all(out.min(0).values >= lb[:4] - 1e-5)
     assert torch.all(out.max(0).values <= -lb[4:] + 1e-5)
     assert torch.all(-lb[4:] - lb[:4] < 10.0)                                   # finite, not vacuous
+
+
+# -- learned surrogate dynamics ---------------------------------------------------------
+from corwa_crown.train.surrogate import (SurrogateDynamics, affine_rhs, estimate_lipschitz, fit_surrogate,  # noqa: E402
+                                         grid_points, robot_transitions, robot_true_fg, surrogate_error_on_grid)
+
+
+def _local_boxes(sys: RobotTeamSystem, i: int):
+    """A small (z, u) box around the formation 10 m before the target (masks fixed at 1)."""
+    x0 = torch.as_tensor(sys.equilibrium_state()).unsqueeze(0)
+    x0[0, :, 0] -= 10.0
+    zc = torch.cat([x0[:, i], sys.observations(x0)[i]], 1)[0].numpy()
+    half = np.concatenate([[0.2, 0.2, 0.3], np.tile([0.2, 0.2, 0.3], sys.n_slots), np.zeros(sys.n_slots),
+                           [0.2, 0.2]])
+    ua = sys.affine_wheel_limit()
+    ppd = [2 if h > 0 else 1 for h in half] + [3, 3, 3]
+    return Box(zc - half, zc + half), Box(np.full(3, -ua), np.full(3, ua)), ppd
+
+
+def test_grid_error_is_zero_for_the_true_model_and_exact_for_a_known_offset():
+    sys = make("robots")
+    fg = robot_true_fg(sys, 1)
+    zb, ub, ppd = _local_boxes(sys, 1)
+    F = affine_rhs(fg)
+    ge = surrogate_error_on_grid(F, F, zb, ub, ppd)
+    assert ge.eps_hat == 0.0 and np.all(ge.eps_hat_per_dim == 0.0) and not ge.is_bound
+    assert ge.n_points == int(np.prod(ppd))
+    c = torch.tensor([0.03, -0.04, 0.0], dtype=torch.float64)
+    off = surrogate_error_on_grid(F, lambda z, u: F(z, u) + c, zb, ub, ppd)
+    assert off.eps_hat == pytest.approx(0.05, abs=1e-12)
+    np.testing.assert_allclose(off.eps_hat_per_dim, [0.03, 0.04, 0.0], atol=1e-12)
+    # an error confined to one corner of the (z, u) box is found there
+    corner = torch.as_tensor(np.concatenate([zb.hi, ub.hi]))
+    bump = lambda z, u: F(z, u) + (torch.all(torch.cat([z, u], 1) >= corner - 1e-9, 1, keepdim=True)  # noqa: E731
+                                   .to(z.dtype) * 0.7)
+    ce = surrogate_error_on_grid(F, bump, zb, ub, ppd)
+    assert ce.eps_hat == pytest.approx(0.7 * math.sqrt(3), abs=1e-12)
+    np.testing.assert_allclose(ce.worst, corner.numpy())
+
+
+def test_grid_points_layout_and_size_guard():
+    b = Box(np.array([0.0, -1.0, 5.0]), np.array([1.0, 1.0, 5.0]))
+    p = grid_points(b, [2, 3, 1])
+    assert p.shape == (6, 3)
+    assert sorted(set(p[:, 0].tolist())) == [0.0, 1.0] and sorted(set(p[:, 1].tolist())) == [-1.0, 0.0, 1.0]
+    assert set(p[:, 2].tolist()) == {5.0}
+    F = lambda z, u: z  # noqa: E731
+    with pytest.raises(ValueError, match="max_points"):
+        surrogate_error_on_grid(F, F, Box(np.zeros(10), np.ones(10)), Box(np.zeros(1), np.ones(1)), 10,
+                                max_points=1000)
+
+
+def test_sampled_lipschitz_of_a_linear_map_is_its_spectral_norm():
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn((3, 4), generator=g, dtype=torch.float64)
+    Bm = torch.randn((3, 2), generator=g, dtype=torch.float64)
+    F = lambda z, u: z @ A.T + u @ Bm.T  # noqa: E731
+    zb, ub = Box(-np.ones(4), np.ones(4)), Box(-2 * np.ones(2), 2 * np.ones(2))
+    est = estimate_lipschitz(F, zb, ub, n=500)
+    true = float(torch.linalg.matrix_norm(torch.cat([A, Bm], 1), ord=2))
+    assert est.lipschitz == pytest.approx(true, rel=1e-9) and not est.is_bound
+    # a pure finite-difference estimate can only under-estimate the constant
+    corners = grid_points(Box.product([zb, ub]), 2)
+    sup = float(torch.linalg.norm(F(corners[:, :4], corners[:, 4:]), dim=1).max())
+    assert est.magnitude <= sup + 1e-12
+
+
+def test_surrogate_fitted_on_robot_transitions_beats_the_zero_model():
+    sys = make("robots")
+    z, u, xd = robot_transitions(sys, 1, n_runs=2, stride=4, seed=0)
+    assert z.shape[1] == 3 + sys.obs_dim(1) and u.shape[1] == 3 and xd.shape[1] == 3
+    # the transitions are exactly control-affine (wheels below the speed-clip bound)
+    torch.testing.assert_close(xd, affine_rhs(robot_true_fg(sys, 1))(z, u), rtol=1e-9, atol=1e-9)
+    model, rep = fit_surrogate(z, u, xd, hidden=(32, 32), steps=400, seed=0)
+    assert isinstance(model, SurrogateDynamics)
+    assert rep.val_mse < 0.1 * float(xd.var(0).mean())
+    zb, ub, ppd = _local_boxes(sys, 1)
+    F = affine_rhs(robot_true_fg(sys, 1))
+    fitted = surrogate_error_on_grid(F, model, zb, ub, ppd)
+    zero = surrogate_error_on_grid(F, lambda z_, u_: torch.zeros_like(z_[:, :3]), zb, ub, ppd)
+    assert 0.0 < fitted.eps_hat < 0.5 * zero.eps_hat
+    xn = model.euler_step(z[:5, :3].float(), z[:5].float(), u[:5].float(), sys.dt)
+    assert xn.shape == (5, 3)
+
+
+def test_imitation_policy_is_bounded_and_learns_the_apf_law():
+    from corwa_crown.systems.robots_nominal import fit_apf_policy, visited_observations
+    sys = make("robots")
+    data = visited_observations(sys, 2, n_runs=2, stride=6, seed=0)
+    pol, mse = fit_apf_policy(sys, 2, hidden=(32, 32), steps=600, lr=1e-2, data=data, seed=0)
+    target = apf_local(sys, 2, data)
+    assert mse < 0.25 * float(torch.mean(target ** 2))          # far better than u = 0
+    with torch.no_grad():
+        far = pol(1e3 * torch.randn((64, data.shape[1])))
+    assert float(far.abs().max()) <= sys.cfg.u_max

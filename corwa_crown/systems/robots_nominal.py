@@ -141,7 +141,7 @@ def visited_observations(system: RobotTeamSystem, i: int, n_runs: int = 16, nois
 
 
 def fit_apf_policy(system: RobotTeamSystem, i: int, hidden: Sequence[int] = (64, 64), act: str = "tanh",
-                   steps: int = 800, batch: int = 256, lr: float = 3e-3, n_runs: int = 16, seed: int = 0,
+                   steps: int = 2000, batch: int = 256, lr: float = 1e-2, n_runs: int = 16, seed: int = 0,
                    data: Optional[torch.Tensor] = None):
     """A :class:`~corwa_crown.nets.policy.BoundedPolicy` for robot i imitating the APF law.
 
