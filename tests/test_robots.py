@@ -489,3 +489,17 @@ def test_imitation_policy_is_bounded_and_learns_the_apf_law():
     with torch.no_grad():
         far = pol(1e3 * torch.randn((64, data.shape[1])))
     assert float(far.abs().max()) <= sys.cfg.u_max
+
+
+def test_dagger_team_fit_returns_bounded_policies_for_every_robot():
+    from corwa_crown.systems.robots_nominal import fit_apf_team, policies_controller, visited_states
+    sys = make("robots", n_steps=60)
+    xs = visited_states(sys, None, n_runs=2, stride=10, seed=0)
+    assert xs.shape == (12, sys.q, 3)
+    pols, mses = fit_apf_team(sys, rounds=2, n_runs=1, hidden=(8, 8), steps=30, batch=64)
+    assert len(pols) == sys.q and len(mses) == sys.q and all(np.isfinite(mses))
+    with torch.no_grad():
+        u = policies_controller(sys, pols)(xs)
+    assert u.shape == xs.shape and float(u.abs().max()) <= sys.cfg.u_max
+    with pytest.raises(ValueError, match="rounds"):
+        fit_apf_team(sys, rounds=0)

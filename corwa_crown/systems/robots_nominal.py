@@ -18,7 +18,8 @@ uniformly (direction kept) so that |u_k| <= u_max.
 
 :func:`fit_apf_policy` trains a bounded neural policy to imitate it on states the
 nominal closed loop visits (the paper's "imitation learning of a potential
-controller").
+controller"); :func:`fit_apf_team` does so for every robot with DAgger-style
+data aggregation.
 """
 from __future__ import annotations
 
@@ -122,32 +123,50 @@ def policies_controller(system: RobotTeamSystem, policies: Sequence[torch.nn.Mod
     return ctrl
 
 
-def visited_observations(system: RobotTeamSystem, i: int, n_runs: int = 16, noise: float = 0.3,
-                         stride: int = 5, seed: int = 0) -> torch.Tensor:
-    """y = (x_i, w_i) (N, 3 + obs_dim) on states the APF closed loop visits from random
-    initial states, every ``stride`` steps, with Gaussian position noise ``noise`` [m]
-    added to every robot (so imitation also sees states just off the nominal path)."""
+def visited_states(system: RobotTeamSystem, controller: Optional[Controller] = None, n_runs: int = 16,
+                   noise: float = 0.3, stride: int = 5, seed: int = 0) -> torch.Tensor:
+    """Joint states (N, q, 3) the closed loop under ``controller`` (default: APF) visits
+    from random initial states, every ``stride`` steps, with Gaussian noise ``noise`` [m]
+    on every position and 0.2 rad on every heading (so imitation also sees states just
+    off the path)."""
+    ctrl = controller if controller is not None else (lambda z: system.nominal_control(z))
     g = torch.Generator().manual_seed(seed)
     x = system.initial_states(n_runs, g)
-    ys = []
-    for k in range(system.cfg.n_steps):
-        if k % stride == 0:
-            xn = x.clone()
-            xn[..., :2] += noise * torch.randn(xn[..., :2].shape, generator=g, dtype=x.dtype)
-            xn[..., 2] += 0.2 * torch.randn(xn[..., 2].shape, generator=g, dtype=x.dtype)
-            ys.append(torch.cat([xn[:, i], system.observations(xn)[i]], dim=1))
-        x = system.step(x, None, system.nominal_control(x))
-    return torch.cat(ys, dim=0)
+    out = []
+    with torch.no_grad():
+        for k in range(system.cfg.n_steps):
+            if k % stride == 0:
+                xn = x.clone()
+                xn[..., :2] += noise * torch.randn(xn[..., :2].shape, generator=g, dtype=x.dtype)
+                xn[..., 2] += 0.2 * torch.randn(xn[..., 2].shape, generator=g, dtype=x.dtype)
+                out.append(xn)
+            x = system.step(x, None, ctrl(x))
+    return torch.cat(out, dim=0)
 
 
-def fit_apf_policy(system: RobotTeamSystem, i: int, hidden: Sequence[int] = (64, 64), act: str = "tanh",
-                   steps: int = 2000, batch: int = 256, lr: float = 1e-2, n_runs: int = 16, seed: int = 0,
+def local_inputs(system: RobotTeamSystem, i: int, x: torch.Tensor) -> torch.Tensor:
+    """y = (x_i, w_i) (N, 3 + obs_dim(i)) of robot i at joint states x (N, q, 3)."""
+    return torch.cat([x[:, i], system.observations(x)[i]], dim=1)
+
+
+def visited_observations(system: RobotTeamSystem, i: int, n_runs: int = 16, noise: float = 0.3,
+                         stride: int = 5, seed: int = 0) -> torch.Tensor:
+    """y = (x_i, w_i) on states the APF closed loop visits (see :func:`visited_states`)."""
+    return local_inputs(system, i, visited_states(system, None, n_runs, noise, stride, seed))
+
+
+def fit_apf_policy(system: RobotTeamSystem, i: int, hidden: Sequence[int] = (128, 128), act: str = "tanh",
+                   steps: int = 4000, batch: int = 512, lr: float = 5e-3, n_runs: int = 16, seed: int = 0,
                    data: Optional[torch.Tensor] = None):
     """A :class:`~corwa_crown.nets.policy.BoundedPolicy` for robot i imitating the APF law.
 
     Inputs are drawn from :func:`visited_observations` (or ``data`` (N, 3 + obs_dim)),
-    normalised by the observation box.  Returns (policy, mse [(rad/s)^2] on the pool)."""
-    from ..nets.policy import BoundedPolicy, imitate  # nets sit above systems; only this helper needs them
+    normalised by the range of that pool.  Returns (policy, mse [(rad/s)^2] on the pool).
+
+    Layering: this is the one place in systems/ that uses nets/ (imitation belongs
+    to train/ in the design notes; it lives here because the issue asked for it
+    next to the law), hence the import inside the function."""
+    from ..nets.policy import BoundedPolicy, imitate
     pool = (visited_observations(system, i, n_runs=n_runs, seed=seed) if data is None else data).to(torch.float32)
     lo, hi = pool.amin(0).numpy(), pool.amax(0).numpy()
     centre, scale = 0.5 * (lo + hi), np.maximum(0.5 * (hi - lo), 1e-3)
@@ -161,3 +180,24 @@ def fit_apf_policy(system: RobotTeamSystem, i: int, hidden: Sequence[int] = (64,
     with torch.no_grad():
         mse = float(torch.mean((pol(pool) - target(pool)) ** 2))
     return pol, mse
+
+
+def fit_apf_team(system: RobotTeamSystem, rounds: int = 3, n_runs: int = 16, seed: int = 0, **fit_kwargs):
+    """Policies for every robot imitating the APF law, with DAgger-style data aggregation.
+
+    Round 1 imitates on APF-visited states; each further round rolls the current
+    policies out, labels the states they visit with the APF law and refits on all
+    data so far (behaviour cloning alone drifts into states the APF never visits).
+    Returns (policies, mses) with each robot's final MSE [(rad/s)^2] on its pool."""
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
+    xs = visited_states(system, None, n_runs=n_runs, seed=seed)
+    pols, mses = [], []
+    for r in range(rounds):
+        if r:
+            xs = torch.cat([xs, visited_states(system, policies_controller(system, pols), n_runs=n_runs,
+                                               seed=seed + r)], dim=0)
+        fitted = [fit_apf_policy(system, i, data=local_inputs(system, i, xs), seed=seed, **fit_kwargs)
+                  for i in range(system.q)]
+        pols, mses = [p for p, _ in fitted], [m for _, m in fitted]
+    return pols, mses
