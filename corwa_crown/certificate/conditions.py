@@ -77,12 +77,19 @@ class CertificateConfig:
 
     beta: float = 4.0
     guard: bool = True
+    levels: str = "beta"        # "beta": b = beta c; "init": certificate.levels (b from X_I and S3)
+    init_factor: float = 1.05   # "init": b_i >= init_factor * max V_i on a lattice of X_I
+    init_grid: int = 33         # "init": lattice points per dimension
     margins: Margins = field(default_factory=Margins)
     kinds: List[str] = field(default_factory=lambda: list(KINDS))
 
     def __post_init__(self) -> None:
         if self.beta < 1.0:
             raise ValueError(f"beta must be >= 1 (Λ b + δ <= 0), got {self.beta}")
+        if self.levels not in ("beta", "init"):
+            raise ValueError(f"levels must be 'beta' or 'init', got {self.levels!r}")
+        if self.levels == "init" and self.init_factor <= 1.0:
+            raise ValueError(f"init_factor must be > 1, got {self.init_factor}")
         bad = [k for k in self.kinds if k not in KINDS]
         if bad:
             raise ValueError(f"unknown condition kinds {bad}; allowed {list(KINDS)}")
@@ -116,20 +123,44 @@ class FixedCoefficients:
 
 
 class LiveCoefficients:
-    """Reads Λ, Υ, δ from ``nets`` at each call; c = (-Λ)^{-1} δ, b = beta c."""
+    """Reads Λ, Υ, δ from ``nets`` at each call; c = (-Λ)^{-1} δ, b = beta c
+    (differentiable), or with ``level_rule`` (nets -> b numpy) a constant b from
+    the current nets (the "init" rule; no gradient through b)."""
 
-    def __init__(self, nets: CertificateNets, beta: float) -> None:
-        self.nets, self.beta = nets, float(beta)
+    def __init__(self, nets: CertificateNets, beta: float, level_rule=None) -> None:
+        self.nets, self.beta, self.level_rule = nets, float(beta), level_rule
+        self._b_key, self._b = None, None
 
     def get(self) -> Dict[str, torch.Tensor]:
         L = self.nets.Lambda.matrix()
         d = self.nets.delta()
         c = torch.linalg.solve(-L, d)
-        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": self.beta * c, "c": c}
+        if self.level_rule is None:
+            b = self.beta * c
+        else:
+            # the rule costs a few ms; recompute only after the parameters changed
+            # (optimiser steps bump each tensor's in-place version counter)
+            key = tuple((id(p), p._version) for p in self.nets.parameters())
+            if key != self._b_key:
+                self._b_key, self._b = key, self.level_rule(self.nets)
+            b = torch.as_tensor(self._b, dtype=c.dtype)
+        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": b, "c": c}
 
     @staticmethod
     def scalar(v):
         return v
+
+
+def level_rule(system: InterconnectedSystem, cfg: CertificateConfig):
+    """None for b = beta c, else a function nets -> b (q,) numpy (certificate.levels)."""
+    if cfg.levels != "init":
+        return None
+    from .levels import init_rule_levels
+
+    def rule(nets: CertificateNets) -> np.ndarray:
+        return init_rule_levels(system, nets, nets.Lambda.numpy(), nets.delta.numpy(), cfg.init_factor,
+                                cfg.init_grid)
+    return rule
 
 
 def freeze_coefficients(nets: CertificateNets, beta: float, b: Optional[np.ndarray] = None,
@@ -359,9 +390,11 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
     cfg = config or CertificateConfig()
     if live:
         if b is not None or c is not None:
-            raise ValueError("live coefficients use b = beta * c; pass b / c only with live=False")
-        coeffs = LiveCoefficients(nets, cfg.beta)
+            raise ValueError("live coefficients use the config's level rule; pass b / c only with live=False")
+        coeffs = LiveCoefficients(nets, cfg.beta, level_rule(system, cfg))
     else:
+        if b is None and cfg.levels == "init":
+            b = level_rule(system, cfg)(nets)
         coeffs = freeze_coefficients(nets, cfg.beta, b, c)
     m, g = cfg.margins, cfg.guard
     out: List[Condition] = []

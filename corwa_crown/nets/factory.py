@@ -30,6 +30,7 @@ class NetsConfig:
     V_eps: float = 0.05
     V_quad_rank: int = 2
     V_quad: str = "abs"   # "abs": |R z|_1, "square": |R z|_2^2 (smooth at x*)
+    V_phi: str = "abs"    # "abs": |phi(z)|_1, "square": |phi(z)|_2^2 (smooth at x*)
     h_net_scale: float = 0.1
     pi_bound: str = "clamp"
     pi_net_scale: float = 0.0
@@ -97,7 +98,8 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
         yb = local_box(system, i)
         half = np.maximum(0.5 * yb.width, 1e-6)
         V.append(LyapunovNet(system.equilibrium(i), np.maximum(0.5 * op.width, 1e-6), cfg.hidden,
-                             cfg.V_features, cfg.act, cfg.V_eps, cfg.V_quad_rank, cfg.V_quad))
+                             cfg.V_features, cfg.act, cfg.V_eps, cfg.V_quad_rank, cfg.V_quad,
+                             cfg.V_phi))
         h.append(BarrierNet(yb.dim, barrier_prior(i) if barrier_prior else None, cfg.hidden, cfg.act,
                             yb.centre, half, cfg.h_net_scale))
         ub = system.control_box(i)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..certificate.conditions import KINDS, CertificateConfig, freeze_coefficients
+from ..certificate.conditions import KINDS, CertificateConfig, freeze_coefficients, level_rule
 from ..systems.base import InterconnectedSystem
 
 
@@ -132,8 +132,10 @@ def source_from_nets(system: InterconnectedSystem, nets, verdicts: Dict[str, str
                      c_hat: Optional[np.ndarray] = None, origin: str = "in-memory",
                      source_seconds: Optional[float] = None) -> SourceCertificate:
     """Freeze ``nets``' couplings exactly as ``build_conditions(live=False)`` does
-    (b = beta c unless ``b`` given; goal level c unless ``c_hat`` given)."""
+    (b by the config's level rule unless ``b`` given; goal level c unless ``c_hat`` given)."""
     cert = cert or CertificateConfig()
+    if b is None and cert.levels == "init":
+        b = level_rule(system, cert)(nets)
     co = freeze_coefficients(nets, cert.beta, b, c_hat).get()
     return SourceCertificate(system, co["Lambda"], co["Upsilon"], co["delta"], co["b"], co["c"], dict(verdicts),
                              [agent_net_key(nets, i) for i in range(system.q)], nets=nets,
