@@ -1,0 +1,245 @@
+"""CEGIS for the robot-team certificate (issue #6): train the shared policy, V and h
+with hinge losses on the queries of :mod:`corwa_crown.certificate.robots_queries`,
+look for counterexamples (sampling + PGD from :mod:`corwa_crown.verify.attack`),
+verify every query with our verifier under a per-query timeout, add the
+verifier's counterexamples to the buffer, repeat within a time budget.
+
+Loss per step (all queries' outputs y must be > 0):
+
+    L = w_imit * mean |core(feat) - v_apf|^2 / v_box^2
+      + sum_q w_q * mean relu(margin - y_q(z))      (z: fresh box samples and buffered counterexamples)
+
+v_apf is the APF nominal law's world velocity (formation gain ``k_form``, drift
+compensation off) clipped to the policy's twist box, on states the APF closed
+loop visits (:func:`corwa_crown.systems.robots_nominal.visited_states`).
+Verdicts are those of :func:`corwa_crown.verify`: 'unsat' = certified.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..certificate.robots_queries import (RobotCertConfig, RobotCertificate, RobotQuery, build_queries,
+                                          robot_features)
+from ..systems.robots import RobotTeamSystem
+from ..systems.robots_nominal import apf_velocity, visited_states
+from ..verify.api import VerifyConfig, verify
+from ..verify.attack import pgd_minimize
+from ..verify.bab import BabConfig
+
+
+@dataclass
+class RobotCegisConfig:
+    """One CEGIS run.  encoder: 'mlp' | 'deepsets' | 'gnn'; blind: the policy ignores
+    its neighbour slots (non-cooperative baseline, with cert.mu_c = 0 set by the caller);
+    rounds: train/verify rounds at most; steps: optimiser steps per round;
+    time_budget_s: wall-clock budget of the whole run (training stops, remaining
+    queries are reported 'timeout' with 0 s when it is spent); query_timeout_s:
+    per-query verifier timeout; probe_samples: verifier falsification samples per box."""
+
+    encoder: str = "deepsets"
+    hidden: List[int] = field(default_factory=lambda: [32, 32])
+    seed: int = 0
+    blind: bool = False
+    rounds: int = 2
+    steps: int = 300
+    batch: int = 128
+    lr: float = 3e-3
+    w_imit: float = 1.0
+    w_query: float = 10.0
+    margin: float = 0.005
+    k_form: float = 3.0
+    imitation_runs: int = 4
+    imitation_stride: int = 10
+    time_budget_s: float = 120.0
+    query_timeout_s: float = 5.0
+    probe_samples: int = 1 << 13
+    pgd_every: int = 100
+    verify: bool = True
+    h_net_scale: float = 0.0
+    train_h: bool = True
+    cert: RobotCertConfig = field(default_factory=RobotCertConfig)
+
+
+@dataclass
+class QueryResult:
+    name: str
+    kind: str
+    k: Optional[int]
+    verdict: str
+    seconds: float
+    certified_fraction: float
+    message: str = ""
+    counterexample: Optional[List[float]] = None
+
+
+@dataclass
+class RobotCegisResult:
+    """encoder, seed, blind, mu_c; queries: per-query verdicts of the last
+    verification round; rounds: rounds run; train_seconds / verify_seconds;
+    imitation_mse [(m/s)^2]; history: per round {round, loss, n_unsat, n_cex}."""
+
+    encoder: str
+    seed: int
+    blind: bool
+    mu_c: float
+    queries: List[QueryResult]
+    rounds: int
+    train_seconds: float
+    verify_seconds: float
+    imitation_mse: float
+    history: List[dict]
+    cert: Optional[RobotCertificate] = None
+
+    @property
+    def n_unsat(self) -> int:
+        return sum(q.verdict == "unsat" for q in self.queries)
+
+    @property
+    def all_unsat(self) -> bool:
+        return bool(self.queries) and self.n_unsat == len(self.queries)
+
+    def to_dict(self) -> dict:
+        d = {k: v for k, v in dataclasses.asdict(self).items() if k != "cert"}
+        d["n_unsat"], d["n_queries"], d["all_unsat"] = self.n_unsat, len(self.queries), self.all_unsat
+        return d
+
+
+def imitation_data(system: RobotTeamSystem, cfg: RobotCegisConfig):
+    """(features (N, 4 + 3K), target twists (N, 2)) for all robots on APF-visited states."""
+    nom = dataclasses.replace(system.cfg.nominal, k_form=cfg.k_form, k_target=cfg.k_form, compensate_drift=False)
+    teacher = RobotTeamSystem(dataclasses.replace(system.cfg, nominal=nom))
+    xs = visited_states(system, None, n_runs=cfg.imitation_runs, stride=cfg.imitation_stride, seed=cfg.seed)
+    ws = system.observations(xs)
+    feats, targets = [], []
+    for i in range(system.q):
+        y = torch.cat([xs[:, i], ws[i]], dim=1)
+        feats.append(robot_features(system, i, y, cfg.cert, blind=cfg.blind))
+        v = apf_velocity(teacher, i, xs[:, i], ws[i])[:, :2]
+        targets.append(torch.clamp(v, -cfg.cert.v_box, cfg.cert.v_box))
+    return torch.cat(feats).float(), torch.cat(targets).float()
+
+
+def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
+    """Low points of q's output: PGD (verify.attack) from the worst of a sample, per box."""
+    g = torch.Generator().manual_seed(seed)
+    found = []
+    mod = q.module
+
+    def fn(x):
+        return mod(x).min(dim=1).values
+
+    for lo, hi in q.boxes[:8]:
+        lo_t = torch.as_tensor(lo, dtype=torch.float32).unsqueeze(0)
+        hi_t = torch.as_tensor(hi, dtype=torch.float32).unsqueeze(0)
+        z = lo_t + torch.rand((8 * n_starts, lo_t.shape[1]), generator=g) * (hi_t - lo_t)
+        with torch.no_grad():
+            f = fn(z)
+        starts = z[torch.argsort(f)[:n_starts]].unsqueeze(0)
+        xb, _ = pgd_minimize(fn, lo_t, hi_t, steps=15, seed=seed, starts=starts)
+        found.append(xb)
+        found.append(starts[0][:4])
+    return torch.cat(found).detach()
+
+
+def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples: int = 1 << 13,
+                   deadline: Optional[float] = None) -> List[QueryResult]:
+    """Verify each query (verdict, seconds, certified fraction); past ``deadline``
+    (time.monotonic()) the remaining queries are reported 'timeout' without a run."""
+    vcfg = VerifyConfig(bab=BabConfig(method="crown+ibp"), probe_samples=int(probe_samples))
+    out = []
+    for q in queries:
+        if deadline is not None and time.monotonic() >= deadline:
+            out.append(QueryResult(q.name, q.kind, q.k, "timeout", 0.0, 0.0, "budget spent before this query"))
+            continue
+        t = min(timeout, max(0.5, deadline - time.monotonic())) if deadline is not None else timeout
+        try:
+            r = verify(q.module, q.spec(), timeout=t, config=vcfg)
+            cex = r.counterexample.x.tolist() if r.counterexample is not None else None
+            out.append(QueryResult(q.name, q.kind, q.k, r.verdict, float(r.time_s), float(r.certified_fraction),
+                                   r.message, cex))
+        except Exception as exc:  # an adapter failure is reported, never turned into a verdict
+            out.append(QueryResult(q.name, q.kind, q.k, "error", 0.0, 0.0, f"{type(exc).__name__}: {exc}"))
+    return out
+
+
+def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = None,
+                     progress=None) -> RobotCegisResult:
+    """Train + verify within cfg.time_budget_s; returns the last round's verdicts."""
+    cfg = cfg or RobotCegisConfig()
+    t_start = time.monotonic()
+    deadline = t_start + cfg.time_budget_s
+    torch.manual_seed(cfg.seed)
+    cert = RobotCertificate(system, cfg.cert, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
+                            blind=cfg.blind, h_net_scale=cfg.h_net_scale)
+    queries = build_queries(cert)
+    feats, targets = imitation_data(system, cfg)
+    params = list(cert.core.parameters()) + list(cert.V.parameters())
+    if cfg.train_h:
+        params += list(cert.h.net.parameters())
+    params = [p for p in params if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    g = torch.Generator().manual_seed(cfg.seed)
+    buffer: Dict[str, torch.Tensor] = {q.name: torch.zeros(0, q.n_in) for q in queries}
+    history, results = [], []
+    train_s = verify_s = 0.0
+    mse = float("nan")
+    rounds = 0
+    for rnd in range(cfg.rounds):
+        if time.monotonic() >= deadline:
+            break
+        rounds += 1
+        t0 = time.monotonic()
+        loss_v = 0.0
+        for step in range(cfg.steps):
+            if time.monotonic() >= deadline:
+                break
+            idx = torch.randint(0, feats.shape[0], (cfg.batch,), generator=g)
+            imit = torch.mean((cert.core(feats[idx]) - targets[idx]) ** 2) / cfg.cert.v_box ** 2
+            hinge = 0.0
+            for q in queries:
+                z = q.sample(cfg.batch // 2, g)
+                buf = buffer[q.name]
+                if buf.shape[0]:
+                    z = torch.cat([z, buf[torch.randint(0, buf.shape[0], (min(64, buf.shape[0]),), generator=g)]])
+                hinge = hinge + torch.relu(cfg.margin - q.module(z)).mean()
+            loss = cfg.w_imit * imit + cfg.w_query * hinge
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            loss_v = float(loss.detach())
+            mse = float(imit.detach()) * cfg.cert.v_box ** 2
+            if cfg.pgd_every and (step + 1) % cfg.pgd_every == 0:
+                for k, q in enumerate(queries):
+                    cex = _attack(q, 8, cfg.seed + step + k)
+                    with torch.no_grad():
+                        bad = cex[q.module(cex).min(dim=1).values < cfg.margin]
+                    buffer[q.name] = torch.cat([buffer[q.name], bad])[-512:]
+            if progress is not None:
+                progress(rnd, step, loss_v)
+        train_s += time.monotonic() - t0
+        if not cfg.verify:
+            break
+        t0 = time.monotonic()
+        results = verify_queries(queries, cfg.query_timeout_s, cfg.probe_samples, deadline)
+        verify_s += time.monotonic() - t0
+        n_cex = 0
+        for q, r in zip(queries, results):
+            if r.counterexample is not None:
+                buffer[q.name] = torch.cat([buffer[q.name], torch.tensor([r.counterexample], dtype=torch.float32)])
+                n_cex += 1
+        history.append({"round": rnd, "loss": loss_v, "n_unsat": sum(r.verdict == "unsat" for r in results),
+                        "n_cex": n_cex, "seconds": time.monotonic() - t_start})
+        if all(r.verdict == "unsat" for r in results):
+            break
+    if cfg.verify and not results:
+        results = [QueryResult(q.name, q.kind, q.k, "timeout", 0.0, 0.0, "budget spent before verification")
+                   for q in queries]
+    return RobotCegisResult(encoder=cfg.encoder, seed=cfg.seed, blind=cfg.blind, mu_c=cfg.cert.mu_c,
+                            queries=results, rounds=rounds, train_seconds=train_s, verify_seconds=verify_s,
+                            imitation_mse=mse, history=history, cert=cert)
