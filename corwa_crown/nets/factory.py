@@ -122,4 +122,5 @@ def build_platoon_nets(system, cfg: Optional[NetsConfig] = None) -> CertificateN
     return build_nets(system, cfg,
                       barrier_prior=lambda i: HeadwayPrior(c.s_min, cfg.headway_tau, cfg.headway_margin,
                                                            cfg.headway_unit),
-                      policy_prior=lambda i: type(system.nominal_law)(c.nominal.k_s, c.nominal.k_v, c.s_star))
+                      policy_prior=lambda i: type(system.nominal_law)(c.nominal.k_s, c.nominal.k_v, c.s_star,
+                                                                       c.nominal.headway, c.v_star))

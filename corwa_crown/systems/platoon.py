@@ -42,14 +42,26 @@ class StateBoxConfig:
 
 @dataclass
 class NominalGains:
-    """Linear follower law u = k_s (s - s*) + k_v (v_pred - v), clipped to U.
-    Closed loop (constant v_pred) has characteristic polynomial s^2 + k_v s + k_s
-    in continuous time: stable for k_s, k_v > 0.  (0.3, 1.5): poles -0.25, -1.25,
-    overdamped, so with q = 3 and the default boxes the predecessor chain's
-    overshoot stays inside the operating box (higher gains amplify down the chain)."""
+    """Linear follower law u = k_s (s - s* - headway (v - v*)) + k_v (v_pred - v),
+    clipped to U.  Closed loop (constant v_pred) has characteristic polynomial
+    s^2 + (k_v + k_s headway) s + k_s in continuous time: stable for k_s, k_v > 0.
+
+    headway = 0 is the constant-spacing law; it is *string unstable*: a leader
+    speed disturbance grows down the chain (worst-case l-infinity gain per
+    follower ~1.1 for (0.3, 1.5)), which is why a 300-vehicle platoon under it
+    collides.  headway > 0 is the constant time-headway law (desired spacing
+    s* + headway (v - v*)); with (0.3, 1.5, 1.0) the speed response to the
+    predecessor is monotone, the l-infinity gain is exactly 1 and the l2 string
+    stability condition 2 k_v headway + k_s headway^2 >= 2 holds.  The
+    equilibrium with v_pred = v* is still (s*, v*)."""
 
     k_s: float = 0.3
     k_v: float = 1.5
+    headway: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.k_s <= 0 or self.k_v <= 0 or self.headway < 0:
+            raise ValueError(f"need k_s > 0, k_v > 0, headway >= 0; got {self.k_s}, {self.k_v}, {self.headway}")
 
 
 @dataclass
@@ -107,16 +119,20 @@ class LeaderAgent(ExogenousAgent):
 
 class LinearFollowerLaw(nn.Module):
     """Unclipped nominal law on y = (s, v, v_pred) (N, 3) -> u (N, 1):
-    u = k_s (s - s*) + k_v (v_pred - v).  One constant affine map (CROWN-exact),
-    written with Python-float constants only (auto_LiRPA 0.3 cannot bound
-    arithmetic with buffers for more than one box)."""
+    u = k_s (s - s* - headway (v - v*)) + k_v (v_pred - v).  One constant affine
+    map (CROWN-exact), written with Python-float constants only (auto_LiRPA 0.3
+    cannot bound arithmetic with buffers for more than one box)."""
 
-    def __init__(self, k_s: float, k_v: float, s_star: float) -> None:
+    def __init__(self, k_s: float, k_v: float, s_star: float, headway: float = 0.0, v_star: float = 0.0) -> None:
         super().__init__()
         self.k_s, self.k_v, self.s_star = float(k_s), float(k_v), float(s_star)
+        self.headway, self.v_star = float(headway), float(v_star)
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
-        return (y[:, 0:1] - self.s_star) * self.k_s + (y[:, 2:3] - y[:, 1:2]) * self.k_v
+        u = (y[:, 0:1] - self.s_star) * self.k_s + (y[:, 2:3] - y[:, 1:2]) * self.k_v
+        if self.headway != 0.0:
+            u = u - (y[:, 1:2] - self.v_star) * (self.k_s * self.headway)
+        return u
 
 
 class PlatoonSystem(InterconnectedSystem):
@@ -134,7 +150,8 @@ class PlatoonSystem(InterconnectedSystem):
         self._op = self.cfg.operating.box()
         self._ini = self.cfg.initial.box()
         self._goal = self.cfg.goal.box()
-        self.nominal_law = LinearFollowerLaw(self.cfg.nominal.k_s, self.cfg.nominal.k_v, self.cfg.s_star)
+        self.nominal_law = LinearFollowerLaw(self.cfg.nominal.k_s, self.cfg.nominal.k_v, self.cfg.s_star,
+                                             self.cfg.nominal.headway, self.cfg.v_star)
 
     # structure
     def neighbours(self, i: int) -> Sequence[Neighbour]:
