@@ -185,3 +185,31 @@ def test_trace_csv_errors_name_the_line(tmp_path):
     p.write_text("time_s,speed_mps\n0,15\n0,16\n")
     with pytest.raises(ValueError, match=r"t.csv:3: time"):
         read_trace_csv(p)
+
+
+def _speed_overshoot_along_chain(headway: float, q: int = 6) -> np.ndarray:
+    """Leader speed steps 15 -> 16 m/s; per follower the worst |v_i - 16| after
+    the follower first comes within 0.01 m/s of 16 (overshoot), and the peak
+    deviation of v_i from the leader."""
+    sys = make("platoon", n_followers=q, nominal={"k_s": 0.3, "k_v": 1.5, "headway": headway})
+    x = torch.tensor([[[20.0, 15.0]] * q], dtype=torch.float64)
+    peaks = np.zeros(q)
+    for _ in range(600):
+        u = sys.nominal_control(x, torch.tensor([16.0], dtype=torch.float64))
+        x = sys.step(x, torch.tensor([16.0], dtype=torch.float64), u)
+        peaks = np.maximum(peaks, (x[0, :, 1] - 16.0).numpy())
+    return peaks
+
+
+def test_time_headway_law_is_string_stable_constant_spacing_is_not():
+    # constant spacing: speeds overshoot the new leader speed, more so down the chain
+    cs = _speed_overshoot_along_chain(0.0)
+    assert cs[0] > 0.01 and np.all(np.diff(cs) > 0)
+    # time headway (0.3, 1.5, 1.0): monotone response, no follower overshoots
+    th = _speed_overshoot_along_chain(1.0)
+    assert np.all(th <= 1e-9)
+
+
+def test_nominal_gains_validation():
+    with pytest.raises(ConfigError, match="headway"):
+        make("platoon", nominal={"k_s": 0.3, "k_v": 1.5, "headway": -1.0})
