@@ -161,8 +161,8 @@ class RobotCertConfig:
     h_margin: float = 0.2
     safe_margin: float = 0.5
     eps0: float = 0.01
-    a_h: float = 10.0
-    mu_c: float = 0.05
+    a_h: float = 18.0
+    mu_c: float = 0.005
     a_V: float = 0.5
     delta: float = 0.15
     b: float = 2.0
@@ -480,7 +480,16 @@ class _Query(nn.Module):
 
 
 class BarrierQuery(_Query):
-    """z = (p, e^, r_1..r_k, d, s) -> max(h(p+) - (1 - T a_h) h(p) - T mu_c sum_j h(p + r_j) - T e_h, guard)."""
+    """z = (p, e^, r_1..r_k, d, s) -> max(h(p+) - (1 - T a_h) h(p) - T mu_c sum_j h(p + r_j) - T e_h, guard).
+
+    agnostic=True: the second input pair is not e^ but a free a in [-v_box, v_box]^2
+    standing for the learned term v_box tanh(encoder(feat)) (which lies strictly
+    inside that box whatever the weights and inputs), so v = clamp(push(p) + a):
+    a proof then holds for *every* policy of this form, whatever its encoder."""
+
+    def __init__(self, cert: RobotCertificate, k: int = 0, agnostic: bool = False) -> None:
+        super().__init__(cert, k)
+        self.agnostic = bool(agnostic)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         c, T, k = self.cfg, self.T, self.k
@@ -488,7 +497,10 @@ class BarrierQuery(_Query):
         rs = self.rs(z, 4)
         d = z[:, 4 + 2 * k:6 + 2 * k]
         s = z[:, 6 + 2 * k:7 + 2 * k]
-        v = self.twist(p, e, rs)
+        if self.agnostic:
+            v = _clamp(self.core.push(p) + e, -c.v_box, c.v_box)
+        else:
+            v = self.twist(p, e, rs)
         p_next = p + T * (s * v + d)
         hp = self.h(p)
         out = self.h(p_next) - (1.0 - T * c.a_h) * hp - T * c.e_h
@@ -578,7 +590,8 @@ def _cat_boxes(parts: Sequence[Tuple[Sequence[float], Sequence[float]]]) -> Tupl
             np.concatenate([np.asarray(b, np.float64) for _, b in parts]))
 
 
-def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None) -> List[RobotQuery]:
+def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
+                  agnostic_barrier: bool = False) -> List[RobotQuery]:
     """Every query of the robot certificate (see the module docstring), in a fixed order.
     kinds: subset of ('barrier', 'barrier_unsafe', 'barrier_safe', 'lyap_leader',
     'lyap_follower', 'lyap_level', 'lyap_goal')."""
@@ -600,9 +613,12 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None)
     for k in range(K + 1):
         D = ([-k * gain] * 2, [k * gain] * 2)
         if ok("barrier"):
-            out.append(RobotQuery(f"barrier_n{k}", "barrier", k, BarrierQuery(cert, k),
-                                  [_cat_boxes([X, Ec] + [R] * k + [D, ([c.leader_scale], [1.0])])],
-                                  ["p_x", "p_y", "e_x", "e_y"] + rn(k) + ["d_x", "d_y", "s"]))
+            A = ([-c.v_box] * 2, [c.v_box] * 2)
+            out.append(RobotQuery(f"barrier_n{k}", "barrier", k, BarrierQuery(cert, k, agnostic_barrier),
+                                  [_cat_boxes([X, A if agnostic_barrier else Ec] + [R] * k +
+                                              [D, ([c.leader_scale], [1.0])])],
+                                  ["p_x", "p_y"] + (["a_x", "a_y"] if agnostic_barrier else ["e_x", "e_y"]) +
+                                  rn(k) + ["d_x", "d_y", "s"]))
         combos = list(itertools.product(ring, repeat=k))
         if ok("lyap_leader"):
             out.append(RobotQuery(f"lyap_leader_n{k}", "lyap_leader", k, LyapunovQuery(cert, k, True),
@@ -681,7 +697,12 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
         p, e = z[:, 0:2], z[:, 2:4]
         rs = [z[:, 4 + 2 * j:6 + 2 * j] for j in range(k)]
         d, s = z[:, 4 + 2 * k:6 + 2 * k], z[:, 6 + 2 * k:7 + 2 * k]
-        pn = p + T * (s * twist(p, e, rs) + d)
+        if getattr(m, "agnostic", False):
+            push = torch.as_tensor(push_numpy(geom, c, p.numpy()), dtype=z.dtype)
+            v = torch.clamp(push + e, -c.v_box, c.v_box)
+        else:
+            v = twist(p, e, rs)
+        pn = p + T * (s * v + d)
         out = h(pn) - (1 - T * c.a_h) * h(p) - T * c.e_h
         g = -h(p)
         if c.mu_c > 0:

@@ -38,6 +38,9 @@ class RobotCegisConfig:
     """One CEGIS run.  encoder: 'mlp' | 'deepsets' | 'gnn'; blind: the policy ignores
     its neighbour slots (non-cooperative baseline, with cert.mu_c = 0 set by the caller);
     rounds: train/verify rounds at most; steps: optimiser steps per round;
+    agnostic_barrier: verify the barrier for every net output in the twist box
+    (encoder-independent; see BarrierQuery) instead of through the trained encoder;
+    train_h: also train h's residual net (off by default: h = its fixed prior);
     time_budget_s: wall-clock budget of the whole run (training stops, remaining
     queries are reported 'timeout' with 0 s when it is spent); query_timeout_s:
     per-query verifier timeout; probe_samples: verifier falsification samples per box."""
@@ -62,7 +65,8 @@ class RobotCegisConfig:
     pgd_every: int = 100
     verify: bool = True
     h_net_scale: float = 0.0
-    train_h: bool = True
+    train_h: bool = False
+    agnostic_barrier: bool = True
     cert: RobotCertConfig = field(default_factory=RobotCertConfig)
 
 
@@ -151,7 +155,8 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
                    deadline: Optional[float] = None) -> List[QueryResult]:
     """Verify each query (verdict, seconds, certified fraction); past ``deadline``
     (time.monotonic()) the remaining queries are reported 'timeout' without a run."""
-    vcfg = VerifyConfig(bab=BabConfig(method="crown+ibp"), probe_samples=int(probe_samples))
+    vcfg = VerifyConfig(bab=BabConfig(method="crown+ibp", attack_every=8, attack_samples=2048),
+                        probe_samples=int(probe_samples))
     out = []
     for q in queries:
         if deadline is not None and time.monotonic() >= deadline:
@@ -177,7 +182,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
     torch.manual_seed(cfg.seed)
     cert = RobotCertificate(system, cfg.cert, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
                             blind=cfg.blind, h_net_scale=cfg.h_net_scale)
-    queries = build_queries(cert)
+    queries = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
     feats, targets = imitation_data(system, cfg)
     params = list(cert.core.parameters()) + list(cert.V.parameters())
     if cfg.train_h:

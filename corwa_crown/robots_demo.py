@@ -1,0 +1,221 @@
+"""Robot-team demo and ablation (issue #6): paper Table 3 analogue plus per-query verdicts.
+
+``run_ablation`` trains one certificate per variant with
+:func:`corwa_crown.train.robots_cegis.run_robots_cegis` (MLP, DeepSets, GNN
+encoders, and a non-cooperative baseline: DeepSets with its neighbour slots
+masked out and barrier coupling mu_c = 0), simulates every trained team policy
+and the APF nominal law on the same ``n_seeds`` initial states (drawn from the
+initial boxes with seeds 0..n_seeds-1), reports mean +- std over those seeds of
+mean speed, minimum obstacle distance and minimum inter-agent distance, runs the
+same learned controllers on a 16-robot team, writes PNG plots and a report.json
+with every query's verdict.  ``run_robots_demo(out_dir, quick)`` is the entry
+point for ``corwa demo robots``.
+
+Seeds are initial-condition seeds; each variant is trained once (training seed
+``train_seed``), so the std says nothing about training variance.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .certificate.robots_queries import RobotCertConfig, RobotCertificate, team_policies
+from .sim.robots_metrics import plot_robots, robot_metrics, simulate
+from .systems.robots import RobotTeamConfig, RobotTeamSystem
+from .systems.robots_nominal import policies_controller
+from .train.robots_cegis import RobotCegisConfig, run_robots_cegis
+
+METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
+           "final_formation_error", "leader_final_distance")
+
+PROVEN = (
+    "Barrier queries (barrier_n0..n2, barrier_unsafe, barrier_safe), when all unsat: every robot that starts "
+    "in S_0 never enters an obstacle's bounding square and never leaves X_in, for any team size and any "
+    "neighbourhood (k = 0..M-1 present neighbours, slots as free boxes within the sensing radius), on the "
+    "exact Euler plant (no surrogate; e^h = 0). With agnostic barrier queries the proof holds for every "
+    "learned twist term in the twist box, i.e. for all encoders at once. Lyapunov queries (lyap_*), when all "
+    "unsat: while a robot is in the arrival box P_L with V(e) <= b and every present neighbour at L-inf "
+    "distance >= lyap_min_sep, V(e+) <= (1 - T a_V) V(e) + T delta, {V <= b} stays inside E_L and "
+    "{V <= delta/a_V} inside the goal box of e. NOT proven: reaching P_L, anything outside P_L, inter-robot "
+    "collision avoidance. A sat/timeout/unknown query proves nothing.")
+
+
+def sixteen_robot_config(base: RobotTeamConfig) -> RobotTeamConfig:
+    """The same scene with 16 robots: 15 followers on a 3 x 5 grid behind the leader."""
+    offs = [[-float(r + 1), 0.8 * (c - 2)] for r in range(3) for c in range(5)]
+    return dataclasses.replace(base, n_robots=16, formation_offsets=offs)
+
+
+def _summ(m) -> Dict[str, float]:
+    s = m.summary()
+    return {k: s[k] for k in list(METRICS) + [k + "_std" for k in METRICS] + ["leader_reached_frac"]}
+
+
+def _variants(encoders: Sequence[str], noncoop: bool) -> List[dict]:
+    out = [{"name": e, "encoder": e, "blind": False} for e in encoders]
+    if noncoop:
+        out.append({"name": "noncoop", "encoder": "deepsets", "blind": True})
+    return out
+
+
+def markdown_table(rows: Dict[str, Dict[str, float]]) -> str:
+    head = "| controller | mean speed [m/s] | min obstacle dist [m] | min inter-agent dist [m] | formation err [m] | leader reached |"
+    lines = [head, "|---|---|---|---|---|---|"]
+    for name, s in rows.items():
+        f = lambda k: f"{s[k]:.3f} ± {s[k + '_std']:.3f}"  # noqa: E731
+        lines.append(f"| {name} | {f('mean_speed')} | {f('min_obstacle_distance')} | "
+                     f"{f('min_inter_agent_distance')} | {f('formation_error')} | {s['leader_reached_frac']:.2f} |")
+    return "\n".join(lines)
+
+
+def verdict_table(results: Dict[str, dict]) -> str:
+    names = []
+    for r in results.values():
+        for q in r["queries"]:
+            if q["name"] not in names:
+                names.append(q["name"])
+    lines = ["| query | " + " | ".join(results) + " |", "|---|" + "---|" * len(results)]
+    for n in names:
+        cells = []
+        for r in results.values():
+            q = next((q for q in r["queries"] if q["name"] == n), None)
+            cells.append("-" if q is None else f"{q['verdict']} ({q['seconds']:.1f} s, {q['certified_fraction']:.2f})")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _plots(out: Path, system, rollouts: Dict[str, object], cert: RobotCertificate, files: List[str]) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    for name in ("deepsets", "noncoop", "apf"):
+        if name in rollouts:
+            p = plot_robots(system, rollouts[name], out / f"trajectory_{name}.png", title=f"{name}: paths and formation")
+            files.append(str(p))
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for name, r in rollouts.items():
+        p = r.positions[0]
+        od = np.linalg.norm(p[:, :, None, :] - system.obstacle_centres, axis=-1) - system.obstacle_radii
+        ax.plot(np.arange(p.shape[0]) * r.dt, od.min(axis=(1, 2)), label=name, lw=1)
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("min obstacle distance [m]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "min_obstacle_distance.png", dpi=110)
+    plt.close(fig)
+    files.append(str(out / "min_obstacle_distance.png"))
+    fig, axs = plt.subplots(1, 2, figsize=(12, 3.8))
+    X = cert.geom.X
+    gx, gy = np.meshgrid(np.linspace(X.lo[0], X.hi[0], 281), np.linspace(X.lo[1], X.hi[1], 101))
+    with torch.no_grad():
+        hv = cert.h(torch.tensor(np.stack([gx.ravel(), gy.ravel()], 1), dtype=torch.float32)).numpy().reshape(gx.shape)
+    cs = axs[0].contourf(gx, gy, hv, levels=20, cmap="RdYlGn")
+    axs[0].contour(gx, gy, hv, levels=[0.0], colors="k")
+    for c, rad in zip(system.obstacle_centres, system.obstacle_radii):
+        axs[0].add_patch(plt.Circle(c, rad, fill=False, color="k", lw=0.8))
+    axs[0].set_aspect("equal")
+    axs[0].set_title("h(p) [m] (black: h = 0)")
+    fig.colorbar(cs, ax=axs[0])
+    E = cert.cfg.e_box
+    ex, ey = np.meshgrid(np.linspace(-E, E, 121), np.linspace(-E, E, 121))
+    with torch.no_grad():
+        vv = cert.V(torch.tensor(np.stack([ex.ravel(), ey.ravel()], 1), dtype=torch.float32)).numpy().reshape(ex.shape)
+    cs = axs[1].contourf(ex, ey, vv, levels=20)
+    axs[1].contour(ex, ey, vv, levels=[cert.cfg.c, cert.cfg.b], colors=["w", "k"])
+    axs[1].set_aspect("equal")
+    axs[1].set_title("V(e) of one agent (white: c, black: b)")
+    axs[1].set_xlabel("e_x [m]")
+    axs[1].set_ylabel("e_y [m]")
+    fig.colorbar(cs, ax=axs[1])
+    fig.tight_layout()
+    fig.savefig(out / "certificate_slices.png", dpi=110)
+    plt.close(fig)
+    files.append(str(out / "certificate_slices.png"))
+
+
+def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Sequence[str] = ("mlp", "deepsets", "gnn"),
+                 noncoop: bool = True, steps: Optional[int] = None, rounds: Optional[int] = None,
+                 query_timeout: Optional[float] = None, budget_per_variant: Optional[float] = None,
+                 sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
+                 show_progress: bool = True) -> dict:
+    """Train, verify, simulate, plot; write report.json under out_dir and return it."""
+    from tqdm import tqdm
+    torch.set_num_threads(1)
+    t0 = time.monotonic()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    system = RobotTeamSystem()
+    steps = steps if steps is not None else (150 if quick else 800)
+    rounds = rounds if rounds is not None else (1 if quick else 2)
+    qt = query_timeout if query_timeout is not None else (1.5 if quick else 15.0)
+    budget = budget_per_variant if budget_per_variant is not None else (40.0 if quick else 210.0)
+    T_sim = sim_steps if sim_steps is not None else (1200 if quick else 2400)
+    x0 = system.initial_states(n_seeds, torch.Generator().manual_seed(0)) if n_seeds > 1 else None
+    if n_seeds > 1:  # seed s draws initial state s (seed 0: the nominal start)
+        xs = [system.initial_states(1, torch.Generator().manual_seed(s))[0] for s in range(n_seeds)]
+        x0 = torch.stack(xs)
+    rows: Dict[str, Dict[str, float]] = {}
+    cegis: Dict[str, dict] = {}
+    rollouts = {}
+    certs: Dict[str, RobotCertificate] = {}
+    variants = _variants(encoders, noncoop)
+    bar = tqdm(variants, desc="robots ablation", disable=not show_progress)
+    for v in bar:
+        bar.set_postfix_str(v["name"])
+        cc = RobotCertConfig() if not v["blind"] else dataclasses.replace(RobotCertConfig(), mu_c=0.0)
+        cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
+                               query_timeout_s=qt, time_budget_s=budget, cert=cc,
+                               imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100)
+        res = run_robots_cegis(system, cfg)
+        cegis[v["name"]] = res.to_dict()
+        certs[v["name"]] = res.cert
+        pols = res.cert.policies()
+        r = simulate(system, policies_controller(system, pols), x0=x0, n_steps=T_sim)
+        rollouts[v["name"]] = r
+        rows[v["name"]] = _summ(robot_metrics(system, r))
+    r = simulate(system, None, x0=x0, n_steps=T_sim)
+    rollouts["apf"] = r
+    rows["apf"] = _summ(robot_metrics(system, r))
+    files: List[str] = []
+    main = "deepsets" if "deepsets" in certs else next(iter(certs))
+    _plots(out, system, rollouts, certs[main], files)
+    big = {}
+    if sixteen:
+        s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
+        x16 = s16.initial_states(n_seeds, torch.Generator().manual_seed(0))
+        for name, cert in certs.items():
+            pols = team_policies(s16, cert.core, cert.cfg, cert.blind)
+            r16 = simulate(s16, policies_controller(s16, pols), x0=x16, n_steps=T_sim)
+            big[name] = _summ(robot_metrics(s16, r16))
+            if name == main:
+                files.append(str(plot_robots(s16, r16, out / "trajectory_16_robots.png",
+                                             title=f"16 robots, {name} controller")))
+        r16 = simulate(s16, None, x0=x16, n_steps=T_sim)
+        big["apf"] = _summ(robot_metrics(s16, r16))
+    report = {
+        "quick": bool(quick), "n_seeds": n_seeds, "sim_steps": T_sim, "dt": system.dt,
+        "train": {"steps_per_round": steps, "rounds": rounds, "query_timeout_s": qt,
+                  "budget_per_variant_s": budget, "train_seed": train_seed},
+        "cert_config": dataclasses.asdict(RobotCertConfig()),
+        "table": rows, "table_16_robots": big, "verification": cegis,
+        "what_is_proven": PROVEN,
+        "files": files, "seconds": time.monotonic() - t0,
+    }
+    report["markdown"] = markdown_table(rows)
+    report["markdown_16_robots"] = markdown_table(big) if big else ""
+    report["markdown_verdicts"] = verdict_table(cegis)
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    return report
+
+
+def run_robots_demo(out_dir, quick: bool) -> dict:
+    """``corwa demo robots``: the ablation (quick: small budget, CI-sized)."""
+    return run_ablation(out_dir, quick=quick)

@@ -1,0 +1,56 @@
+#!/usr/bin/env python3
+"""Robot-team ablation (paper Table 3 analogue) with per-query verification.
+
+Trains MLP, DeepSets and GNN certificates and a non-cooperative baseline
+(neighbour-blind DeepSets, barrier coupling 0) with the robot CEGIS loop,
+simulates them and the APF nominal law on the same initial states (seeds),
+runs the same controllers on 16 robots, writes PNG plots and report.json under
+--out, prints the report as JSON and the tables as markdown.
+
+  python3 tools/robots_ablation.py --quick            # CI-sized (< 3 min on 2 cores)
+  python3 tools/robots_ablation.py --out out/robots   # default budget (~15 min)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from corwa_crown.robots_demo import run_ablation  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small budget for CI (< 3 minutes on 2 cores)")
+    ap.add_argument("--out", default="out/robots_ablation", help="folder for report.json and PNG plots")
+    ap.add_argument("--seeds", type=int, default=5, help="initial-condition seeds per controller (>= 5 for the table)")
+    ap.add_argument("--encoders", default="mlp,deepsets,gnn", help="comma-separated encoders")
+    ap.add_argument("--no-noncoop", action="store_true", help="skip the non-cooperative baseline")
+    ap.add_argument("--no-16", action="store_true", help="skip the 16-robot run")
+    ap.add_argument("--steps", type=int, default=None, help="optimiser steps per CEGIS round")
+    ap.add_argument("--rounds", type=int, default=None, help="CEGIS rounds")
+    ap.add_argument("--timeout", type=float, default=None, help="per-query verifier timeout [s]")
+    ap.add_argument("--budget", type=float, default=None, help="CEGIS wall-clock budget per variant [s]")
+    ap.add_argument("--sim-steps", type=int, default=None, help="simulation steps (dt = 0.05 s)")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+    rep = run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
+                       noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
+                       budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
+                       show_progress=not a.no_progress)
+    print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
+    print()
+    print(rep["markdown"])
+    if rep["markdown_16_robots"]:
+        print("\n16 robots:\n")
+        print(rep["markdown_16_robots"])
+    print("\nverdicts (verdict, seconds, certified fraction):\n")
+    print(rep["markdown_verdicts"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
