@@ -29,9 +29,10 @@ system:
     initial_speed_range: [13.5, 16.5]
     hold_steps: 10
     trace_csv: leader_trace.csv  # used when kind = trace (package data folder, then CWD)
-  nominal:              # u = k_s (s - s*) + k_v (v_pred - v), clipped
+  nominal:              # u = k_s (s - s* - headway (v - v*)) + k_v (v_pred - v), clipped
     k_s: 0.3
     k_v: 1.5
+    headway: 1.0        # constant time-headway [s]: string stable (0 = constant spacing, string unstable)
 
 nets:
   hidden: [16, 16]

@@ -50,6 +50,7 @@ system:
   nominal:
     k_s: 0.3
     k_v: 1.5
+    headway: 1.0
 nets:
   hidden:
   - 16

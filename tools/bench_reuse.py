@@ -41,16 +41,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 
-def synthetic_source():
-    """3 followers, freshly built nets (policies = the clipped nominal law),
-    followers 2-3 tied, couplings as initialised (all rows equal), explicit
-    uniform levels b = c_hat = 1; FAKE all-unsat verdicts."""
+def synthetic_source(headway: float = 1.0):
+    """3 followers, freshly built nets (policies = the clipped nominal law with
+    the given time headway [s]), followers 2-3 tied, couplings as initialised
+    (all rows equal), explicit uniform levels b = c_hat = 1; FAKE all-unsat verdicts."""
     from corwa_crown.nets import build_platoon_nets
     from corwa_crown.reuse import fake_verdicts, source_from_nets, tie_agents
-    from corwa_crown.systems import PlatoonConfig, PlatoonSystem
+    from corwa_crown.systems import NominalGains, PlatoonConfig, PlatoonSystem
 
     torch.manual_seed(0)
-    system = PlatoonSystem(PlatoonConfig(n_followers=3))
+    system = PlatoonSystem(PlatoonConfig(n_followers=3, nominal=NominalGains(headway=float(headway))))
     nets = build_platoon_nets(system)
     tie_agents(nets, 1, [2])
     return source_from_nets(system, nets, fake_verdicts(system), b=np.ones(3), c_hat=np.ones(3),
@@ -233,12 +233,14 @@ def main(argv=None) -> int:
     p.add_argument("--sim", action="store_true", help="simulate the 300-vehicle platoon with transferred controllers")
     p.add_argument("--sim-steps", type=int, default=600)
     p.add_argument("--sim-runs", type=int, default=8)
+    p.add_argument("--headway", type=float, default=1.0,
+                   help="synthetic source: nominal time headway [s] (0 = constant spacing, string unstable)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     from corwa_crown.reuse import load_source
 
-    src = load_source(a.cert_dir) if a.cert_dir else synthetic_source()
+    src = load_source(a.cert_dir) if a.cert_dir else synthetic_source(a.headway)
     sizes = [int(s) for s in a.sizes.split(",") if s]
     out = Path(a.out) if a.out else None
     if out:

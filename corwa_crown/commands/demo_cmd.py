@@ -10,6 +10,9 @@ from . import register
 
 
 def _add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", nargs="?", default="platoon", choices=["platoon", "robots"],
+                   help="platoon (default: train and verify the 3-follower platoon certificate) or robots (omnidirectional "
+                        "robot team: encoder ablation, work in progress, see its report.json)")
     p.add_argument("--out", default="corwa_demo", help="output folder (default corwa_demo)")
     p.add_argument("--config", default=None,
                    help="training config YAML (default configs/train_platoon.yaml, or _ci with --quick)")
@@ -20,7 +23,33 @@ def _add(p: argparse.ArgumentParser) -> None:
                    help="also train the non-cooperative baseline (diagonal couplings) and add it to the table")
 
 
+def _verdicts(obj) -> list:
+    """Every 'verdict' value anywhere in a nested report."""
+    if isinstance(obj, dict):
+        own = [obj["verdict"]] if isinstance(obj.get("verdict"), str) else []
+        return own + [v for x in obj.values() for v in _verdicts(x)]
+    if isinstance(obj, list):
+        return [v for x in obj for v in _verdicts(x)]
+    return []
+
+
+def _run_robots(args) -> int:
+    from ..robots_demo import run_robots_demo
+    report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)))
+    for key in ("markdown", "markdown_16_robots", "markdown_verdicts"):
+        if report.get(key):
+            print(report[key] + "\n")
+    verdicts = _verdicts(report.get("verification", {}))
+    n_ok = sum(v == "unsat" for v in verdicts)
+    certified = bool(verdicts) and n_ok == len(verdicts)
+    print(f"robots: {n_ok}/{len(verdicts)} queries unsat; {'certified' if certified else 'NOT certified'}; "
+          f"report {Path(args.out) / 'report.json'}")
+    return 0 if certified else 1
+
+
 def _run(args) -> int:
+    if getattr(args, "scenario", "platoon") == "robots":
+        return _run_robots(args)
     from ..demo import run_demo
     cfg = getattr(args, "config", None)
     report = run_demo(Path(args.out), config_path=Path(cfg) if cfg else None, quick=bool(getattr(args, "quick", False)),
