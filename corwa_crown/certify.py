@@ -106,6 +106,22 @@ def certify_config_to_mapping(cfg: CertifyConfig) -> dict:
     return out
 
 
+def config_fingerprint(cfg: CertifyConfig) -> str:
+    """sha1 of the run configuration (system, nets, certificate, train, prior
+    sections; train.time_budget / max_rounds / final_* excluded so that a run can
+    be resumed with a larger budget)."""
+    import hashlib
+    import json
+
+    m = certify_config_to_mapping(cfg)
+    tr = dict(m.get("train", {}))
+    for k in ("time_budget", "max_rounds", "final_timeout", "final_budget", "progress"):
+        tr.pop(k, None)
+    m["train"] = tr
+    m.pop("export", None)
+    return hashlib.sha1(json.dumps(m, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 # -- nets -----------------------------------------------------------------------------
 def build_certificate_nets(system, cfg: CertifyConfig) -> CertificateNets:
     """Nets for ``system``; non-cooperative (train.cooperative = false): Lambda and
@@ -200,6 +216,7 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     if outp is not None:
         outp.mkdir(parents=True, exist_ok=True)
     cg = Cegis(system, nets, cfg.certificate, cfg.train, outp, verify_config=verify_config, log=log)
+    cg.fingerprint = config_fingerprint(cfg)
     res = cg.run(resume=True)
     t1 = time.monotonic()
     final = cg.verify_all(cfg.train.final_timeout, deadline=t1 + cfg.train.final_budget, allow_attack=False)

@@ -239,3 +239,30 @@ def test_square_lyapunov_option_and_eigen_prior():
         y = row @ Az
         mu = float(y @ row / (row @ row))
         assert np.allclose(y, mu * row, atol=1e-9) and abs(mu) < 1
+
+
+def test_cegis_refuses_checkpoint_of_another_run(tmp_path):
+    system = small_system(1)
+    cert = CertificateConfig(kinds=["barrier_init"])
+    cg = Cegis(system, build_platoon_nets(system), cert, tiny_cfg(max_rounds=1), out=tmp_path)
+    cg.fingerprint = "aaaa"
+    cg.run()
+    other = Cegis(system, build_platoon_nets(system), cert, tiny_cfg(max_rounds=2), out=tmp_path)
+    other.fingerprint = "bbbb"
+    with pytest.raises(ValueError, match="different configuration"):
+        other.run()
+    # networks of another shape (here: anchored policies add buffers) -> clear error, not a torch traceback
+    from corwa_crown.nets.factory import NetsConfig
+    third = Cegis(system, build_platoon_nets(system, NetsConfig(pi_anchor=True)), cert, tiny_cfg(max_rounds=2),
+                  out=tmp_path)
+    with pytest.raises(ValueError, match="does not match the current networks"):
+        third.run()
+
+
+def test_config_fingerprint_ignores_budgets_only():
+    import dataclasses as dc
+    from corwa_crown.certify import CertifyConfig, config_fingerprint
+    a = CertifyConfig()
+    assert config_fingerprint(a) == config_fingerprint(dc.replace(a, train=dc.replace(a.train, time_budget=999.0)))
+    b = dc.replace(a, nets=dc.replace(a.nets, V_phi="square"))
+    assert config_fingerprint(a) != config_fingerprint(b)

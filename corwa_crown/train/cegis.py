@@ -121,6 +121,9 @@ class Cegis:
         self.out = Path(out) if out is not None else None
         self.verify_config = verify_config
         self.log = log or (lambda s: None)
+        # set by the caller (certify: a hash of the whole run config); a checkpoint
+        # written under another fingerprint is refused instead of silently resumed
+        self.fingerprint: Optional[str] = None
         torch.manual_seed(cfg.seed)
         self.live = build_conditions(system, nets, cert, live=True)
         self.data = ConditionData(self.live, cfg.n_samples, cfg.val_fraction, cfg.seed)
@@ -151,7 +154,7 @@ class Cegis:
                  "records": {k: asdict(v) for k, v in self.records.items()},
                  "proofs": {k: asdict(v) for k, v in self.proofs.items()}, "history": self.history,
                  "train_seconds": self.train_seconds, "verify_seconds": self.verify_seconds,
-                 "generator": self.gen.get_state()}
+                 "generator": self.gen.get_state(), "fingerprint": self.fingerprint}
         tmp = d / f"round_{self.round:03d}.pt"
         torch.save(state, tmp)
         # last.pt written via a temporary name so a crash never leaves it torn
@@ -164,7 +167,17 @@ class Cegis:
         if p is None or not p.is_file():
             return False
         state = torch.load(p, weights_only=False)
-        self.nets.load_state_dict(state["nets"])
+        old = state.get("fingerprint")
+        if self.fingerprint is not None and old != self.fingerprint:
+            raise ValueError(f"{p}: checkpoint was written by a run with a different configuration "
+                             f"(fingerprint {old} != {self.fingerprint}); use a new output folder or "
+                             f"delete {p.parent} to start afresh")
+        try:
+            self.nets.load_state_dict(state["nets"])
+        except RuntimeError as e:
+            first = str(e).strip().splitlines()[-1].strip()
+            raise ValueError(f"{p}: checkpoint does not match the current networks ({first}); use a new "
+                             f"output folder or delete {p.parent} to start afresh") from None
         self.opt.load_state_dict(state["optimizer"])
         self.buffer.load_state_dict(state["buffer"])
         self.freezer.load_state_dict(state["freezer"])
