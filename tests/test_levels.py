@@ -122,3 +122,18 @@ def test_nets_config_passes_phi_form():
     sys = make("platoon")
     nets = build_platoon_nets(sys, NetsConfig(V_phi="square"))
     assert all(V.phi_form == "square" for V in nets.V)
+
+
+def test_goal_factor_scales_goal_level_frozen_and_live():
+    sys = make("platoon")
+    torch.manual_seed(1)
+    nets = build_platoon_nets(sys)
+    base = build_conditions(sys, nets, CertificateConfig())[0].module.coeffs.get()
+    cfg = CertificateConfig(goal_factor=2.5)
+    fr = build_conditions(sys, nets, cfg)[0].module.coeffs.get()
+    assert np.allclose(fr["c"], 2.5 * base["c"]) and np.allclose(fr["b"], base["b"])
+    lv = build_conditions(sys, nets, cfg, live=True)[0].module.coeffs.get()
+    assert np.allclose(lv["c"].detach().numpy(), fr["c"], rtol=1e-5)
+    assert check_levels(fr["Lambda"], fr["delta"], fr["b"], c_hat=fr["c"])["ok"]
+    with pytest.raises(ValueError, match="goal_factor"):
+        CertificateConfig(goal_factor=0.5)

@@ -80,12 +80,16 @@ class CertificateConfig:
     levels: str = "beta"        # "beta": b = beta c; "init": certificate.levels (b from X_I and S3)
     init_factor: float = 1.05   # "init": b_i >= init_factor * max V_i on a lattice of X_I
     init_grid: int = 33         # "init": lattice points per dimension
+    goal_factor: float = 1.0    # goal level c_hat = goal_factor * c (>= c is all the theorem needs); > 1 keeps
+                                # each follower's level deep inside its goal box, leaving room down the chain
     margins: Margins = field(default_factory=Margins)
     kinds: List[str] = field(default_factory=lambda: list(KINDS))
 
     def __post_init__(self) -> None:
         if self.beta < 1.0:
             raise ValueError(f"beta must be >= 1 (Λ b + δ <= 0), got {self.beta}")
+        if self.goal_factor < 1.0:
+            raise ValueError(f"goal_factor must be >= 1 (c_hat >= c), got {self.goal_factor}")
         if self.levels not in ("beta", "init"):
             raise ValueError(f"levels must be 'beta' or 'init', got {self.levels!r}")
         if self.levels == "init" and self.init_factor <= 1.0:
@@ -127,8 +131,9 @@ class LiveCoefficients:
     (differentiable), or with ``level_rule`` (nets -> b numpy) a constant b from
     the current nets (the "init" rule; no gradient through b)."""
 
-    def __init__(self, nets: CertificateNets, beta: float, level_rule=None) -> None:
+    def __init__(self, nets: CertificateNets, beta: float, level_rule=None, goal_factor: float = 1.0) -> None:
         self.nets, self.beta, self.level_rule = nets, float(beta), level_rule
+        self.goal_factor = float(goal_factor)
         self._b_key, self._b = None, None
 
     def get(self) -> Dict[str, torch.Tensor]:
@@ -144,7 +149,7 @@ class LiveCoefficients:
             if key != self._b_key:
                 self._b_key, self._b = key, self.level_rule(self.nets)
             b = torch.as_tensor(self._b, dtype=c.dtype)
-        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": b, "c": c}
+        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": b, "c": self.goal_factor * c}
 
     @staticmethod
     def scalar(v):
@@ -391,10 +396,12 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
     if live:
         if b is not None or c is not None:
             raise ValueError("live coefficients use the config's level rule; pass b / c only with live=False")
-        coeffs = LiveCoefficients(nets, cfg.beta, level_rule(system, cfg))
+        coeffs = LiveCoefficients(nets, cfg.beta, level_rule(system, cfg), cfg.goal_factor)
     else:
         if b is None and cfg.levels == "init":
             b = level_rule(system, cfg)(nets)
+        if c is None and cfg.goal_factor != 1.0:
+            c = cfg.goal_factor * goal_levels(nets.Lambda.numpy(), nets.delta.numpy())
         coeffs = freeze_coefficients(nets, cfg.beta, b, c)
     m, g = cfg.margins, cfg.guard
     out: List[Condition] = []
