@@ -25,6 +25,9 @@ from corwa_crown.spec.splits import centred_hole, grid_split, hole_split, widest
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "vnnlib" / "corwa_platoon"
 SHIPPED_SEED = 0  # the README's command line; test_shipped_readme_states_seed checks it
+# the shipped folder is built from the two trained certificates it carries (tanh and ReLU nets)
+SHIPPED_ARGS = ["--cert", "vnnlib/corwa_platoon/certificates/tanh", "--cert", "vnnlib/corwa_platoon/certificates/relu",
+                "--timeout", "120", "--kinds", "lyapunov,barrier,barrier_init,barrier_unsafe,domain,init_level"]
 
 
 @pytest.fixture(autouse=True)
@@ -291,13 +294,13 @@ def test_crosscheck_reports_a_disagreement(tmp_path):
 # -- the shipped benchmark ---------------------------------------------------------------------
 def test_shipped_readme_states_seed():
     text = (SHIPPED / "README.md").read_text()
-    assert f"python -m corwa_crown.spec.benchmark {SHIPPED_SEED} OUT" in text
+    assert f"python -m corwa_crown.spec.benchmark {SHIPPED_SEED} OUT {' '.join(SHIPPED_ARGS)}" in text
 
 
 def test_shipped_benchmark_regenerates_byte_identically(tmp_path):
     out = tmp_path / "regen"
     r = subprocess.run([sys.executable, "-m", "corwa_crown.spec.benchmark", str(SHIPPED_SEED), str(out),
-                        "--no-verify"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+                        *SHIPPED_ARGS, "--no-verify"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     for rel in ("instances.csv",):
         assert (out / rel).read_bytes() == (SHIPPED / rel).read_bytes()

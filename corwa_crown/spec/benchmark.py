@@ -321,21 +321,38 @@ def main(argv: Optional[List[str]] = None) -> int:
                                 description="Generate the corwa VNN-COMP benchmark from a seed.")
     p.add_argument("seed", type=int)
     p.add_argument("out")
-    p.add_argument("--cert", default=None, help="certificate directory (default: nets built in memory)")
+    p.add_argument("--cert", action="append", default=None,
+                   help="certificate directory (repeatable: one source pair per directory; default: nets built "
+                        "in memory)")
     add_generation_args(p)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     try:
         cfg = config_from_args(a, a.seed)
-        sources = certificate_sources(a.cert, a.seed) if a.cert else memory_sources(a.seed)
+        sources = ([s for d in a.cert for s in certificate_sources(d, a.seed)] if a.cert
+                   else memory_sources(a.seed))
+        labels = [s.label for s in sources]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"certificate directories give clashing source labels {labels} "
+                             f"(two certificates with the same activation)")
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     cmd = "python -m corwa_crown.spec.benchmark " + " ".join(
-        [str(a.seed), "OUT"] + (["--cert", Path(a.cert).name] if a.cert else []) + _flag_text(a))
+        [str(a.seed), "OUT"] + [t for d in (a.cert or []) for t in ("--cert", _cert_arg(d))] + _flag_text(a))
     insts = generate(a.out, sources, cfg, command=cmd, log=lambda s: print(s, flush=True))
     print(f"wrote {len(insts)} instances to {a.out}")
     return 0
+
+
+def _cert_arg(d) -> str:
+    """A certificate directory as written in the README command: relative to the
+    current directory when below it (stable across machines), else its name."""
+    p = Path(d).resolve()
+    try:
+        return p.relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return p.name
 
 
 def _flag_text(a) -> List[str]:
