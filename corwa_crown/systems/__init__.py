@@ -1,29 +1,18 @@
 """Interconnected systems: local dynamics, neighbourhoods, box domains, nominal control."""
 from .base import Box, ExogenousAgent, InterconnectedSystem, Neighbour
-from .configio import ConfigError, from_mapping, load_section, load_yaml
+from .configio import ConfigError, from_mapping, load_section, load_system_config, load_yaml, system_factory
 from .leader import (ConstantSpeed, LeaderConfig, LeaderProfile, RandomAcceleration, RecordedTrace,
                      generate_trace, make_leader, read_trace_csv)
 from .platoon import LinearFollowerLaw, NominalGains, PlatoonConfig, PlatoonSystem, StateBoxConfig
 from .registry import make, register, registered
 
 
-def _platoon_factory(config: PlatoonConfig | None = None, **cfg) -> PlatoonSystem:
-    """make("platoon", config=PlatoonConfig(...)) or make("platoon", **fields)."""
-    if config is not None:
-        if cfg:
-            raise ValueError("pass either config= or keyword fields, not both")
-        return PlatoonSystem(config)
-    return PlatoonSystem(from_mapping(PlatoonConfig, cfg, "make('platoon')"))
+_platoon_factory = system_factory(PlatoonSystem, PlatoonConfig, "platoon")
 
 
 def load_platoon_config(path: str, section: str = "system") -> PlatoonConfig:
     """PlatoonConfig from a YAML file's ``section`` (the ``name`` key is ignored)."""
-    data = load_yaml(path)
-    if section not in data:
-        raise ConfigError(f"{path}: missing top-level section '{section}'")
-    sec = dict(data[section] or {})
-    sec.pop("name", None)
-    return from_mapping(PlatoonConfig, sec, f"{path}: {section}")
+    return load_system_config(PlatoonConfig, path, section)
 
 
 register("platoon", _platoon_factory)

@@ -110,3 +110,28 @@ def load_section(cls: Type[T], path: str | Path, section: Optional[str] = None) 
         data = data[section]
         where = f"{where}: {section}"
     return from_mapping(cls, data, where)
+
+
+def system_factory(system_cls, config_cls, name: str):
+    """A registry factory: ``make(name, config=config_cls(...))`` or ``make(name, **fields)``
+    (fields mapped onto ``config_cls`` with errors naming the field)."""
+
+    def factory(config=None, **cfg):
+        if config is not None:
+            if cfg:
+                raise ValueError("pass either config= or keyword fields, not both")
+            return system_cls(config)
+        return system_cls(from_mapping(config_cls, cfg, f"make('{name}')"))
+
+    factory.__doc__ = f'make("{name}", config={config_cls.__name__}(...)) or make("{name}", **fields).'
+    return factory
+
+
+def load_system_config(config_cls: Type[T], path: str | Path, section: str = "system") -> T:
+    """``config_cls`` from a YAML file's ``section`` (the ``name`` key is ignored)."""
+    data = load_yaml(path)
+    if section not in data:
+        raise ConfigError(f"{path}: missing top-level section '{section}'")
+    sec = dict(data[section] or {})
+    sec.pop("name", None)
+    return from_mapping(config_cls, sec, f"{path}: {section}")

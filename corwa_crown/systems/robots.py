@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from .base import Box, ExogenousAgent, InterconnectedSystem, Neighbour
-from .configio import ConfigError, from_mapping, load_yaml
+from .configio import ConfigError, from_mapping, load_system_config, system_factory
 from .neighbourhood import (Neighbourhood, communicable_matrix, gather_slots, pairwise_distances,
                             top_k_neighbours)
 
@@ -509,20 +509,9 @@ class RobotTeamSystem(InterconnectedSystem):
 
 
 # -- construction ----------------------------------------------------------------
-def robots_factory(config: RobotTeamConfig | None = None, **cfg) -> RobotTeamSystem:
-    """make("robots", config=RobotTeamConfig(...)) or make("robots", **fields)."""
-    if config is not None:
-        if cfg:
-            raise ValueError("pass either config= or keyword fields, not both")
-        return RobotTeamSystem(config)
-    return RobotTeamSystem(from_mapping(RobotTeamConfig, cfg, "make('robots')"))
+robots_factory = system_factory(RobotTeamSystem, RobotTeamConfig, "robots")
 
 
 def load_robots_config(path: str, section: str = "system") -> RobotTeamConfig:
     """RobotTeamConfig from a YAML file's ``section`` (the ``name`` key is ignored)."""
-    data = load_yaml(path)
-    if section not in data:
-        raise ConfigError(f"{path}: missing top-level section '{section}'")
-    sec = dict(data[section] or {})
-    sec.pop("name", None)
-    return from_mapping(RobotTeamConfig, sec, f"{path}: {section}")
+    return load_system_config(RobotTeamConfig, path, section)
