@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from .base import Box, ExogenousAgent, InterconnectedSystem, Neighbour
-from .configio import ConfigError, from_mapping, load_system_config, system_factory
+from .configio import load_system_config, system_factory
 from .neighbourhood import (Neighbourhood, communicable_matrix, gather_slots, pairwise_distances,
                             top_k_neighbours)
 
