@@ -27,7 +27,8 @@ SHIPPED = ROOT / "vnnlib" / "corwa_platoon"
 SHIPPED_SEED = 0  # the README's command line; test_shipped_readme_states_seed checks it
 # the shipped folder is built from the two trained certificates it carries (tanh and ReLU nets)
 SHIPPED_ARGS = ["--cert", "vnnlib/corwa_platoon/certificates/tanh", "--cert", "vnnlib/corwa_platoon/certificates/relu",
-                "--timeout", "120", "--kinds", "lyapunov,barrier,barrier_init,barrier_unsafe,domain,init_level"]
+                "--timeout", "120", "--kinds", "lyapunov,barrier,barrier_init,barrier_unsafe,domain,init_level",
+                "--exclude", "relu_cert:barrier_3"]
 
 
 @pytest.fixture(autouse=True)
@@ -387,3 +388,12 @@ def test_abcrown_configs_use_known_keys(name, device):
     assert cfg["bab"]["branching"]["input_split"]["enhanced_branching_method"] in ("sb", "naive")
     assert cfg["general"]["csv_name"] == "instances.csv"
     assert cfg["general"]["root_path"].endswith("vnnlib/corwa_platoon")
+
+
+def test_exclude_leaves_out_named_conditions_and_says_so(tmp_path):
+    cfg = BenchmarkConfig(kinds=["init_level"], agents=[0, 1], verify=False, exclude=["relu_r0:init_level_2"])
+    insts = generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)
+    names = {i.condition for i in insts}
+    assert names == {"init_level_1"}
+    assert not (tmp_path / "onnx" / "relu_r0_init_level_2.onnx").exists()
+    assert "left out: `relu_r0:init_level_2`" in (tmp_path / "README.md").read_text()

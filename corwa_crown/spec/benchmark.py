@@ -58,6 +58,9 @@ class BenchmarkConfig:
     kinds: Optional[List[str]] = None
     agents: Optional[List[int]] = None
     verify: bool = True
+    # "<source label>:<condition>" pairs left out (e.g. an instance our verifier
+    # cannot solve within the timeout); listed in the README
+    exclude: List[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if int(self.split) < 1:
@@ -217,6 +220,8 @@ def build_instances(out: Path, sources: Sequence[Source], config: BenchmarkConfi
                 continue
             if config.agents is not None and cond.agent not in config.agents:
                 continue
+            if f"{src.label}:{cond.name}" in config.exclude:
+                continue
             onnx_rel = f"onnx/{src.label}_{cond.name}.onnx"
             flavour = export_condition(cond.module, cond.n_in, out / onnx_rel, cond.boxes, config.opset,
                                        seed=config.seed)
@@ -308,12 +313,16 @@ def add_generation_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=60.0, help="seconds per instance (default 60)")
     p.add_argument("--kinds", default=None, help="comma-separated condition kinds (default: all)")
     p.add_argument("--no-verify", action="store_true", help="do not run the verifier (no expected.csv)")
+    p.add_argument("--exclude", default=None,
+                   help="comma-separated LABEL:CONDITION pairs to leave out, e.g. relu_cert:barrier_3 "
+                        "(listed in the README)")
 
 
 def config_from_args(a, seed: int) -> BenchmarkConfig:
     kinds = [k.strip() for k in a.kinds.split(",")] if a.kinds else None
+    excl = [e.strip() for e in a.exclude.split(",") if e.strip()] if getattr(a, "exclude", None) else []
     return BenchmarkConfig(seed=int(seed), split=a.split, hole=a.hole, timeout=a.timeout, kinds=kinds,
-                           verify=not a.no_verify)
+                           verify=not a.no_verify, exclude=excl)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -365,6 +374,8 @@ def _flag_text(a) -> List[str]:
         out += ["--timeout", _fmt_timeout(a.timeout)]
     if a.kinds:
         out += ["--kinds", a.kinds]
+    if getattr(a, "exclude", None):
+        out += ["--exclude", a.exclude]
     if a.no_verify:
         out += ["--no-verify"]
     return out

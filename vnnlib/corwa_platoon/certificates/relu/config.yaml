@@ -53,7 +53,7 @@ nets:
   V_features: 8
   V_eps: 0.005
   V_quad_rank: 2
-  V_quad: square
+  V_quad: abs
   V_phi: abs
   h_net_scale: 0.1
   pi_bound: clamp

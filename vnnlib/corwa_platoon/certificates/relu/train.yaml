@@ -16,8 +16,8 @@ train:
   attack_restarts: 16
   attack_steps: 30
   verify_timeout: 10.0
-  final_timeout: 20.0
-  final_budget: 90.0
+  final_timeout: 60.0
+  final_budget: 120.0
   time_budget: 200.0
   cooperative: true
   freeze_certified: true
