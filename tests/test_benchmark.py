@@ -397,3 +397,34 @@ def test_exclude_leaves_out_named_conditions_and_says_so(tmp_path):
     assert names == {"init_level_1"}
     assert not (tmp_path / "onnx" / "relu_r0_init_level_2.onnx").exists()
     assert "left out: `relu_r0:init_level_2`" in (tmp_path / "README.md").read_text()
+
+
+class _ConstBranch(torch.nn.Module):
+    """An anchored net: f(x) - f(x*), where f(x*) is a constant subgraph."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.l1, self.l2 = torch.nn.Linear(2, 4), torch.nn.Linear(4, 1)
+        self.register_buffer("anchor", torch.tensor([[0.3, -0.7]]))
+
+    def f(self, x):
+        return self.l2(torch.relu(self.l1(x)))
+
+    def forward(self, x):
+        return self.f(x) - self.f(self.anchor)
+
+
+def test_standardize_folds_constant_subgraphs(tmp_path):
+    import onnx
+    torch.manual_seed(1)
+    m = _ConstBranch()
+    export_onnx(m, 2, tmp_path / "raw.onnx")
+    standardize_file(tmp_path / "raw.onnx", tmp_path / "std.onnx")
+    g = onnx.load(str(tmp_path / "std.onnx")).graph
+    consts = {t.name for t in g.initializer}
+    # no node computes from constants only (Marabou needs weights as initializers)
+    assert all(not all(x in consts for x in n.input if x) for n in g.node if n.op_type != "Constant")
+    x = np.random.default_rng(1).uniform(-2, 2, (300, 2))
+    with torch.no_grad():
+        ref = m(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+    assert np.max(np.abs(run_onnx(str(tmp_path / "std.onnx"), x) - ref)) < 1e-5

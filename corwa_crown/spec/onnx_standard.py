@@ -241,6 +241,34 @@ def _fuse_affine(g) -> None:
             producer[n.output[0]] = n
 
 
+def _fold_constants(model) -> None:
+    """Replace every node whose inputs are all constants by initializers holding
+    its outputs (in place).  Such subgraphs come from e.g. an anchored policy,
+    net(y) - net(y*), whose net(y*) branch is constant: Marabou 2.0's parser
+    expects a Gemm's weight operand to be an initializer and fails with a
+    KeyError on a computed one (measured on the trained ReLU certificate)."""
+    from onnx import TensorProto, helper, numpy_helper
+    from onnx.reference import ReferenceEvaluator
+
+    g = model.graph
+    consts = _const_values(g)
+    keep = []
+    for n in g.node:
+        ins = [x for x in n.input if x]
+        if n.op_type == "Constant" or not ins or not all(x in consts for x in ins):
+            keep.append(n)
+            continue
+        sub = helper.make_graph([n], "fold", [], [helper.make_tensor_value_info(o, TensorProto.FLOAT, None)
+                                                  for o in n.output],
+                                initializer=[numpy_helper.from_array(consts[x], x) for x in ins])
+        vals = ReferenceEvaluator(helper.make_model(sub, opset_imports=list(model.opset_import))).run(None, {})
+        for o, v in zip(n.output, vals):
+            consts[o] = np.asarray(v)
+            g.initializer.append(numpy_helper.from_array(np.asarray(v), o))
+    del g.node[:]
+    g.node.extend(keep)
+
+
 def _drop_dead_nodes(g) -> None:
     """Remove nodes (e.g. Constant nodes whose value was copied into a rewrite)
     whose outputs nothing reads; in place, keeping the order."""
@@ -335,6 +363,7 @@ def standardize(model):
     del g.node[:]
     g.node.extend(new_nodes)
     g.initializer.extend(new_inits)
+    _fold_constants(model)
     _linear_form(model, _const_values(g), _static_shapes(model))
     _fold_shifts(g)
     _fuse_affine(g)
