@@ -208,7 +208,9 @@ def table(reuse_rows, full_rows, origin: str = "") -> str:
         ftxt = "not run" if f is None else (f"timeout (cap {f['cap_s']:g} s)" if f["status"] == "timeout"
                                             else f"{f['status']} in {f['seconds']:.1f} s")
         both = f"{r['reuse_plus_source_s']:.1f}" if "reuse_plus_source_s" in r else "n/a"
-        lines.append(f"| {r['N']} | {r['reuse_s']:.4f} | {r['verdict']} | {both} | {ftxt} |")
+        # a synthetic source's "certified" only means the map and the matrix checks passed
+        verdict = r["verdict"] + (" (FAKE source: map + checks only)" if "FAKE" in origin else "")
+        lines.append(f"| {r['N']} | {r['reuse_s']:.4f} | {verdict} | {both} | {ftxt} |")
     if origin:
         lines.append(f"\nRedVer source: {origin}")
     return "\n".join(lines)
