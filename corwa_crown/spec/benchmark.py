@@ -140,8 +140,12 @@ def certificate_sources(cert_dir, seed: int) -> List[Source]:
     early = build_certificate_nets(cert.system, cfg)
     if cfg.prior.lyapunov:
         apply_lyapunov_prior(cert.system, early, cfg.prior.V_scale, cfg.prior.phi_scale)
-    return [Source(f"{act}_cert", "certified", cert.system, cert.nets, cfg.certificate,
-                   f"{act} nets of the certificate directory {Path(cert_dir).name} (trained)"),
+    q = cert.report.get("queries", [])
+    proven = sum(1 for r in q if r.get("verdict") == "unsat")
+    stage = "certified" if q and proven == len(q) else "trained"
+    return [Source(f"{act}_cert", stage, cert.system, cert.nets, cfg.certificate,
+                   f"{act} nets of the certificate directory {Path(cert_dir).name} (trained; its report: "
+                   f"{proven} of {len(q)} queries unsat)"),
             Source(f"{act}_r0", "round0", cert.system, early, cfg.certificate,
                    f"{act} nets of the same configuration before training (round 0), torch seed {int(seed)}")]
 
