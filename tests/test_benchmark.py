@@ -428,3 +428,9 @@ def test_standardize_folds_constant_subgraphs(tmp_path):
     with torch.no_grad():
         ref = m(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
     assert np.max(np.abs(run_onnx(str(tmp_path / "std.onnx"), x) - ref)) < 1e-5
+
+
+def test_exclude_of_unknown_condition_is_an_error(tmp_path):
+    cfg = BenchmarkConfig(kinds=["init_level"], agents=[0], verify=False, exclude=["relu_r0:no_such_query"])
+    with pytest.raises(ValueError, match="no_such_query"):
+        generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)

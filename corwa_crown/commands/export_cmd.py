@@ -52,6 +52,8 @@ def _run(args) -> int:
             cmd += f" --hole {args.hole!r}"
         if args.kinds:
             cmd += f" --kinds {args.kinds}"
+        if getattr(args, "exclude", None):
+            cmd += f" --exclude {args.exclude}"
         insts = generate(args.out, sources, cfg, command=cmd, log=lambda s: print(s, flush=True))
     except (OSError, ValueError, KeyError, OnnxError) as exc:
         print(f"corwa export: error: {exc}", file=sys.stderr)

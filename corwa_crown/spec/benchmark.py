@@ -217,6 +217,12 @@ def build_instances(out: Path, sources: Sequence[Source], config: BenchmarkConfi
 
     out = Path(out)
     insts: List[Instance] = []
+    known = {f"{src.label}:{c.name}" for src in sources
+             for c in build_conditions(src.system, src.nets, src.certificate)}
+    unknown = [e for e in config.exclude if e not in known]
+    if unknown:
+        raise ValueError(f"exclude: {unknown} name no condition of these sources (use LABEL:CONDITION, "
+                         f"labels {sorted({s.label for s in sources})}, e.g. {sorted(known)[0]})")
     for src in sources:
         conds = build_conditions(src.system, src.nets, src.certificate)
         for cond in conds:
@@ -353,7 +359,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     cmd = "python -m corwa_crown.spec.benchmark " + " ".join(
         [str(a.seed), "OUT"] + [t for d in (a.cert or []) for t in ("--cert", _cert_arg(d))] + _flag_text(a))
-    insts = generate(a.out, sources, cfg, command=cmd, log=lambda s: print(s, flush=True))
+    try:
+        insts = generate(a.out, sources, cfg, command=cmd, log=lambda s: print(s, flush=True))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(f"wrote {len(insts)} instances to {a.out}")
     return 0
 
