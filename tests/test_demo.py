@@ -56,3 +56,11 @@ def test_full_demo_certifies_every_condition(tmp_path):
                 c.module.float()
             assert torch.all(y32 > 0), c.name
             assert torch.all(y64 > 0), c.name
+
+
+def test_demo_robots_refuses_platoon_only_flags():
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "demo", "robots", "--noncoop", "--out", "unused"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--noncoop" in r.stderr

@@ -34,6 +34,13 @@ def _verdicts(obj) -> list:
 
 
 def _run_robots(args) -> int:
+    unused = [f for f, on in (("--config", getattr(args, "config", None)), ("--no-sim", getattr(args, "no_sim", False)),
+                              ("--noncoop", getattr(args, "noncoop", False))) if on]
+    if unused:
+        # the robot ablation has its own settings (tools/robots_ablation.py); refusing beats ignoring
+        print(f"corwa demo robots: error: {', '.join(unused)} only apply to the platoon demo "
+              f"(use tools/robots_ablation.py for robot settings)", file=sys.stderr)
+        return 2
     from ..robots_demo import run_robots_demo
     report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)))
     for key in ("markdown", "markdown_16_robots", "markdown_verdicts"):
