@@ -137,3 +137,28 @@ def test_goal_factor_scales_goal_level_frozen_and_live():
     assert check_levels(fr["Lambda"], fr["delta"], fr["b"], c_hat=fr["c"])["ok"]
     with pytest.raises(ValueError, match="goal_factor"):
         CertificateConfig(goal_factor=0.5)
+
+
+def test_per_agent_goal_factor_scales_each_level_and_checks_length():
+    sys = make("platoon")
+    torch.manual_seed(2)
+    nets = build_platoon_nets(sys)
+    base = build_conditions(sys, nets, CertificateConfig())[0].module.coeffs.get()
+    gf = [3.0, 1.7, 1.0]
+    fr = build_conditions(sys, nets, CertificateConfig(goal_factor=gf))[0].module.coeffs.get()
+    assert np.allclose(fr["c"], np.array(gf) * base["c"])
+    lv = build_conditions(sys, nets, CertificateConfig(goal_factor=gf), live=True)[0].module.coeffs.get()
+    assert np.allclose(lv["c"].detach().numpy(), fr["c"], rtol=1e-5)
+    assert check_levels(fr["Lambda"], fr["delta"], fr["b"], c_hat=fr["c"])["ok"]
+    with pytest.raises(ValueError, match="2 entries, the system has 3"):
+        build_conditions(sys, nets, CertificateConfig(goal_factor=[2.0, 1.0]))
+    with pytest.raises(ValueError, match="goal_factor"):
+        CertificateConfig(goal_factor=[2.0, 0.9, 1.0])
+
+
+def test_yaml_goal_factor_accepts_number_or_list(tmp_path):
+    from corwa_crown.systems.configio import ConfigError, from_mapping
+    assert from_mapping(CertificateConfig, {"goal_factor": [2, 1.5, 1]}).goal_factor == [2.0, 1.5, 1.0]
+    assert from_mapping(CertificateConfig, {"goal_factor": 2}).goal_factor == 2.0
+    with pytest.raises(ConfigError, match="goal_factor"):
+        from_mapping(CertificateConfig, {"goal_factor": "big"})

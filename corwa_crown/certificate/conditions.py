@@ -31,7 +31,7 @@ forward, so training can differentiate through Λ, Υ, δ).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Dict, List, Optional, Sequence
+from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -80,15 +80,19 @@ class CertificateConfig:
     levels: str = "beta"        # "beta": b = beta c; "init": certificate.levels (b from X_I and S3)
     init_factor: float = 1.05   # "init": b_i >= init_factor * max V_i on a lattice of X_I
     init_grid: int = 33         # "init": lattice points per dimension
-    goal_factor: float = 1.0    # goal level c_hat = goal_factor * c (>= c is all the theorem needs); > 1 keeps
-                                # each follower's level deep inside its goal box, leaving room down the chain
+    # goal level c_hat = goal_factor * c (>= c is all the theorem needs); > 1 keeps a
+    # follower's level deep inside its goal box.  A list gives one factor per agent:
+    # an upstream V_j that is large wherever agent j is far from its goal is what
+    # pays for the coupling term of its successor (docs/training.md).
+    goal_factor: Union[float, List[float]] = 1.0
     margins: Margins = field(default_factory=Margins)
     kinds: List[str] = field(default_factory=lambda: list(KINDS))
 
     def __post_init__(self) -> None:
         if self.beta < 1.0:
             raise ValueError(f"beta must be >= 1 (Λ b + δ <= 0), got {self.beta}")
-        if self.goal_factor < 1.0:
+        gf = self.goal_factor if isinstance(self.goal_factor, (list, tuple)) else [self.goal_factor]
+        if not gf or min(gf) < 1.0:
             raise ValueError(f"goal_factor must be >= 1 (c_hat >= c), got {self.goal_factor}")
         if self.levels not in ("beta", "init"):
             raise ValueError(f"levels must be 'beta' or 'init', got {self.levels!r}")
@@ -97,6 +101,15 @@ class CertificateConfig:
         bad = [k for k in self.kinds if k not in KINDS]
         if bad:
             raise ValueError(f"unknown condition kinds {bad}; allowed {list(KINDS)}")
+
+    def goal_factors(self, q: int) -> np.ndarray:
+        """(q,) factors c_hat_i / c_i; a list must have one entry per agent."""
+        if isinstance(self.goal_factor, (list, tuple)):
+            if len(self.goal_factor) != q:
+                raise ValueError(f"certificate.goal_factor has {len(self.goal_factor)} entries, "
+                                 f"the system has {q} agents")
+            return np.asarray(self.goal_factor, dtype=np.float64)
+        return np.full(q, float(self.goal_factor))
 
 
 # -- coefficient sources ------------------------------------------------------------
@@ -131,9 +144,9 @@ class LiveCoefficients:
     (differentiable), or with ``level_rule`` (nets -> b numpy) a constant b from
     the current nets (the "init" rule; no gradient through b)."""
 
-    def __init__(self, nets: CertificateNets, beta: float, level_rule=None, goal_factor: float = 1.0) -> None:
+    def __init__(self, nets: CertificateNets, beta: float, level_rule=None, goal_factor=1.0) -> None:
         self.nets, self.beta, self.level_rule = nets, float(beta), level_rule
-        self.goal_factor = float(goal_factor)
+        self.goal_factor = np.broadcast_to(np.asarray(goal_factor, dtype=np.float64), (nets.q,)).copy()
         self._b_key, self._b = None, None
 
     def get(self) -> Dict[str, torch.Tensor]:
@@ -149,7 +162,8 @@ class LiveCoefficients:
             if key != self._b_key:
                 self._b_key, self._b = key, self.level_rule(self.nets)
             b = torch.as_tensor(self._b, dtype=c.dtype)
-        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": b, "c": self.goal_factor * c}
+        gf = torch.as_tensor(self.goal_factor, dtype=c.dtype)
+        return {"Lambda": L, "Upsilon": self.nets.Upsilon.matrix(), "delta": d, "b": b, "c": gf * c}
 
     @staticmethod
     def scalar(v):
@@ -396,12 +410,13 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
     if live:
         if b is not None or c is not None:
             raise ValueError("live coefficients use the config's level rule; pass b / c only with live=False")
-        coeffs = LiveCoefficients(nets, cfg.beta, level_rule(system, cfg), cfg.goal_factor)
+        coeffs = LiveCoefficients(nets, cfg.beta, level_rule(system, cfg), cfg.goal_factors(system.q))
     else:
         if b is None and cfg.levels == "init":
             b = level_rule(system, cfg)(nets)
-        if c is None and cfg.goal_factor != 1.0:
-            c = cfg.goal_factor * goal_levels(nets.Lambda.numpy(), nets.delta.numpy())
+        gf = cfg.goal_factors(system.q)
+        if c is None and np.any(gf != 1.0):
+            c = gf * goal_levels(nets.Lambda.numpy(), nets.delta.numpy())
         coeffs = freeze_coefficients(nets, cfg.beta, b, c)
     m, g = cfg.margins, cfg.guard
     out: List[Condition] = []

@@ -136,8 +136,9 @@ def source_from_nets(system: InterconnectedSystem, nets, verdicts: Dict[str, str
     cert = cert or CertificateConfig()
     if b is None and cert.levels == "init":
         b = level_rule(system, cert)(nets)
-    if c_hat is None and cert.goal_factor != 1.0:
-        c_hat = cert.goal_factor * np.linalg.solve(-nets.Lambda.numpy(), nets.delta.numpy())
+    gf = cert.goal_factors(system.q)
+    if c_hat is None and np.any(gf != 1.0):
+        c_hat = gf * np.linalg.solve(-nets.Lambda.numpy(), nets.delta.numpy())
     co = freeze_coefficients(nets, cert.beta, b, c_hat).get()
     return SourceCertificate(system, co["Lambda"], co["Upsilon"], co["delta"], co["b"], co["c"], dict(verdicts),
                              [agent_net_key(nets, i) for i in range(system.q)], nets=nets,

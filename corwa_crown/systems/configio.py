@@ -33,7 +33,15 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         if value is None and type(None) in args:
             return None
         non_none = [a for a in args if a is not type(None)]
-        return _convert(non_none[0], value, where)
+        # a number or a list (e.g. one factor for all agents or one per agent): the
+        # first alternative that accepts the value wins; the last error is reported
+        for k, alt in enumerate(non_none):
+            try:
+                return _convert(alt, value, where)
+            except ValueError:
+                if k == len(non_none) - 1:
+                    raise
+        return value
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
