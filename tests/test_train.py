@@ -266,3 +266,14 @@ def test_config_fingerprint_ignores_budgets_only():
     assert config_fingerprint(a) == config_fingerprint(dc.replace(a, train=dc.replace(a.train, time_budget=999.0)))
     b = dc.replace(a, nets=dc.replace(a.nets, V_phi="square"))
     assert config_fingerprint(a) != config_fingerprint(b)
+
+
+def test_train_policy_false_keeps_the_policy_and_trains_the_rest():
+    system = small_system(1)
+    cert = CertificateConfig(kinds=["lyapunov", "barrier"])
+    nets = build_platoon_nets(system)
+    pi0 = {k: v.clone() for k, v in nets.pi.state_dict().items()}
+    V0 = {k: v.clone() for k, v in nets.V.state_dict().items()}
+    Cegis(system, nets, cert, tiny_cfg(train_policy=False, epochs=2, lr=1e-2)).run()
+    assert all(torch.equal(v, pi0[k]) for k, v in nets.pi.state_dict().items())
+    assert any(not torch.equal(v, V0[k]) for k, v in nets.V.state_dict().items())

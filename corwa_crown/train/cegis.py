@@ -129,6 +129,10 @@ class Cegis:
         self.data = ConditionData(self.live, cfg.n_samples, cfg.val_fraction, cfg.seed)
         self.buffer = CounterexampleBuffer(cfg.cex_variants, cfg.cex_sigma, cfg.buffer_cap, cfg.seed + 1)
         self.freezer = AgentFreezer(nets)
+        if not cfg.train_policy:
+            # certify a given controller: only V, h and the couplings are trained
+            for p in nets.pi.parameters():
+                p.requires_grad_(False)
         self.params = [p for p in nets.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
         self.round = 0

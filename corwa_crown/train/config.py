@@ -99,6 +99,7 @@ class TrainConfig:
     final_budget: float = 900.0      # total seconds of the last verification pass
     time_budget: float = 3600.0
     cooperative: bool = True
+    train_policy: bool = True        # False: pi_i keep their initial weights (the nominal law when pi_net_scale = 0)
     freeze_certified: bool = True
     early_stop: bool = True          # leave the epoch loop once no sample violates any margin
     lazy_verify: bool = True         # run the verifier only for agents that survive the attacks
