@@ -270,3 +270,18 @@ def test_extended_ttc_exposure():
     m = compute_metrics(s1, _result(s1, s[:, None], v[:, None], np.full(5, 15.0)), ttc_threshold_s=2.5)
     assert m["tet_s"] == pytest.approx(2 * s1.dt)                       # TTC 2 and 1 are <= 2.5
     assert m["tit_s2"] == pytest.approx(s1.dt * ((2.5 - 2.0) + (2.5 - 1.0)))
+
+
+def test_shipped_trained_controller_1000_runs_safe_and_settle_under_configured_leader():
+    """The learned policies of the shipped (trained, not fully certified) tanh
+    certificate: 1000 random initial states in X_I, 2000 steps, the leader as
+    configured (constant).  Under the random leader profile the same policies
+    settle only part of the runs (docs/training.md), which this test does not hide:
+    it states the configured-leader result only."""
+    from pathlib import Path
+    from corwa_crown.certify import load_certificate
+    d = Path(__file__).resolve().parents[1] / "vnnlib" / "corwa_platoon" / "certificates" / "tanh"
+    cert = load_certificate(d)
+    mc = monte_carlo_check(cert.system, nets_controller(cert.system, cert.nets), n_runs=1000, n_steps=2000, seed=0)
+    assert mc["unsafe_runs"] == 0 and mc["min_spacing_m"] > cert.system.cfg.s_min
+    assert mc["goal_reached_runs"] == 1000 and mc["stayed_in_operating_box_runs"] == 1000
