@@ -35,15 +35,20 @@ METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "f
            "final_formation_error", "leader_final_distance")
 
 PROVEN = (
-    "Barrier queries (barrier_n0..n2, barrier_unsafe, barrier_safe), when all unsat: every robot that starts "
-    "in S_0 never enters an obstacle's bounding square and never leaves X_in, for any team size and any "
-    "neighbourhood (k = 0..M-1 present neighbours, slots as free boxes within the sensing radius), on the "
-    "exact Euler plant (no surrogate; e^h = 0). With agnostic barrier queries the proof holds for every "
-    "learned twist term in the twist box, i.e. for all encoders at once. Lyapunov queries (lyap_*), when all "
-    "unsat: while a robot is in the arrival box P_L with V(e) <= b and every present neighbour at L-inf "
-    "distance >= lyap_min_sep, V(e+) <= (1 - T a_V) V(e) + T delta, {V <= b} stays inside E_L and "
-    "{V <= delta/a_V} inside the goal box of e. NOT proven: reaching P_L, anything outside P_L, inter-robot "
-    "collision avoidance. A sat/timeout/unknown query proves nothing.")
+    "Barrier queries (barrier_decrease, barrier_hmax, barrier_unsafe, barrier_safe), when all unsat: every robot "
+    "that starts in S_0 never enters an obstacle's bounding square and never leaves X_in, for any team size and "
+    "any neighbourhood (one policy-agnostic decrease query covers k = 0..M-1 present neighbours: the learned term "
+    "is a free input in the twist box, the coupling mu_c sum_j h_j is bounded by k H with H >= h proven by "
+    "barrier_hmax), on the exact Euler plant (no surrogate; e^h = 0). Lyapunov queries (lyap_*), when all unsat: "
+    "while a robot is in its arrival box (leader: P_L; follower i: P_i, chosen so that the leader is then in the "
+    "push-free gate region Q) with V(e) <= b and every present neighbour at L-inf distance >= lyap_min_sep, "
+    "V(e+) <= (1 - T a_V) V(e) + T delta, {V <= b} stays inside E_L and {V <= delta/a_V} inside the goal box of e. "
+    "Inside Q the policy is the fixed formation prior (the learned encoder term is gated off there and the "
+    "neighbour push is off at that separation), so the Lyapunov verdicts do not depend on the encoder; the "
+    "queries are posed over (e, d) / (e, d - v0) only, which is exact on their boxes. NOT proven: reaching P_L, "
+    "anything outside P_L, inter-robot collision avoidance (the neighbour push keeps robots apart in simulation "
+    "only). A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
+    "(same function and boxes, by fingerprint) verified earlier in the same run.")
 
 
 def sixteen_robot_config(base: RobotTeamConfig) -> RobotTeamConfig:
@@ -145,7 +150,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  noncoop: bool = True, steps: Optional[int] = None, rounds: Optional[int] = None,
                  query_timeout: Optional[float] = None, budget_per_variant: Optional[float] = None,
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
-                 show_progress: bool = True) -> dict:
+                 show_progress: bool = True, barrier_timeout: Optional[float] = None) -> dict:
     """Train, verify, simulate, plot; write report.json under out_dir and return it."""
     from tqdm import tqdm
     torch.set_num_threads(1)
@@ -155,8 +160,9 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     system = RobotTeamSystem()
     steps = steps if steps is not None else (150 if quick else 800)
     rounds = rounds if rounds is not None else (1 if quick else 2)
-    qt = query_timeout if query_timeout is not None else (1.5 if quick else 15.0)
-    budget = budget_per_variant if budget_per_variant is not None else (40.0 if quick else 210.0)
+    qt = query_timeout if query_timeout is not None else (1.5 if quick else 30.0)
+    bt = barrier_timeout if barrier_timeout is not None else (qt if quick else 150.0)
+    budget = budget_per_variant if budget_per_variant is not None else (40.0 if quick else 300.0)
     T_sim = sim_steps if sim_steps is not None else (1200 if quick else 2400)
     x0 = system.initial_states(n_seeds, torch.Generator().manual_seed(0)) if n_seeds > 1 else None
     if n_seeds > 1:  # seed s draws initial state s (seed 0: the nominal start)
@@ -167,14 +173,15 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     rollouts = {}
     certs: Dict[str, RobotCertificate] = {}
     variants = _variants(encoders, noncoop)
+    cache: dict = {}   # verdicts of identical queries (same function, same boxes) are shared between variants
     bar = tqdm(variants, desc="robots ablation", disable=not show_progress)
     for v in bar:
         bar.set_postfix_str(v["name"])
         cc = RobotCertConfig() if not v["blind"] else dataclasses.replace(RobotCertConfig(), mu_c=0.0)
         cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
-                               query_timeout_s=qt, time_budget_s=budget, cert=cc,
+                               query_timeout_s=qt, barrier_timeout_s=bt, time_budget_s=budget, cert=cc,
                                imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100)
-        res = run_robots_cegis(system, cfg)
+        res = run_robots_cegis(system, cfg, cache=cache)
         cegis[v["name"]] = res.to_dict()
         certs[v["name"]] = res.cert
         pols = res.cert.policies()
@@ -202,7 +209,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         big["apf"] = _summ(robot_metrics(s16, r16))
     report = {
         "quick": bool(quick), "n_seeds": n_seeds, "sim_steps": T_sim, "dt": system.dt,
-        "train": {"steps_per_round": steps, "rounds": rounds, "query_timeout_s": qt,
+        "train": {"steps_per_round": steps, "rounds": rounds, "query_timeout_s": qt, "barrier_timeout_s": bt,
                   "budget_per_variant_s": budget, "train_seed": train_seed},
         "cert_config": dataclasses.asdict(RobotCertConfig()),
         "table": rows, "table_16_robots": big, "verification": cegis,

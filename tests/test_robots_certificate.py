@@ -12,6 +12,7 @@ from corwa_crown import verify
 from corwa_crown.certificate.robots_queries import (RobotCertConfig, RobotCertificate, RobotGeometry,
                                                     build_queries, direct_formula, initial_positions_safe,
                                                     push_numpy)
+from corwa_crown.systems.base import Box
 from corwa_crown.systems.robots import RobotTeamSystem
 from corwa_crown.systems.robots_nominal import policies_controller
 from corwa_crown.train.robots_cegis import RobotCegisConfig, run_robots_cegis, verify_queries
@@ -40,13 +41,71 @@ def test_every_query_module_matches_its_formula(system, encoder, agnostic):
 
 def test_query_inventory(system):
     cert = RobotCertificate(system, RobotCertConfig())
-    names = [q.name for q in build_queries(cert)]
+    qs = build_queries(cert, agnostic_barrier=True)
+    names = [q.name for q in qs]
     K = system.n_slots
+    assert "barrier_decrease" in names and "barrier_hmax" in names   # one agnostic query covers k = 0..K
     for k in range(K + 1):
-        assert {f"barrier_n{k}", f"lyap_leader_n{k}", f"lyap_follower_n{k}"} <= set(names)
+        assert f"lyap_leader_n{k}" in names
+        assert {f"lyap_follower{i}_n{k}" for i in range(1, system.q)} <= set(names)
     assert {"barrier_unsafe", "barrier_safe", "lyap_level", "lyap_goal"} <= set(names)
-    q = next(q for q in build_queries(cert) if q.name == "lyap_follower_n2")
-    assert len(q.boxes) == 16 and q.n_in == 12   # 4 ring boxes per present slot
+    # default constants: every Lyapunov query is posed over (e, d) / (e, d - v0) only
+    for q in qs:
+        if q.kind in ("lyap_leader", "lyap_follower"):
+            assert q.module.reduced and q.n_in == 4 and len(q.boxes) == 1, q.name
+    # the followers' queries assume the leader in the push-free region: check that region
+    from corwa_crown.certificate.robots_queries import follower_regions
+    c = cert.cfg
+    for i, P, v0 in follower_regions(cert):
+        o = np.asarray(system.cfg.formation_offsets[i - 1])
+        lead = Box(P.lo - o - c.e_box, P.hi - o + c.e_box)
+        assert cert.geom.push_free(lead, c.push_band) and cert.geom.push_free(P, c.push_band)
+        assert v0 == pytest.approx(c.leader_scale * c.v_box + K * system.cfg.interaction_gain)
+        assert P.contains(system.equilibrium(i)[None, :2]).all()
+    # non-agnostic barrier: one query per neighbour count, full neighbourhood inputs
+    names2 = [q.name for q in build_queries(cert, kinds=["barrier"], agnostic_barrier=False)]
+    assert names2 == [f"barrier_n{k}" for k in range(K + 1)]
+
+
+def test_reduced_lyapunov_queries_equal_the_full_twist(system):
+    """On a reduced query's boxes, the full policy (encoder, gate, neighbour push, obstacle push,
+    at random p in P and neighbours in the ring) gives the same output as the reduced module."""
+    from corwa_crown.certificate.robots_queries import full_lyapunov_inputs
+    for enc in ("mlp", "gnn"):
+        cert = RobotCertificate(system, RobotCertConfig(), encoder=enc, seed=3)
+        with torch.no_grad():   # make the encoder term large: it must still not matter
+            for prm in cert.core.enc.parameters():
+                prm.mul_(3.0)
+        g = torch.Generator().manual_seed(1)
+        for q in build_queries(cert, kinds=["lyap_leader", "lyap_follower"]):
+            z = q.sample(2000, g).double()
+            full = full_lyapunov_inputs(q, z, g)
+            m = q.module
+            # the full formula at the full inputs (direct_formula evaluates exactly this)
+            with torch.no_grad():
+                a = m(z.float()).double()
+                b = direct_formula(q, z)
+            np.testing.assert_allclose(a.numpy(), b.numpy(), atol=2e-5, err_msg=q.name)
+            assert full.shape[1] == 4 + 2 * q.k + 2 + (2 if q.kind == "lyap_follower" else 0)
+
+
+def test_agent_push_separates_and_vanishes(system):
+    from corwa_crown.certificate.robots_queries import AgentPush, agent_push_numpy
+    c = RobotCertConfig()
+    ap = AgentPush(c.agent_gain, c.agent_band, c.agent_slope)
+    rng = np.random.default_rng(0)
+    r = rng.uniform(-1.0, 1.0, size=(5000, 2))
+    with torch.no_grad():
+        v = ap([torch.tensor(r)]).numpy()
+    np.testing.assert_allclose(v, agent_push_numpy(c, [r]), atol=1e-12)
+    assert np.all(v * r <= 1e-12)                                   # never towards the neighbour
+    far = np.abs(r).max(axis=1) >= c.agent_band
+    assert np.all(v[far] == 0.0)
+    with torch.no_grad():
+        assert float(ap([torch.zeros(3, 2)]).abs().max()) == 0.0     # padded slot: r = 0
+    # close neighbours: the push saturates the learned term (|push| >= 2 v_box on the near axis)
+    near = (np.abs(r).max(axis=1) < c.agent_band - 0.25) & (np.abs(r).max(axis=1) > 0.1)
+    assert np.all(np.abs(v[near]).max(axis=1) >= 2 * c.v_box - 1e-9)
 
 
 def test_policy_plant_identity_and_no_saturation(system):
@@ -68,8 +127,11 @@ def test_policy_plant_identity_and_no_saturation(system):
     err = xn[..., :2] - (x[..., :2] + system.dt * (tw[..., :2] + f[..., :2]))
     assert float(err.abs().max()) < 1e-12
     c = cert.cfg
-    assert float(tw[:, 0, :2].abs().max()) <= c.leader_scale * c.v_box + 1e-9
-    assert float(tw[:, 1:, :2].abs().max()) <= c.v_box + 1e-9
+    assert float(tw[..., :2].abs().max()) <= c.v_box + 1e-9
+    # the leader is slow (leader_scale v_box) wherever no obstacle / wall push acts
+    free = np.array([cert.geom.push_free(Box(p, p), c.push_band) for p in x[:, 0, :2].numpy()])
+    assert free.sum() > 10
+    assert float(tw[free, 0, :2].abs().max()) <= c.leader_scale * c.v_box + 1e-9
     # the interaction drift lies in the box the queries use
     K = system.n_slots
     assert float(f[..., :2].abs().max()) <= K * system.cfg.interaction_gain
@@ -110,8 +172,10 @@ def _dense_ok(q, n=100_000, seed=0):
 
 def test_unsat_verdicts_survive_dense_sampling(system):
     cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets", seed=0)
-    qs = build_queries(cert, kinds=["barrier_unsafe", "barrier_safe", "lyap_level", "lyap_goal"])
-    res = verify_queries(qs, timeout=15.0)
+    qs = build_queries(cert, kinds=["barrier_unsafe", "barrier_safe", "barrier_hmax", "lyap_level", "lyap_goal",
+                                    "lyap_leader", "lyap_follower"])
+    qs = [q for q in qs if q.kind not in ("lyap_leader", "lyap_follower") or q.k == system.n_slots]
+    res = verify_queries(qs, timeout=15.0, cache={})
     n_unsat = 0
     for q, r in zip(qs, res):
         assert r.verdict != "error", r.message
@@ -122,6 +186,30 @@ def test_unsat_verdicts_survive_dense_sampling(system):
             with torch.no_grad():
                 assert float(q.module(torch.tensor([r.counterexample], dtype=torch.float32)).min()) <= 1e-6
     assert n_unsat >= 2   # barrier_unsafe / barrier_safe hold for the fixed h prior
+    lyap = [r for q, r in zip(qs, res) if q.kind in ("lyap_leader", "lyap_follower")]
+    assert lyap and all(r.verdict == "unsat" for r in lyap), [(r.name, r.verdict) for r in lyap]
+
+
+def test_fingerprint_cache_shares_only_identical_queries(system):
+    from corwa_crown.train.robots_cegis import query_fingerprint
+    a = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=0)
+    b = RobotCertificate(system, RobotCertConfig(), encoder="gnn", seed=0)
+    fa = {q.name: query_fingerprint(q) for q in build_queries(a, agnostic_barrier=True)}
+    fb = {q.name: query_fingerprint(q) for q in build_queries(b, agnostic_barrier=True)}
+    # encoder-free queries (agnostic barrier, h-only, reduced Lyapunov with the same V) coincide
+    for n in ("barrier_decrease", "barrier_unsafe", "lyap_follower1_n2", "lyap_leader_n1"):
+        assert fa[n] == fb[n], n
+    assert fa["lyap_follower1_n2"] == fa["lyap_follower2_n2"]   # same function and boxes
+    with torch.no_grad():
+        b.V.R.weight.mul_(1.01)
+        b.h.net.body[-1].bias.fill_(0.01)
+    fb2 = {q.name: query_fingerprint(q) for q in build_queries(b, agnostic_barrier=True)}
+    assert fb2["lyap_follower1_n2"] != fa["lyap_follower1_n2"]
+    assert fb2["barrier_decrease"] != fa["barrier_decrease"]
+    # a query that evaluates the encoder never matches another encoder's
+    qa = build_queries(a, kinds=["barrier"], agnostic_barrier=False)[1]
+    qb = build_queries(b, kinds=["barrier"], agnostic_barrier=False)[1]
+    assert query_fingerprint(qa) != query_fingerprint(qb)
 
 
 def test_known_violated_queries_are_never_unsat(system):
@@ -151,7 +239,7 @@ def test_cegis_smoke_result_fields(system):
     cfg = RobotCegisConfig(encoder="mlp", steps=5, rounds=1, query_timeout_s=0.5, time_budget_s=20.0,
                            imitation_runs=1, imitation_stride=50, pgd_every=0)
     res = run_robots_cegis(system, cfg)
-    assert len(res.queries) == len(build_queries(res.cert))
+    assert len(res.queries) == len(build_queries(res.cert, agnostic_barrier=cfg.agnostic_barrier))
     for q in res.queries:
         assert q.verdict in ("unsat", "sat", "timeout", "unknown", "error")
         assert 0.0 <= q.certified_fraction <= 1.0 and q.seconds >= 0.0

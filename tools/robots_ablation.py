@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="optimiser steps per CEGIS round")
     ap.add_argument("--rounds", type=int, default=None, help="CEGIS rounds")
     ap.add_argument("--timeout", type=float, default=None, help="per-query verifier timeout [s]")
+    ap.add_argument("--barrier-timeout", type=float, default=None, help="timeout of the barrier decrease query [s]")
     ap.add_argument("--budget", type=float, default=None, help="CEGIS wall-clock budget per variant [s]")
     ap.add_argument("--sim-steps", type=int, default=None, help="simulation steps (dt = 0.05 s)")
     ap.add_argument("--no-progress", action="store_true")
@@ -40,7 +41,7 @@ def main(argv=None) -> int:
     rep = run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
                        noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
-                       show_progress=not a.no_progress)
+                       show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout)
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])

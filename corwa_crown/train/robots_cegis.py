@@ -43,7 +43,11 @@ class RobotCegisConfig:
     train_h: also train h's residual net (off by default: h = its fixed prior);
     time_budget_s: wall-clock budget of the whole run (training stops, remaining
     queries are reported 'timeout' with 0 s when it is spent); query_timeout_s:
-    per-query verifier timeout; probe_samples: verifier falsification samples per box."""
+    per-query verifier timeout (barrier_timeout_s: for the barrier decrease queries,
+    default the same); probe_samples: verifier falsification samples per box;
+    train_V: also train V (off by default: inside the gate region Q, where every
+    Lyapunov query lives, the policy is the fixed formation prior, and V starts as the
+    quadratic the Lyapunov constants are sized for)."""
 
     encoder: str = "deepsets"
     hidden: List[int] = field(default_factory=lambda: [32, 32])
@@ -67,6 +71,8 @@ class RobotCegisConfig:
     h_net_scale: float = 0.0
     train_h: bool = False
     agnostic_barrier: bool = True
+    train_V: bool = False
+    barrier_timeout_s: Optional[float] = None
     cert: RobotCertConfig = field(default_factory=RobotCertConfig)
 
 
@@ -115,18 +121,54 @@ class RobotCegisResult:
 
 
 def imitation_data(system: RobotTeamSystem, cfg: RobotCegisConfig):
-    """(features (N, 4 + 3K), target twists (N, 2)) for all robots on APF-visited states."""
+    """(features (N, 4 + 3K), target twists (N, 2), role scales (N, 1)) for all robots on
+    APF-visited states; targets are clipped to what the role can command in free space
+    (s v_box per component)."""
     nom = dataclasses.replace(system.cfg.nominal, k_form=cfg.k_form, k_target=cfg.k_form, compensate_drift=False)
     teacher = RobotTeamSystem(dataclasses.replace(system.cfg, nominal=nom))
     xs = visited_states(system, None, n_runs=cfg.imitation_runs, stride=cfg.imitation_stride, seed=cfg.seed)
     ws = system.observations(xs)
-    feats, targets = [], []
+    feats, targets, scales = [], [], []
     for i in range(system.q):
         y = torch.cat([xs[:, i], ws[i]], dim=1)
         feats.append(robot_features(system, i, y, cfg.cert, blind=cfg.blind))
         v = apf_velocity(teacher, i, xs[:, i], ws[i])[:, :2]
-        targets.append(torch.clamp(v, -cfg.cert.v_box, cfg.cert.v_box))
-    return torch.cat(feats).float(), torch.cat(targets).float()
+        s = cfg.cert.leader_scale if i == 0 else 1.0
+        targets.append(torch.clamp(v, -s * cfg.cert.v_box, s * cfg.cert.v_box))
+        scales.append(torch.full((v.shape[0], 1), s))
+    return torch.cat(feats).float(), torch.cat(targets).float(), torch.cat(scales).float()
+
+
+def query_fingerprint(q: RobotQuery) -> str:
+    """A digest of everything q's output depends on: module class and flags, constants,
+    the system config, input boxes and the module's parameters and buffers (the policy
+    encoder's weights are left out only for modules that never evaluate it).  Two queries
+    with the same digest are the same function on the same boxes, so one verdict serves both."""
+    import hashlib
+    m = q.module
+    skip_enc = bool(getattr(m, "policy_free", False) or getattr(m, "reduced", False))
+    skip_h = bool(getattr(m, "reduced", False)) or q.kind in ("lyap_level", "lyap_goal")
+    hsh = hashlib.sha256()
+    reduced = bool(getattr(m, "reduced", False))
+    flags = {k: getattr(m, k, None) for k in ("agnostic", "leader", "reduced", "use_enc", "use_agent", "blind",
+                                              "h_max", "level", "k", "K", "T")}
+    if not reduced:
+        flags["p_ref"] = getattr(m, "p_ref", None)
+    c = m.cfg
+    # a reduced Lyapunov query reads only these constants (and V, which is hashed below)
+    consts = repr(tuple(getattr(c, k) for k in ("a_V", "delta", "e_V", "b", "v_box", "k_prior", "leader_scale",
+                                                 "e_box"))) if reduced else repr(c)
+    hsh.update(repr((type(m).__name__, q.kind, q.k, flags, consts,
+                     repr(m.core.push.geom.squares), repr(m.core.push.geom.X), repr(m.core.push.geom.X_in))).encode())
+    for lo, hi in q.boxes:
+        hsh.update(np.asarray(lo, np.float64).tobytes())
+        hsh.update(np.asarray(hi, np.float64).tobytes())
+    for name, t in sorted(m.state_dict().items()):
+        if (skip_enc and name.startswith("core.enc.")) or (skip_h and name.startswith("h.")):
+            continue
+        hsh.update(name.encode())
+        hsh.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return hsh.hexdigest()
 
 
 def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
@@ -152,30 +194,62 @@ def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
 
 
 def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples: int = 1 << 13,
-                   deadline: Optional[float] = None) -> List[QueryResult]:
+                   deadline: Optional[float] = None, cache: Optional[dict] = None,
+                   barrier_timeout: Optional[float] = None) -> List[QueryResult]:
     """Verify each query (verdict, seconds, certified fraction); past ``deadline``
-    (time.monotonic()) the remaining queries are reported 'timeout' without a run."""
-    vcfg = VerifyConfig(bab=BabConfig(method="crown+ibp", attack_every=8, attack_samples=2048),
-                        probe_samples=int(probe_samples))
+    (time.monotonic()) the remaining queries are reported 'timeout' without a run.
+
+    cache: {fingerprint: (result, timeout used)}; a query whose :func:`query_fingerprint` is
+    in it gets that result (message says so, seconds are those of the run that produced it)
+    if it was unsat / sat, or a timeout / unknown under at least the timeout it would get now."""
+    # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
+    vcfgs = {m: VerifyConfig(bab=BabConfig(method=m, batch_size=2048, attack_every=8, attack_samples=2048),
+                             probe_samples=int(probe_samples)) for m in ("crown", "crown+ibp")}
     out = []
     for q in queries:
+        key = query_fingerprint(q) if cache is not None else None
+        tq = barrier_timeout if (barrier_timeout is not None and q.kind == "barrier") else timeout
+        if key is not None and key in cache:
+            r0, t0 = cache[key]
+            if r0.verdict in ("unsat", "sat") or t0 >= tq:
+                out.append(dataclasses.replace(r0, name=q.name, message=(r0.message + "; " if r0.message else "")
+                                               + "reused: identical query verified earlier"))
+                continue
         if deadline is not None and time.monotonic() >= deadline:
             out.append(QueryResult(q.name, q.kind, q.k, "timeout", 0.0, 0.0, "budget spent before this query"))
             continue
-        t = min(timeout, max(0.5, deadline - time.monotonic())) if deadline is not None else timeout
+        t = min(tq, max(0.5, deadline - time.monotonic())) if deadline is not None else tq
         try:
-            r = verify(q.module, q.spec(), timeout=t, config=vcfg)
+            r = verify(q.module, q.spec(), timeout=t,
+                       config=vcfgs["crown" if q.kind in ("lyap_leader", "lyap_follower") else "crown+ibp"])
             cex = r.counterexample.x.tolist() if r.counterexample is not None else None
-            out.append(QueryResult(q.name, q.kind, q.k, r.verdict, float(r.time_s), float(r.certified_fraction),
-                                   r.message, cex))
+            res = QueryResult(q.name, q.kind, q.k, r.verdict, float(r.time_s), float(r.certified_fraction),
+                              r.message, cex)
         except Exception as exc:  # an adapter failure is reported, never turned into a verdict
-            out.append(QueryResult(q.name, q.kind, q.k, "error", 0.0, 0.0, f"{type(exc).__name__}: {exc}"))
+            res = QueryResult(q.name, q.kind, q.k, "error", 0.0, 0.0, f"{type(exc).__name__}: {exc}")
+        out.append(res)
+        if key is not None and res.verdict != "error":
+            cache[key] = (res, t)
     return out
 
 
+def _depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
+    m = q.module
+    if q.kind in ("barrier_unsafe", "barrier_safe", "barrier_hmax"):
+        return cfg.train_h
+    if q.kind in ("lyap_level", "lyap_goal"):
+        return cfg.train_V
+    if q.kind == "barrier":
+        return cfg.train_h or not getattr(m, "agnostic", False)
+    if q.kind in ("lyap_leader", "lyap_follower"):
+        return cfg.train_V or not getattr(m, "reduced", False)
+    return True
+
+
 def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = None,
-                     progress=None) -> RobotCegisResult:
-    """Train + verify within cfg.time_budget_s; returns the last round's verdicts."""
+                     progress=None, cache: Optional[dict] = None) -> RobotCegisResult:
+    """Train + verify within cfg.time_budget_s; returns the last round's verdicts.
+    cache: shared verdicts of identical queries (see :func:`verify_queries`)."""
     cfg = cfg or RobotCegisConfig()
     t_start = time.monotonic()
     deadline = t_start + cfg.time_budget_s
@@ -183,8 +257,11 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
     cert = RobotCertificate(system, cfg.cert, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
                             blind=cfg.blind, h_net_scale=cfg.h_net_scale)
     queries = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
-    feats, targets = imitation_data(system, cfg)
-    params = list(cert.core.parameters()) + list(cert.V.parameters())
+    # queries whose output depends on a trained parameter (the others are fixed functions:
+    # training cannot change them, so they get no hinge term and no PGD)
+    trained = [q for q in queries if _depends_on_training(q, cfg)]
+    feats, targets, scales = imitation_data(system, cfg)
+    params = list(cert.core.parameters()) + (list(cert.V.parameters()) if cfg.train_V else [])
     if cfg.train_h:
         params += list(cert.h.net.parameters())
     params = [p for p in params if p.requires_grad]
@@ -205,9 +282,9 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
             if time.monotonic() >= deadline:
                 break
             idx = torch.randint(0, feats.shape[0], (cfg.batch,), generator=g)
-            imit = torch.mean((cert.core(feats[idx]) - targets[idx]) ** 2) / cfg.cert.v_box ** 2
+            imit = torch.mean((cert.core(feats[idx], scales[idx]) - targets[idx]) ** 2) / cfg.cert.v_box ** 2
             hinge = 0.0
-            for q in queries:
+            for q in trained:
                 z = q.sample(cfg.batch // 2, g)
                 buf = buffer[q.name]
                 if buf.shape[0]:
@@ -220,7 +297,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
             loss_v = float(loss.detach())
             mse = float(imit.detach()) * cfg.cert.v_box ** 2
             if cfg.pgd_every and (step + 1) % cfg.pgd_every == 0:
-                for k, q in enumerate(queries):
+                for k, q in enumerate(trained):
                     cex = _attack(q, 8, cfg.seed + step + k)
                     with torch.no_grad():
                         bad = cex[q.module(cex).min(dim=1).values < cfg.margin]
@@ -231,7 +308,8 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
         if not cfg.verify:
             break
         t0 = time.monotonic()
-        results = verify_queries(queries, cfg.query_timeout_s, cfg.probe_samples, deadline)
+        results = verify_queries(queries, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
+                                 barrier_timeout=cfg.barrier_timeout_s)
         verify_s += time.monotonic() - t0
         n_cex = 0
         for q, r in zip(queries, results):
