@@ -26,7 +26,7 @@ positions only.
 
 **Policy** (:class:`TwistCore`), role scale s (``leader_scale`` for the leader, 1 else):
 
-    a = clamp(v_box tanh(gate(p) enc(feat) - k_prior e^ / v_box) + agent_push(r_1..r_k), +-v_box)
+    a = clamp(v_box tanh(gate(p) enc(feat) - (1 - gate(p)) k_prior e^ / v_box) + agent_push(r_1..r_k), +-v_box)
     v = clamp(push(p) + s a, +-v_box)
 
 push: fixed obstacle / wall push (:class:`SafetyPush`); agent_push: fixed
@@ -169,10 +169,11 @@ class RobotCertConfig:
     (:class:`AgentPush`) inside the learned term's clamp: away from every present
     neighbour at L-inf distance < agent_band, magnitude gain * min(band - |r|_inf,
     slope |r_x|) per axis (it is zero at r = 0, i.e. for padded slots);
-    k_prior [1/s]: formation prior inside the tanh, v_box tanh(gate(p) enc - k_prior e / v_box)
-    (0: none); gate: Q = [x_lo, x_hi, y_lo, y_hi] [m], the learned encoder term is
-    multiplied by gate(p) = clip(L-inf distance outside Q / gate_ramp, 0, 1), i.e. it is
-    off inside Q (None: no gate).  Q must be free of obstacle / wall pushes; it is also
+    k_prior [1/s]: formation prior inside the tanh,
+    v_box tanh(gate(p) enc - (1 - gate(p)) k_prior e / v_box) (0: none); gate: Q =
+    [x_lo, x_hi, y_lo, y_hi] [m], gate(p) = clip(L-inf distance outside Q / gate_ramp, 0, 1):
+    inside Q the fixed prior acts, at distance >= gate_ramp from Q the encoder alone
+    (None: no gate, enc + prior everywhere).  Q must be free of obstacle / wall pushes; it is also
     the region where the followers' Lyapunov queries take the leader to be (the
     leader's speed there is at most leader_scale v_box + K gain)."""
 
@@ -445,7 +446,8 @@ class RegionGate(nn.Module):
 class TwistCore(nn.Module):
     """feat = (p (2), e^ (2), r_1..r_K (2K), mask (K)), role scale s -> bounded world twist v (N, 2):
 
-        a = clamp(v_box tanh(gate(p) encoder(feat) - k_prior e^ / v_box) + agent_push(r), -v_box, v_box)
+        a = clamp(v_box tanh(g enc(feat) - (1 - g) k_prior e^ / v_box) + agent_push(r), -v_box, v_box),
+        g = gate(p)
         v = clamp(push(p) + s a, -v_box, v_box)                                   componentwise.
 
     |a| <= v_box whatever the weights (the policy-agnostic barrier queries use only
@@ -473,14 +475,17 @@ class TwistCore(nn.Module):
         use_enc / use_agent = False drop the gated encoder term / the neighbour push: only for
         inputs where that term is *exactly* zero (p in the gate region Q; every neighbour at
         L-inf distance >= agent_band), where the result is the same function."""
-        pre = None
+        # pre = gate enc + (1 - gate) prior = prior + gate (enc - prior): the prior inside Q,
+        # the encoder alone at distance >= gate_ramp outside it
+        pr = feat[:, 2:4] * (-self.k_prior / self.v_box) if self.k_prior else None
+        pre = pr
         if use_enc:
-            pre = self.enc(feat)
-            if self.gate is not None:
-                pre = self.gate(feat[:, 0:2]) * pre
-        if self.k_prior:
-            pr = feat[:, 2:4] * (-self.k_prior / self.v_box)
-            pre = pr if pre is None else pre + pr
+            en = self.enc(feat)
+            if self.gate is None:
+                pre = en if pr is None else en + pr
+            else:
+                g = self.gate(feat[:, 0:2])
+                pre = g * en if pr is None else pr + g * (en - pr)
         a = self.v_box * torch.tanh(pre) if pre is not None else feat[:, 2:4] * 0.0
         ap = self.agent([feat[:, 4 + 2 * j:6 + 2 * j] for j in range(self.K)]) if use_agent else None
         if ap is not None:
@@ -946,8 +951,10 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
                 mask[:, j] = 1.0
         feat = torch.cat([p, e, rr, mask], dim=1)
         push = torch.as_tensor(np.asarray(push_numpy(geom, c, p.numpy())), dtype=z.dtype)
-        pre = m.core.enc(feat.to(dt)).to(z.dtype) * torch.as_tensor(gate_numpy(c, p.numpy()), dtype=z.dtype)
-        pre = pre - c.k_prior * e / c.v_box
+        gt = torch.as_tensor(gate_numpy(c, p.numpy()), dtype=z.dtype)
+        en = m.core.enc(feat.to(dt)).to(z.dtype)
+        prior = -c.k_prior * e / c.v_box
+        pre = gt * en + (1.0 - gt) * prior if c.gate is not None else en + prior
         slots = [] if m.blind else [r.numpy() for r in rs]
         ap = torch.as_tensor(agent_push_numpy(c, slots), dtype=z.dtype) if slots else 0.0
         a = torch.clamp(c.v_box * torch.tanh(pre) + ap, -c.v_box, c.v_box)
