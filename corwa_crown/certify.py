@@ -93,6 +93,10 @@ def certify_config_from_mapping(data: dict, where: str = "config") -> CertifyCon
         raise ConfigError(f"{where}: system.name must be a string")
     kw = {k: from_mapping(cls, (sysd if k == "system" else data.get(k)) or {}, f"{where}: {k}")
           for k, cls in _SECTIONS.items()}
+    gf, q = kw["certificate"].goal_factor, getattr(kw["system"], "n_followers", None)
+    if isinstance(gf, list) and q is not None and len(gf) != q:
+        raise ConfigError(f"{where}: certificate.goal_factor has {len(gf)} entries, "
+                          f"system.n_followers is {q} (one factor per follower, or one number)")
     return CertifyConfig(system_name=name, **kw)
 
 

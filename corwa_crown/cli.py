@@ -7,6 +7,7 @@ import warnings
 from typing import List, Optional
 
 from .commands import REGISTRY
+from .systems.configio import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +32,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.print_help()
         return 2
     _help, _add, run = REGISTRY[args.command]
-    return int(run(args) or 0)
+    try:
+        return int(run(args) or 0)
+    except ConfigError as e:
+        # the message already names the file and the field: a traceback adds nothing
+        print(f"corwa {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

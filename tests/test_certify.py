@@ -167,3 +167,21 @@ def test_reverify_from_exported_files_is_consistent(cert_dir):
     for name, r in res.items():
         assert r["verdict"] in ("unsat", "sat", "timeout", "unknown")
         assert not {r["verdict"], verdicts[name]} == {"sat", "unsat"}, name
+
+
+def test_goal_factor_list_length_and_cli_config_errors_exit_2(tmp_path, capsys):
+    from corwa_crown.cli import main
+    from corwa_crown.systems.configio import ConfigError
+    p = tmp_path / "gf.yaml"
+    p.write_text("certificate:\n  goal_factor: [2.0, 1.0]\n")
+    with pytest.raises(ConfigError, match="gf.yaml: certificate.goal_factor has 2 entries, system.n_followers is 3"):
+        load_certify_config(p)
+    p.write_text("certificate:\n  goal_factor: [2.0, 1.5, 1.0]\n")
+    assert load_certify_config(p).certificate.goal_factors(3).tolist() == [2.0, 1.5, 1.0]
+    # the command line prints the message (no traceback), keeps nothing half-written, exits 2
+    p.write_text("train:\n  train_policy: maybe\n")
+    out = tmp_path / "out"
+    assert main(["demo", "--config", str(p), "--no-sim", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "gf.yaml: train.train_policy: expected true/false" in err and "Traceback" not in err
+    assert not out.exists()   # refused before anything was written
