@@ -154,10 +154,9 @@ def query_fingerprint(q: RobotQuery) -> str:
                                               "h_max", "level", "k", "K", "T")}
     if not reduced:
         flags["p_ref"] = getattr(m, "p_ref", None)
-    c = m.cfg
-    # a reduced Lyapunov query reads only these constants (and V, which is hashed below)
-    consts = repr(tuple(getattr(c, k) for k in ("a_V", "delta", "e_V", "b", "v_box", "k_prior", "leader_scale",
-                                                 "e_box"))) if reduced else repr(c)
+    # every constant of the config, also for reduced queries: a hand-picked subset would
+    # let two queries that differ in a constant the subset forgot share one verdict
+    consts = repr(m.cfg)
     hsh.update(repr((type(m).__name__, q.kind, q.k, flags, consts,
                      repr(m.core.push.geom.squares), repr(m.core.push.geom.X), repr(m.core.push.geom.X_in))).encode())
     for lo, hi in q.boxes:
