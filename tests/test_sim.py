@@ -275,9 +275,9 @@ def test_extended_ttc_exposure():
 def test_shipped_trained_controller_1000_runs_safe_and_settle_under_configured_leader():
     """The learned policies of the shipped (trained, not fully certified) tanh
     certificate: 1000 random initial states in X_I, 2000 steps, the leader as
-    configured (constant).  Under the random leader profile the same policies
-    settle only part of the runs (docs/training.md), which this test does not hide:
-    it states the configured-leader result only."""
+    configured (constant).  Only this leader is asserted: under the random leader
+    profile the same policies settle 662 of 1000 runs (measured; docs/training.md),
+    which is why the certificate's Lyapunov queries are refuted, not a test gap."""
     from pathlib import Path
     from corwa_crown.certify import load_certificate
     d = Path(__file__).resolve().parents[1] / "vnnlib" / "corwa_platoon" / "certificates" / "tanh"

@@ -99,7 +99,8 @@ class TrainConfig:
     final_budget: float = 900.0      # total seconds of the last verification pass
     time_budget: float = 3600.0
     cooperative: bool = True
-    train_policy: bool = True        # False: pi_i keep their initial weights (the nominal law when pi_net_scale = 0)
+    train_policy: bool = True        # False: pi_i keep their initial weights (the nominal law when pi_net_scale = 0);
+                                     # their parameters' requires_grad is switched off and stays off
     freeze_certified: bool = True
     early_stop: bool = True          # leave the epoch loop once no sample violates any margin
     lazy_verify: bool = True         # run the verifier only for agents that survive the attacks
