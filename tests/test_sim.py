@@ -277,7 +277,7 @@ def test_shipped_trained_controller_1000_runs_safe_and_settle_under_configured_l
     certificate: 1000 random initial states in X_I, 2000 steps, the leader as
     configured (constant).  Only this leader is asserted: under the random leader
     profile the same policies settle 662 of 1000 runs (measured; docs/training.md),
-    which is why the certificate's Lyapunov queries are refuted, not a test gap."""
+    consistent with the refuted Lyapunov queries of that certificate."""
     from pathlib import Path
     from corwa_crown.certify import load_certificate
     d = Path(__file__).resolve().parents[1] / "vnnlib" / "corwa_platoon" / "certificates" / "tanh"
