@@ -25,7 +25,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from .certificate.robots_queries import RobotCertConfig, RobotCertificate, team_policies
+from .certificate.robots_certificate import RobotCertConfig, RobotCertificate
+from .nets.robots_policy import team_policies
 from .sim.robots_metrics import plot_robots, robot_metrics, simulate
 from .systems.robots import RobotTeamConfig, RobotTeamSystem
 from .systems.robots_nominal import policies_controller

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from corwa_crown import verify
-from corwa_crown.certificate.robots_queries import (RobotCertConfig, RobotCertificate, RobotGeometry,
-                                                    build_queries, direct_formula, initial_positions_safe,
-                                                    push_numpy)
+from corwa_crown.certificate.robots_certificate import RobotCertConfig, RobotCertificate, RobotGeometry
+from corwa_crown.certificate.robots_queries import build_queries, initial_positions_safe
+from corwa_crown.certificate.robots_reference import direct_formula, push_numpy
 from corwa_crown.systems.base import Box
 from corwa_crown.systems.robots import RobotTeamSystem
 from corwa_crown.systems.robots_nominal import policies_controller
@@ -70,7 +70,7 @@ def test_query_inventory(system):
 def test_reduced_lyapunov_queries_equal_the_full_twist(system):
     """On a reduced query's boxes, the full policy (encoder, gate, neighbour push, obstacle push,
     at random p in P and neighbours in the ring) gives the same output as the reduced module."""
-    from corwa_crown.certificate.robots_queries import full_lyapunov_inputs
+    from corwa_crown.certificate.robots_reference import full_lyapunov_inputs
     for enc in ("mlp", "gnn"):
         cert = RobotCertificate(system, RobotCertConfig(), encoder=enc, seed=3)
         with torch.no_grad():   # make the encoder term large: it must still not matter
@@ -90,7 +90,8 @@ def test_reduced_lyapunov_queries_equal_the_full_twist(system):
 
 
 def test_agent_push_separates_and_vanishes(system):
-    from corwa_crown.certificate.robots_queries import AgentPush, agent_push_numpy
+    from corwa_crown.certificate.robots_reference import agent_push_numpy
+    from corwa_crown.nets.robots_policy import AgentPush
     c = RobotCertConfig()
     ap = AgentPush(c.agent_gain, c.agent_band, c.agent_slope)
     rng = np.random.default_rng(0)

@@ -24,8 +24,9 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from ..certificate.robots_queries import (RobotCertConfig, RobotCertificate, RobotQuery, build_queries,
-                                          robot_features)
+from ..certificate.robots_certificate import RobotCertConfig, RobotCertificate
+from ..certificate.robots_queries import RobotQuery, build_queries
+from ..nets.robots_policy import robot_features
 from ..systems.robots import RobotTeamSystem
 from ..systems.robots_nominal import apf_velocity, visited_states
 from ..verify.api import VerifyConfig, verify
