@@ -45,11 +45,13 @@ RUN_SECTIONS = ("train", "prior", "export")
 @dataclass
 class PriorConfig:
     """Initial certificate: eigen-direction Lyapunov prior (train.priors) with
-    R scaled by V_scale and the MLP part by phi_scale."""
+    R scaled by V_scale and the MLP part by phi_scale; for neighbourhood-input V
+    the neighbours-off-nominal direction by marginal_scale as well."""
 
     lyapunov: bool = True
     V_scale: float = 1.0
     phi_scale: float = 0.1
+    marginal_scale: float = 0.3
 
 
 @dataclass
@@ -215,7 +217,7 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     if nets is None:
         nets = build_certificate_nets(system, cfg)
         if cfg.prior.lyapunov:
-            apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale)
+            apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
     outp = Path(out) if out is not None else None
     if outp is not None:
         outp.mkdir(parents=True, exist_ok=True)

@@ -15,6 +15,10 @@ j, D-guard g explained below) are, with outputs >= margin written as out > 0:
   init_level      b_i - V_i(x_i) - m_lvl               on X_{I,i}
   goal            V_i(x_i) - c_i - m_goal              on X_i minus int G_i
 
+(with neighbourhood-input V, V_i(x_i) reads V_i(y_i) throughout: lyapunov then also
+steps the neighbours, init_level ranges over X_{I,i} x W_{I,i}, goal over
+(X_i minus int G_i) x W_{G,i}, the box of w_i once the neighbours are in their goal boxes)
+
 with y_i = (x_i, w_i), u_i = pi_i(y_i), x_i+ = f_i + g_i u_i, neighbours'
 successors from their own policies (or e+ = e + T d for the leader), and
 c = (-Λ)^{-1} δ.  With guard=True the first four "on D" conditions
@@ -211,6 +215,11 @@ class ConditionModule(nn.Module):
         self.V = nn.ModuleDict({str(j): nets.V[j] for j in range(nets.q)})
         self.h = nn.ModuleDict({str(j): nets.h[j] for j in range(nets.q)})
         self.pi = nn.ModuleDict({str(j): nets.pi[j] for j in range(nets.q)})
+        self.V_nbhd = bool(getattr(nets, "V_on_neighbourhood", False))
+
+    def Vv(self, j: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """V_j (N, 1) at local state x and observation w (w unused for state-input V)."""
+        return self.V[str(j)](torch.cat([x, w], dim=1) if self.V_nbhd else x)
 
     # helpers on the flat input
     def col(self, z: torch.Tensor, group: str) -> torch.Tensor:
@@ -226,6 +235,18 @@ class ConditionModule(nn.Module):
     def policy_step(self, j: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         u = self.pi[str(j)](torch.cat([x, w], dim=1))
         return self.system.step_local(j, x, w, u)
+
+    def neighbour_successors(self, z: torch.Tensor, nst: List[torch.Tensor]) -> List[torch.Tensor]:
+        """Each neighbour's next state: certified ones under their own policy (their
+        observation is input group aux{k}), exogenous ones from the disturbance aux{k}."""
+        sysm, nxt = self.system, []
+        for k, nb in enumerate(sysm.neighbours(self.i)):
+            aux = self.col(z, f"aux{k}")
+            if nb.exogenous:
+                nxt.append(sysm.exogenous_agents[nb.index].step(nst[k], aux))
+            else:
+                nxt.append(self.policy_step(nb.index, nst[k], aux))
+        return nxt
 
     def apply_guard(self, out: torch.Tensor, levels: List[tuple], C) -> torch.Tensor:
         """out (N, k) -> max(out, g), g = max over (j, V_j value) of V_j - b_j;
@@ -251,15 +272,17 @@ class LyapunovDecrease(ConditionModule):
         nst = self.nbr_states(z)
         w = self.system.observe(i, nst)
         x_next = self.policy_step(i, x, w)
-        vi = self.V[str(i)](x)
+        vi = self.Vv(i, x, w)
         rhs = vi * (1.0 + T * co.scalar(C["Lambda"][i][i]))
         levels = [(i, vi)]
         for k, j in self.certified_nbrs():
-            vj = self.V[str(j)](nst[k])
+            # neighbourhood V_j also reads j's own observation (input group aux{k})
+            vj = self.Vv(j, nst[k], self.col(z, f"aux{k}") if self.V_nbhd else None)
             rhs = rhs + vj * (T * co.scalar(C["Lambda"][i][j]))
             levels.append((j, vj))
         rhs = rhs + T * co.scalar(C["delta"][i]) - T * self.margins.e_V
-        out = rhs - self.V[str(i)](x_next)
+        w_next = self.system.observe(i, self.neighbour_successors(z, nst)) if self.V_nbhd else None
+        out = rhs - self.Vv(i, x_next, w_next)
         return self.apply_guard(out, levels, C)
 
 
@@ -273,24 +296,19 @@ class BarrierInvariance(ConditionModule):
         nst = self.nbr_states(z)
         w = sysm.observe(i, nst)
         x_next = self.policy_step(i, x, w)
-        nxt, coupling, levels = [], None, []
-        for k, nb in enumerate(sysm.neighbours(i)):
+        coupling, levels = None, []
+        for k, j in self.certified_nbrs():
             aux = self.col(z, f"aux{k}")
-            if nb.exogenous:
-                nxt.append(sysm.exogenous_agents[nb.index].step(nst[k], aux))
-            else:
-                j = nb.index
-                nxt.append(self.policy_step(j, nst[k], aux))
-                term = self.h[str(j)](torch.cat([nst[k], aux], dim=1)) * (T * co.scalar(C["Upsilon"][i][j]))
-                coupling = term if coupling is None else coupling + term
-                levels.append((j, self.V[str(j)](nst[k])))
-        w_next = sysm.observe(i, nxt)
+            term = self.h[str(j)](torch.cat([nst[k], aux], dim=1)) * (T * co.scalar(C["Upsilon"][i][j]))
+            coupling = term if coupling is None else coupling + term
+            levels.append((j, self.Vv(j, nst[k], aux)))
+        w_next = sysm.observe(i, self.neighbour_successors(z, nst))
         hi_now = self.h[str(i)](torch.cat([x, w], dim=1))
         out = self.h[str(i)](torch.cat([x_next, w_next], dim=1)) - hi_now * (1.0 + T * co.scalar(C["Upsilon"][i][i]))
         if coupling is not None:
             out = out - coupling
         out = out - T * self.margins.e_h
-        levels.insert(0, (i, self.V[str(i)](x)))
+        levels.insert(0, (i, self.Vv(i, x, w)))
         return self.apply_guard(out, levels, C)
 
 
@@ -309,7 +327,7 @@ class BarrierUnsafe(ConditionModule):
         x = self.col(z, "x")
         y = torch.cat([x, self.col(z, "w")], dim=1)
         out = -self.h[str(self.i)](y) - self.margins.unsafe
-        return self.apply_guard(out, [(self.i, self.V[str(self.i)](x))], self._coef())
+        return self.apply_guard(out, [(self.i, self.Vv(self.i, x, self.col(z, "w")))], self._coef())
 
 
 class DomainInvariance(ConditionModule):
@@ -329,14 +347,14 @@ class DomainInvariance(ConditionModule):
             cols.append(xn[:, d:d + 1] - self.lo[d])
             cols.append(self.hi[d] - xn[:, d:d + 1])
         out = torch.cat(cols, dim=1) - self.margins.domain
-        return self.apply_guard(out, [(self.i, self.V[str(self.i)](x))], self._coef())
+        return self.apply_guard(out, [(self.i, self.Vv(self.i, x, w))], self._coef())
 
 
 class InitialLevel(ConditionModule):
     n_out = 1
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        v = self.V[str(self.i)](self.col(z, "x"))
+        v = self.Vv(self.i, self.col(z, "x"), self.col(z, "w") if self.V_nbhd else None)
         return self.coeffs.scalar(self._coef()["b"][self.i]) - v - self.margins.init_level
 
 
@@ -344,7 +362,7 @@ class GoalLevel(ConditionModule):
     n_out = 1
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        v = self.V[str(self.i)](self.col(z, "x"))
+        v = self.Vv(self.i, self.col(z, "x"), self.col(z, "w") if self.V_nbhd else None)
         return v - self.coeffs.scalar(self._coef()["c"][self.i]) - self.margins.goal
 
 
@@ -421,8 +439,21 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
     m, g = cfg.margins, cfg.guard
     out: List[Condition] = []
     for i in range(system.q):
+        nb = bool(getattr(nets, "V_on_neighbourhood", False))
+        if nb:
+            # V_i(y_i): the Lyapunov query needs y_i+, hence the predecessor's policy
+            # (barrier layout); level and goal queries range over w_i as well.  The goal
+            # query's w_i box is where w_i lies once every neighbour is in its goal box
+            # (theory.md section 4, reach: induction along the chain).
+            lay_ly = barrier_layout(system, i)
+            lay_il = local_layout(system, i, [system.initial_box(i)], [system.initial_observation_box(i)])
+            lay_goal = local_layout(system, i, goal_complement_boxes(system, i), [system.goal_observation_box(i)])
+        else:
+            lay_ly = lyapunov_layout(system, i)
+            lay_il = state_layout(system, i, [system.initial_box(i)])
+            lay_goal = state_layout(system, i, goal_complement_boxes(system, i))
         lays = {
-            "lyapunov": (LyapunovDecrease, lyapunov_layout(system, i), g),
+            "lyapunov": (LyapunovDecrease, lay_ly, g),
             "barrier": (BarrierInvariance, barrier_layout(system, i), g),
             "barrier_init": (BarrierInitial, local_layout(system, i, [system.initial_box(i)],
                                                           [system.initial_observation_box(i)]), False),
@@ -430,8 +461,8 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
                                                            [system.observation_box(i)]), g),
             "domain": (DomainInvariance, local_layout(system, i, [system.operating_box(i)],
                                                       [system.observation_box(i)]), g),
-            "init_level": (InitialLevel, state_layout(system, i, [system.initial_box(i)]), False),
-            "goal": (GoalLevel, state_layout(system, i, goal_complement_boxes(system, i)), False),
+            "init_level": (InitialLevel, lay_il, False),
+            "goal": (GoalLevel, lay_goal, False),
         }
         for kind in cfg.kinds:
             cls, lay, guard = lays[kind]

@@ -39,10 +39,14 @@ def lattice(box: Box, per_dim: int) -> torch.Tensor:
 
 @torch.no_grad()
 def init_set_maxima(system, nets, per_dim: int = 33) -> np.ndarray:
-    """m_i = max of V_i over a lattice of X_I,i, (q,) float64."""
+    """m_i = max of V_i over a lattice of X_I,i (x W_I,i for neighbourhood-input V), (q,) float64."""
     out = []
+    nbhd = bool(getattr(nets, "V_on_neighbourhood", False))
     for i in range(system.q):
-        x = lattice(system.initial_box(i), per_dim)
+        box = system.initial_box(i)
+        if nbhd:
+            box = Box.product([box, system.initial_observation_box(i)])
+        x = lattice(box, per_dim)
         V = nets.V[i]
         p = next(V.parameters(), None)
         dt = p.dtype if p is not None else torch.float32

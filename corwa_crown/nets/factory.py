@@ -1,6 +1,7 @@
 """Build the per-agent certificate networks and couplings for a system.
 
-:class:`CertificateNets` holds, for certified agents i = 0..q-1: V[i] on x_i,
+:class:`CertificateNets` holds, for certified agents i = 0..q-1: V[i] on x_i
+(or on y_i with ``V_input = "neighbourhood"``),
 h[i] and pi[i] on y_i = (x_i, w_i), Lambda and Upsilon (CouplingMatrix on the
 system's neighbour graph, exogenous neighbours excluded) and the slack delta.
 """
@@ -24,6 +25,10 @@ from .policy import BoundedPolicy
 class NetsConfig:
     """Sizes and initial values; see the module docstrings for the formulas."""
 
+    def __post_init__(self) -> None:
+        if self.V_input not in ("state", "neighbourhood"):
+            raise ValueError(f"nets.V_input must be 'state' or 'neighbourhood', got {self.V_input!r}")
+
     hidden: List[int] = field(default_factory=lambda: [16, 16])
     act: str = "tanh"
     V_features: int = 8
@@ -31,6 +36,11 @@ class NetsConfig:
     V_quad_rank: int = 2
     V_quad: str = "abs"   # "abs": |R z|_1, "square": |R z|_2^2 (smooth at x*)
     V_phi: str = "abs"    # "abs": |phi(z)|_1, "square": |phi(z)|_2^2 (smooth at x*)
+    # "state": V_i(x_i) (the paper's form); "neighbourhood": V_i(y_i), y_i = (x_i, w_i),
+    # positive definite about (x_i*, w_i*).  The neighbourhood form sees the predecessor's
+    # speed as a state (it changes by at most T u_max per step) instead of a value that may
+    # jump anywhere in its box every step; docs/theory.md section 5.9.
+    V_input: str = "state"
     h_net_scale: float = 0.1
     pi_bound: str = "clamp"
     pi_net_scale: float = 0.0
@@ -60,12 +70,25 @@ def local_box(system: InterconnectedSystem, i: int) -> Box:
 
 class CertificateNets(nn.Module):
     def __init__(self, V: List[nn.Module], h: List[nn.Module], pi: List[nn.Module],
-                 Lambda: CouplingMatrix, Upsilon: CouplingMatrix, delta: NonnegVector) -> None:
+                 Lambda: CouplingMatrix, Upsilon: CouplingMatrix, delta: NonnegVector,
+                 V_input: str = "state") -> None:
         super().__init__()
         if not (len(V) == len(h) == len(pi) == Lambda.q == Upsilon.q):
             raise ValueError("V, h, pi, Lambda, Upsilon must all have q agents")
+        if V_input not in ("state", "neighbourhood"):
+            raise ValueError(f"V_input must be 'state' or 'neighbourhood', got {V_input!r}")
         self.V, self.h, self.pi = nn.ModuleList(V), nn.ModuleList(h), nn.ModuleList(pi)
         self.Lambda, self.Upsilon, self.delta = Lambda, Upsilon, delta
+        self.V_input = V_input
+
+    @property
+    def V_on_neighbourhood(self) -> bool:
+        return self.V_input == "neighbourhood"
+
+    def V_value(self, i: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """V_i (N, 1) at local state x (N, n) with observation w (N, obs_dim); w is
+        ignored for state-input V."""
+        return self.V[i](torch.cat([x, w], dim=1) if self.V_on_neighbourhood else x)
 
     @property
     def q(self) -> int:
@@ -83,7 +106,7 @@ class CertificateNets(nn.Module):
         if e.dim() == 1:
             e = e.unsqueeze(1)
         ws = system.observations(x, e)
-        V = torch.cat([self.V[i](x[:, i, :]) for i in range(self.q)], dim=1)
+        V = torch.cat([self.V_value(i, x[:, i, :], ws[i]) for i in range(self.q)], dim=1)
         h = torch.cat([self.h[i](torch.cat([x[:, i, :], ws[i]], dim=1)) for i in range(self.q)], dim=1)
         return V, h
 
@@ -97,7 +120,12 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
         op = system.operating_box(i)
         yb = local_box(system, i)
         half = np.maximum(0.5 * yb.width, 1e-6)
-        V.append(LyapunovNet(system.equilibrium(i), np.maximum(0.5 * op.width, 1e-6), cfg.hidden,
+        if cfg.V_input == "neighbourhood":
+            v_centre = np.concatenate([system.equilibrium(i), system.equilibrium_observation(i)])
+            v_half = half
+        else:
+            v_centre, v_half = system.equilibrium(i), np.maximum(0.5 * op.width, 1e-6)
+        V.append(LyapunovNet(v_centre, v_half, cfg.hidden,
                              cfg.V_features, cfg.act, cfg.V_eps, cfg.V_quad_rank, cfg.V_quad,
                              cfg.V_phi))
         h.append(BarrierNet(yb.dim, barrier_prior(i) if barrier_prior else None, cfg.hidden, cfg.act,
@@ -112,7 +140,7 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
                          diag_init=cfg.lambda_diag_init, offdiag_init=cfg.lambda_offdiag_init)
     Ups = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.upsilon_diag_hi,
                          diag_init=cfg.upsilon_diag_init, offdiag_init=cfg.upsilon_offdiag_init)
-    return CertificateNets(V, h, pi, Lam, Ups, NonnegVector(system.q, cfg.delta_init))
+    return CertificateNets(V, h, pi, Lam, Ups, NonnegVector(system.q, cfg.delta_init), cfg.V_input)
 
 
 def build_platoon_nets(system, cfg: Optional[NetsConfig] = None) -> CertificateNets:

@@ -98,10 +98,10 @@ def plot_contours(nets, system, agent: int, path, n_grid: int = 81, levels: int 
     xs = torch.as_tensor(np.stack([S.ravel(), Vg.ravel()], axis=1), dtype=dtype)
     y = torch.cat([xs, torch.full((xs.shape[0], 1), vp, dtype=dtype)], dim=1)
     with torch.no_grad():
-        Vv = nets.V[agent](xs).double().numpy().reshape(S.shape)
+        Vv = nets.V_value(agent, xs, y[:, 2:]).double().numpy().reshape(S.shape)
         hv = nets.h[agent](y).double().numpy().reshape(S.shape)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, Z, name in ((axes[0], Vv, f"V_{agent + 1}(s, v)"), (axes[1], hv, f"h_{agent + 1}(s, v, v_pred={vp:g})")):
+    for ax, Z, name in ((axes[0], Vv, f"V_{agent + 1}(s, v)" + (f", v_pred={vp:g}" if nets.V_on_neighbourhood else "")), (axes[1], hv, f"h_{agent + 1}(s, v, v_pred={vp:g})")):
         cs = ax.contourf(S, Vg, Z, levels=levels, cmap="viridis")
         fig.colorbar(cs, ax=ax)
         ax.axvspan(op.lo[0], c.s_min, color="red", alpha=0.15, label="unsafe s < s_min")

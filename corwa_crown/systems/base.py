@@ -213,6 +213,12 @@ class InterconnectedSystem(abc.ABC):
     def initial_observation_box(self, i: int) -> Box:
         """A box containing w_i at time 0 (neighbours in their initial boxes)."""
 
+    def goal_observation_box(self, i: int) -> Box:
+        """A box containing w_i whenever every certified neighbour is in its goal box
+        (exogenous neighbours: their state box).  Needed only by neighbourhood-input
+        Lyapunov functions, whose goal query ranges over w_i."""
+        raise NotImplementedError(f"{type(self).__name__} does not define goal_observation_box")
+
     @abc.abstractmethod
     def control_box(self, i: int) -> Box:
         """U_i (dim m)."""

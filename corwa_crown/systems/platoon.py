@@ -213,6 +213,13 @@ class PlatoonSystem(InterconnectedSystem):
             return self.leader_agent.initial_box
         return Box(self._ini.lo[1:2], self._ini.hi[1:2])
 
+    def goal_observation_box(self, i: int) -> Box:
+        self._check_agent(i)
+        if i == 0:
+            return self.leader_agent.state_box
+        g = self.goal_box(i - 1)
+        return Box(g.lo[1:2], g.hi[1:2])
+
     def control_box(self, i: int) -> Box:
         return Box(np.array([-self.cfg.u_max]), np.array([self.cfg.u_max]))
 
