@@ -29,13 +29,14 @@ from .certificate.checks import check_all, check_domains, steps_to_goal
 from .certificate.conditions import CertificateConfig, Condition, build_conditions, condition_spec
 from .certificate.setup import PlatoonSetup
 from .nets.coupling import CouplingMatrix
-from .nets.factory import CertificateNets, NetsConfig, build_nets, build_platoon_nets, coupling_edges
+from .nets.factory import (CertificateNets, NetsConfig, build_nets, build_platoon_nets, component_edges,
+                           coupling_edges)
 from .systems.configio import ConfigError, from_mapping, load_yaml
 from .systems.platoon import PlatoonConfig
 from .systems.registry import make
 from .train.cegis import Cegis, QueryRecord
 from .train.config import TrainConfig
-from .train.priors import apply_lyapunov_prior
+from .train.priors import apply_lyapunov_prior, apply_modal_prior
 
 REPORT_VERSION = 1
 SETUP_SECTIONS = ("system", "nets", "certificate")
@@ -44,14 +45,27 @@ RUN_SECTIONS = ("train", "prior", "export")
 
 @dataclass
 class PriorConfig:
-    """Initial certificate: eigen-direction Lyapunov prior (train.priors) with
+    """Initial certificate (train.priors).  kind "eigen": eigen-direction prior with
     R scaled by V_scale and the MLP part by phi_scale; for neighbourhood-input V
-    the neighbours-off-nominal direction by marginal_scale as well."""
+    the neighbours-off-nominal direction by marginal_scale as well.  kind "modal":
+    one V component per closed-loop mode with Lambda and delta designed from the
+    linearisation (needs nets.V_components = state dimension)."""
 
     lyapunov: bool = True
+    kind: str = "eigen"          # "eigen": scalar eigen-direction prior; "modal": vector modal design
     V_scale: float = 1.0
     phi_scale: float = 0.1
     marginal_scale: float = 0.3
+    modal_slack: float = 0.05    # "modal": rate and gain slack (strict inequalities)
+    modal_delta_floor: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("eigen", "modal"):
+            raise ValueError(f"prior.kind must be 'eigen' or 'modal', got {self.kind!r}")
+        if not 0.0 < self.modal_slack < 1.0:
+            raise ValueError(f"prior.modal_slack must lie in (0, 1), got {self.modal_slack}")
+        if self.modal_delta_floor <= 0:
+            raise ValueError(f"prior.modal_delta_floor must be > 0, got {self.modal_delta_floor}")
 
 
 @dataclass
@@ -135,7 +149,7 @@ def build_certificate_nets(system, cfg: CertifyConfig) -> CertificateNets:
     nets = build_platoon_nets(system, cfg.nets) if cfg.system_name == "platoon" else build_nets(system, cfg.nets)
     if not cfg.train.cooperative:
         n = cfg.nets
-        nets.Lambda = CouplingMatrix(system.q, [], system.dt, diag_hi=n.lambda_diag_hi,
+        nets.Lambda = CouplingMatrix(system.q * nets.m, [], system.dt, diag_hi=n.lambda_diag_hi,
                                      diag_init=n.lambda_diag_init, offdiag_init=n.lambda_offdiag_init)
         nets.Upsilon = CouplingMatrix(system.q, [], system.dt, diag_hi=n.upsilon_diag_hi,
                                       diag_init=n.upsilon_diag_init, offdiag_init=n.upsilon_offdiag_init)
@@ -188,8 +202,9 @@ def side_checks(system, nets, cert: CertificateConfig) -> dict:
     L, U, d = nets.Lambda.numpy(), nets.Upsilon.numpy(), nets.delta.numpy()
     b = C["b"] if C is not None else cert.beta * np.linalg.solve(-L, d)
     c = C["c"] if C is not None else np.linalg.solve(-L, d)
-    edges = coupling_edges(system) if nets.Lambda.edges else []
-    out = check_all(L, U, d, b, system.dt, edges=edges, c_hat=c)
+    edges = coupling_edges(system) if nets.Upsilon.edges else []
+    lam_edges = component_edges(system, nets.m) if nets.Lambda.edges else []
+    out = check_all(L, U, d, b, system.dt, edges=edges, c_hat=c, lambda_edges=lam_edges)
     out["domains"] = check_domains(system)
     out["ok"] = bool(out["ok"] and out["domains"]["ok"])
     m = cert.margins.goal
@@ -216,7 +231,9 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     torch.manual_seed(cfg.train.seed)
     if nets is None:
         nets = build_certificate_nets(system, cfg)
-        if cfg.prior.lyapunov:
+        if cfg.prior.lyapunov and cfg.prior.kind == "modal":
+            apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
+        elif cfg.prior.lyapunov:
             apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
     outp = Path(out) if out is not None else None
     if outp is not None:

@@ -129,9 +129,12 @@ def steps_to_goal(Lambda, delta, b, dt: float, goal_margin: Sequence[float] | fl
     return None
 
 
-def check_all(Lambda, Upsilon, delta, b, dt: float, edges=None, c_hat=None) -> dict:
-    """Side conditions (S1)-(S3) of docs/theory.md's theorem in one dict (key 'ok')."""
-    out = {"Lambda": check_coupling(Lambda, dt, edges, require_hurwitz=True),
+def check_all(Lambda, Upsilon, delta, b, dt: float, edges=None, c_hat=None, lambda_edges=None) -> dict:
+    """Side conditions (S1)-(S3) of docs/theory.md's theorem in one dict (key 'ok').
+    lambda_edges: Lambda's own edge set when it differs from the agent graph
+    ``edges`` (several Lyapunov components per agent)."""
+    out = {"Lambda": check_coupling(Lambda, dt, edges if lambda_edges is None else lambda_edges,
+                                    require_hurwitz=True),
            "Upsilon": check_coupling(Upsilon, dt, edges, require_hurwitz=False),
            "levels": check_levels(Lambda, delta, b, c_hat=c_hat)}
     out["ok"] = bool(out["Lambda"]["ok"] and out["Upsilon"]["ok"] and out["levels"]["ok"])

@@ -46,6 +46,7 @@ from ..systems.base import Box, InterconnectedSystem
 from .domains import (QueryLayout, barrier_layout, goal_complement_boxes, local_layout, lyapunov_layout,
                       sample_boxes, state_layout)
 from .checks import goal_levels
+from .modal import MODAL_KINDS, to_modal
 
 if TYPE_CHECKING:  # spec is imported lazily in condition_spec
     from ..spec.spec import Spec  # noqa: F401
@@ -91,6 +92,9 @@ class CertificateConfig:
     goal_factor: Union[float, List[float]] = 1.0
     margins: Margins = field(default_factory=Margins)
     kinds: List[str] = field(default_factory=lambda: list(KINDS))
+    # "modal": lyapunov / barrier / domain queries over modal coordinates of the
+    # certified agents' states (certificate/modal.py; needs the modal vector V)
+    coordinates: str = "state"
 
     def __post_init__(self) -> None:
         if self.beta < 1.0:
@@ -98,6 +102,8 @@ class CertificateConfig:
         gf = self.goal_factor if isinstance(self.goal_factor, (list, tuple)) else [self.goal_factor]
         if not gf or min(gf) < 1.0:
             raise ValueError(f"goal_factor must be >= 1 (c_hat >= c), got {self.goal_factor}")
+        if self.coordinates not in ("state", "modal"):
+            raise ValueError(f"coordinates must be 'state' or 'modal', got {self.coordinates!r}")
         if self.levels not in ("beta", "init"):
             raise ValueError(f"levels must be 'beta' or 'init', got {self.levels!r}")
         if self.levels == "init" and self.init_factor <= 1.0:
@@ -150,7 +156,8 @@ class LiveCoefficients:
 
     def __init__(self, nets: CertificateNets, beta: float, level_rule=None, goal_factor=1.0) -> None:
         self.nets, self.beta, self.level_rule = nets, float(beta), level_rule
-        self.goal_factor = np.broadcast_to(np.asarray(goal_factor, dtype=np.float64), (nets.q,)).copy()
+        gf = np.broadcast_to(np.asarray(goal_factor, dtype=np.float64), (nets.q,))
+        self.goal_factor = np.repeat(gf, nets.m)  # one factor per agent, shared by its components
         self._b_key, self._b = None, None
 
     def get(self) -> Dict[str, torch.Tensor]:
@@ -204,7 +211,8 @@ def _max(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 class ConditionModule(nn.Module):
     """Common plumbing: the system, the used nets (as submodules), the layout and
-    the coefficient source.  Subclasses implement ``forward(z) -> (N, k)``."""
+    the coefficient source.  Subclasses implement ``evaluate(z) -> (N, k)``;
+    forward applies the optional input map first."""
 
     def __init__(self, system: InterconnectedSystem, nets: CertificateNets, i: int, layout: QueryLayout,
                  coeffs, margins: Margins, guard: bool) -> None:
@@ -216,9 +224,14 @@ class ConditionModule(nn.Module):
         self.h = nn.ModuleDict({str(j): nets.h[j] for j in range(nets.q)})
         self.pi = nn.ModuleDict({str(j): nets.pi[j] for j in range(nets.q)})
         self.V_nbhd = bool(getattr(nets, "V_on_neighbourhood", False))
+        self.m = int(getattr(nets, "m", 1))
+
+    def comp_levels(self, j: int, v: torch.Tensor) -> List[tuple]:
+        """[(component index, (N, 1) value)] for agent j's V components v (N, m)."""
+        return [(j * self.m + k, v[:, k:k + 1]) for k in range(self.m)]
 
     def Vv(self, j: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """V_j (N, 1) at local state x and observation w (w unused for state-input V)."""
+        """V_j (N, m) at local state x and observation w (w unused for state-input V)."""
         return self.V[str(j)](torch.cat([x, w], dim=1) if self.V_nbhd else x)
 
     # helpers on the flat input
@@ -249,8 +262,8 @@ class ConditionModule(nn.Module):
         return nxt
 
     def apply_guard(self, out: torch.Tensor, levels: List[tuple], C) -> torch.Tensor:
-        """out (N, k) -> max(out, g), g = max over (j, V_j value) of V_j - b_j;
-        C: the coefficient dict of this forward."""
+        """out (N, k) -> max(out, g), g = max over (component index a, value) of
+        V_a - b_a; C: the coefficient dict of this forward."""
         if not self.guard:
             return out
         g = None
@@ -262,34 +275,74 @@ class ConditionModule(nn.Module):
     def _coef(self):
         return self.coeffs.get()
 
+    def set_input_map(self, W: np.ndarray, offset: np.ndarray) -> None:
+        """Inputs become y with z = W y + offset (a fixed linear change of
+        coordinates, e.g. modal coordinates; certificate/modal.py)."""
+        from ..nets.mlp import frozen
 
-class LyapunovDecrease(ConditionModule):
-    n_out = 1
+        self.in_W = frozen(torch.as_tensor(np.asarray(W, dtype=np.float64).T, dtype=torch.float32))
+        self.in_b = frozen(torch.as_tensor(np.asarray(offset, dtype=np.float64), dtype=torch.float32))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        i, T, co, C = self.i, self.dt, self.coeffs, self._coef()
+        if getattr(self, "in_W", None) is not None:
+            z = z @ self.in_W + self.in_b
+        return self.evaluate(z)
+
+
+class LyapunovDecrease(ConditionModule):
+    """One output per Lyapunov component of agent i (m outputs); with split_abs,
+    two per component: rhs - rest - r and rhs - rest + r where V(x+) = rest + |r|
+    (their minimum is exactly rhs - V(x+))."""
+
+    split_abs = False
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.n_out = self.m
+
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
+        i, T, co, C, m = self.i, self.dt, self.coeffs, self._coef(), self.m
         x = self.col(z, "x")
         nst = self.nbr_states(z)
         w = self.system.observe(i, nst)
         x_next = self.policy_step(i, x, w)
         vi = self.Vv(i, x, w)
-        rhs = vi * (1.0 + T * co.scalar(C["Lambda"][i][i]))
-        levels = [(i, vi)]
+        levels = self.comp_levels(i, vi)
+        nbr_v = []
         for k, j in self.certified_nbrs():
             # neighbourhood V_j also reads j's own observation (input group aux{k})
             vj = self.Vv(j, nst[k], self.col(z, f"aux{k}") if self.V_nbhd else None)
-            rhs = rhs + vj * (T * co.scalar(C["Lambda"][i][j]))
-            levels.append((j, vj))
-        rhs = rhs + T * co.scalar(C["delta"][i]) - T * self.margins.e_V
+            nbr_v.append((j, vj))
+            levels += self.comp_levels(j, vj)
+        rows = []
+        for a in range(m):
+            ia = i * m + a
+            r = vi[:, a:a + 1] * (1.0 + T * co.scalar(C["Lambda"][ia][ia]))
+            for bb in range(m):
+                if bb != a:
+                    r = r + vi[:, bb:bb + 1] * (T * co.scalar(C["Lambda"][ia][i * m + bb]))
+            for j, vj in nbr_v:
+                for bb in range(m):
+                    r = r + vj[:, bb:bb + 1] * (T * co.scalar(C["Lambda"][ia][j * m + bb]))
+            rows.append(r + T * co.scalar(C["delta"][ia]) - T * self.margins.e_V)
+        rhs = rows[0] if m == 1 else torch.cat(rows, dim=1)
         w_next = self.system.observe(i, self.neighbour_successors(z, nst)) if self.V_nbhd else None
-        out = rhs - self.Vv(i, x_next, w_next)
+        if self.split_abs:
+            r, rest = self.V[str(i)].split(torch.cat([x_next, w_next], dim=1) if self.V_nbhd else x_next)
+            out = torch.cat([rhs - rest - r, rhs - rest + r], dim=1)
+        else:
+            out = rhs - self.Vv(i, x_next, w_next)
         return self.apply_guard(out, levels, C)
+
+    def enable_split(self) -> None:
+        self.split_abs = True
+        self.n_out = 2 * self.m
 
 
 class BarrierInvariance(ConditionModule):
     n_out = 1
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         i, T, co, C = self.i, self.dt, self.coeffs, self._coef()
         sysm = self.system
         x = self.col(z, "x")
@@ -301,21 +354,21 @@ class BarrierInvariance(ConditionModule):
             aux = self.col(z, f"aux{k}")
             term = self.h[str(j)](torch.cat([nst[k], aux], dim=1)) * (T * co.scalar(C["Upsilon"][i][j]))
             coupling = term if coupling is None else coupling + term
-            levels.append((j, self.Vv(j, nst[k], aux)))
+            levels += self.comp_levels(j, self.Vv(j, nst[k], aux))
         w_next = sysm.observe(i, self.neighbour_successors(z, nst))
         hi_now = self.h[str(i)](torch.cat([x, w], dim=1))
         out = self.h[str(i)](torch.cat([x_next, w_next], dim=1)) - hi_now * (1.0 + T * co.scalar(C["Upsilon"][i][i]))
         if coupling is not None:
             out = out - coupling
         out = out - T * self.margins.e_h
-        levels.insert(0, (i, self.Vv(i, x, w)))
+        levels = self.comp_levels(i, self.Vv(i, x, w)) + levels
         return self.apply_guard(out, levels, C)
 
 
 class BarrierInitial(ConditionModule):
     n_out = 1
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         y = torch.cat([self.col(z, "x"), self.col(z, "w")], dim=1)
         return self.h[str(self.i)](y) - self.margins.eps0
 
@@ -323,11 +376,11 @@ class BarrierInitial(ConditionModule):
 class BarrierUnsafe(ConditionModule):
     n_out = 1
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         x = self.col(z, "x")
         y = torch.cat([x, self.col(z, "w")], dim=1)
         out = -self.h[str(self.i)](y) - self.margins.unsafe
-        return self.apply_guard(out, [(self.i, self.Vv(self.i, x, self.col(z, "w")))], self._coef())
+        return self.apply_guard(out, self.comp_levels(self.i, self.Vv(self.i, x, self.col(z, "w"))), self._coef())
 
 
 class DomainInvariance(ConditionModule):
@@ -338,7 +391,7 @@ class DomainInvariance(ConditionModule):
         self.hi = [float(v) for v in box.hi]
         self.n_out = 2 * len(self.lo)
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         x, w = self.col(z, "x"), self.col(z, "w")
         xn = self.policy_step(self.i, x, w)
         # x+ - lo and hi - x+ per dimension, via constant scaling (no buffers)
@@ -347,23 +400,58 @@ class DomainInvariance(ConditionModule):
             cols.append(xn[:, d:d + 1] - self.lo[d])
             cols.append(self.hi[d] - xn[:, d:d + 1])
         out = torch.cat(cols, dim=1) - self.margins.domain
-        return self.apply_guard(out, [(self.i, self.Vv(self.i, x, w))], self._coef())
+        return self.apply_guard(out, self.comp_levels(self.i, self.Vv(self.i, x, w)), self._coef())
 
 
 class InitialLevel(ConditionModule):
-    n_out = 1
+    """b_a - V_a for each component a of agent i (m outputs)."""
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.n_out = self.m
+
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         v = self.Vv(self.i, self.col(z, "x"), self.col(z, "w") if self.V_nbhd else None)
-        return self.coeffs.scalar(self._coef()["b"][self.i]) - v - self.margins.init_level
+        C, i, m = self._coef(), self.i, self.m
+        cols = [self.coeffs.scalar(C["b"][i * m + a]) - v[:, a:a + 1] for a in range(m)]
+        return (cols[0] if m == 1 else torch.cat(cols, dim=1)) - self.margins.init_level
 
 
 class GoalLevel(ConditionModule):
+    """max over components a of V_a - c_a (outside the goal box some component
+    must exceed its goal level)."""
     n_out = 1
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         v = self.Vv(self.i, self.col(z, "x"), self.col(z, "w") if self.V_nbhd else None)
-        return v - self.coeffs.scalar(self._coef()["c"][self.i]) - self.margins.goal
+        C, i, m = self._coef(), self.i, self.m
+        out = None
+        for a in range(m):
+            t = v[:, a:a + 1] - self.coeffs.scalar(C["c"][i * m + a])
+            out = t if out is None else _max(out, t)
+        return out - self.margins.goal
+
+
+class GoalInclusion(ConditionModule):
+    """Goal query in modal coordinates: every x(y) with |y_k| <= c_hat_k lies in the
+    open goal box (outputs x_d - lo_d and hi_d - x_d, minus m_goal).  Since
+    V_k >= |y_k|, {V_i <= c_hat_i} is inside that parallelogram, so this implies
+    the state-coordinate goal query's claim (certificate/modal.py)."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        g = self.system.goal_box(self.i)
+        self.lo = [float(v) for v in g.lo]
+        self.hi = [float(v) for v in g.hi]
+        self.n_out = 2 * len(self.lo)
+
+    def evaluate(self, z: torch.Tensor) -> torch.Tensor:
+        x = self.col(z, "x")
+        cols = []
+        for d in range(len(self.lo)):
+            cols.append(x[:, d:d + 1] - self.lo[d])
+            cols.append(self.hi[d] - x[:, d:d + 1])
+        return torch.cat(cols, dim=1) - self.margins.goal
 
 
 # -- condition objects ------------------------------------------------------------
@@ -432,7 +520,7 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
     else:
         if b is None and cfg.levels == "init":
             b = level_rule(system, cfg)(nets)
-        gf = cfg.goal_factors(system.q)
+        gf = np.repeat(cfg.goal_factors(system.q), getattr(nets, "m", 1))
         if c is None and np.any(gf != 1.0):
             c = gf * goal_levels(nets.Lambda.numpy(), nets.delta.numpy())
         coeffs = freeze_coefficients(nets, cfg.beta, b, c)
@@ -467,5 +555,13 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
         for kind in cfg.kinds:
             cls, lay, guard = lays[kind]
             mod = cls(system, nets, i, lay, coeffs, m, guard)
-            out.append(Condition(f"{kind}_{i + 1}", kind, i, mod, lay.pairs(), lay.names))
+            if cfg.coordinates == "modal" and kind == "goal":
+                lay = state_layout(system, i, [system.goal_box(i)])  # placeholder box, replaced below
+                mod = GoalInclusion(system, nets, i, lay, coeffs, m, False)
+            cond = Condition(f"{kind}_{i + 1}", kind, i, mod, lay.pairs(), lay.names)
+            if cfg.coordinates == "modal" and (kind in MODAL_KINDS or kind == "goal"):
+                lv = coeffs.get()["c" if kind == "goal" else "b"]
+                lv = lv.detach().cpu().numpy() if isinstance(lv, torch.Tensor) else lv
+                to_modal(cond, system, nets, lay, lv)
+            out.append(cond)
     return out

@@ -39,7 +39,8 @@ def lattice(box: Box, per_dim: int) -> torch.Tensor:
 
 @torch.no_grad()
 def init_set_maxima(system, nets, per_dim: int = 33) -> np.ndarray:
-    """m_i = max of V_i over a lattice of X_I,i (x W_I,i for neighbourhood-input V), (q,) float64."""
+    """m_i = max of V_i over a lattice of X_I,i (x W_I,i for neighbourhood-input V), (q,) float64;
+    (q*m,) with m Lyapunov components per agent (agent-major)."""
     out = []
     nbhd = bool(getattr(nets, "V_on_neighbourhood", False))
     for i in range(system.q):
@@ -50,7 +51,7 @@ def init_set_maxima(system, nets, per_dim: int = 33) -> np.ndarray:
         V = nets.V[i]
         p = next(V.parameters(), None)
         dt = p.dtype if p is not None else torch.float32
-        out.append(float(V(x.to(dt)).max()))
+        out.extend(V(x.to(dt)).max(dim=0).values.double().tolist())  # one maximum per component
     return np.asarray(out, dtype=np.float64)
 
 

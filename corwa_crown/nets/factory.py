@@ -28,6 +28,8 @@ class NetsConfig:
     def __post_init__(self) -> None:
         if self.V_input not in ("state", "neighbourhood"):
             raise ValueError(f"nets.V_input must be 'state' or 'neighbourhood', got {self.V_input!r}")
+        if int(self.V_components) < 1:
+            raise ValueError(f"nets.V_components must be >= 1, got {self.V_components}")
 
     hidden: List[int] = field(default_factory=lambda: [16, 16])
     act: str = "tanh"
@@ -41,6 +43,9 @@ class NetsConfig:
     # speed as a state (it changes by at most T u_max per step) instead of a value that may
     # jump anywhere in its box every step; docs/theory.md section 5.9.
     V_input: str = "state"
+    # m > 1: a vector of m Lyapunov components per agent, Lambda and delta over all
+    # q*m components (agent i owns components i*m .. i*m+m-1); docs/theory.md 5.10
+    V_components: int = 1
     h_net_scale: float = 0.1
     pi_bound: str = "clamp"
     pi_net_scale: float = 0.0
@@ -63,6 +68,13 @@ def coupling_edges(system: InterconnectedSystem) -> list:
     return [(i, nb.index) for i in range(system.q) for nb in system.neighbours(i) if not nb.exogenous]
 
 
+def component_edges(system: InterconnectedSystem, m: int) -> list:
+    """Edges of the component-level Lambda (q*m square): every component of agent i
+    reads every component of each certified neighbour j; none within an agent, so
+    a lower-triangular agent graph stays lower triangular (Hurwitz by construction)."""
+    return [(i * m + k, j * m + l) for i, j in coupling_edges(system) for k in range(m) for l in range(m)]
+
+
 def local_box(system: InterconnectedSystem, i: int) -> Box:
     """Box of y_i = (x_i, w_i): operating box x observation box."""
     return Box.product([system.operating_box(i), system.observation_box(i)])
@@ -73,8 +85,9 @@ class CertificateNets(nn.Module):
                  Lambda: CouplingMatrix, Upsilon: CouplingMatrix, delta: NonnegVector,
                  V_input: str = "state") -> None:
         super().__init__()
-        if not (len(V) == len(h) == len(pi) == Lambda.q == Upsilon.q):
-            raise ValueError("V, h, pi, Lambda, Upsilon must all have q agents")
+        m = int(getattr(V[0], "components", 1)) if V else 1
+        if not (len(V) == len(h) == len(pi) == Upsilon.q) or Lambda.q != m * len(V):
+            raise ValueError("V, h, pi, Upsilon must have q agents and Lambda q * V_components rows")
         if V_input not in ("state", "neighbourhood"):
             raise ValueError(f"V_input must be 'state' or 'neighbourhood', got {V_input!r}")
         self.V, self.h, self.pi = nn.ModuleList(V), nn.ModuleList(h), nn.ModuleList(pi)
@@ -82,11 +95,20 @@ class CertificateNets(nn.Module):
         self.V_input = V_input
 
     @property
+    def m(self) -> int:
+        """Lyapunov components per agent."""
+        return int(getattr(self.V[0], "components", 1))
+
+    def comps(self, i: int) -> range:
+        """Indices of agent i's components in Lambda, delta, b, c."""
+        return range(i * self.m, (i + 1) * self.m)
+
+    @property
     def V_on_neighbourhood(self) -> bool:
         return self.V_input == "neighbourhood"
 
     def V_value(self, i: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """V_i (N, 1) at local state x (N, n) with observation w (N, obs_dim); w is
+        """V_i (N, m) at local state x (N, n) with observation w (N, obs_dim); w is
         ignored for state-input V."""
         return self.V[i](torch.cat([x, w], dim=1) if self.V_on_neighbourhood else x)
 
@@ -102,11 +124,12 @@ class CertificateNets(nn.Module):
         return torch.stack([self.pi[i](torch.cat([x[:, i, :], ws[i]], dim=1)) for i in range(self.q)], dim=1)
 
     def values(self, system: InterconnectedSystem, x: torch.Tensor, e: torch.Tensor) -> tuple:
-        """(V (B, q), h (B, q)) at global states x (B, q, n), e (B, n_exo)."""
+        """(V (B, q), h (B, q)) at global states x (B, q, n), e (B, n_exo); with
+        several Lyapunov components V_i is their sum (for plots)."""
         if e.dim() == 1:
             e = e.unsqueeze(1)
         ws = system.observations(x, e)
-        V = torch.cat([self.V_value(i, x[:, i, :], ws[i]) for i in range(self.q)], dim=1)
+        V = torch.cat([self.V_value(i, x[:, i, :], ws[i]).sum(dim=1, keepdim=True) for i in range(self.q)], dim=1)
         h = torch.cat([self.h[i](torch.cat([x[:, i, :], ws[i]], dim=1)) for i in range(self.q)], dim=1)
         return V, h
 
@@ -127,7 +150,7 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
             v_centre, v_half = system.equilibrium(i), np.maximum(0.5 * op.width, 1e-6)
         V.append(LyapunovNet(v_centre, v_half, cfg.hidden,
                              cfg.V_features, cfg.act, cfg.V_eps, cfg.V_quad_rank, cfg.V_quad,
-                             cfg.V_phi))
+                             cfg.V_phi, cfg.V_components))
         h.append(BarrierNet(yb.dim, barrier_prior(i) if barrier_prior else None, cfg.hidden, cfg.act,
                             yb.centre, half, cfg.h_net_scale))
         ub = system.control_box(i)
@@ -135,12 +158,12 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
                   if cfg.pi_anchor else None)
         pi.append(BoundedPolicy(yb.dim, ub.lo, ub.hi, policy_prior(i) if policy_prior else None, cfg.hidden,
                                 cfg.act, cfg.pi_bound, yb.centre, half, cfg.pi_net_scale, anchor=anchor))
-    edges = coupling_edges(system)
-    Lam = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.lambda_diag_hi,
+    edges, m = coupling_edges(system), int(cfg.V_components)
+    Lam = CouplingMatrix(system.q * m, component_edges(system, m), system.dt, diag_hi=cfg.lambda_diag_hi,
                          diag_init=cfg.lambda_diag_init, offdiag_init=cfg.lambda_offdiag_init)
     Ups = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.upsilon_diag_hi,
                          diag_init=cfg.upsilon_diag_init, offdiag_init=cfg.upsilon_offdiag_init)
-    return CertificateNets(V, h, pi, Lam, Ups, NonnegVector(system.q, cfg.delta_init), cfg.V_input)
+    return CertificateNets(V, h, pi, Lam, Ups, NonnegVector(system.q * m, cfg.delta_init), cfg.V_input)
 
 
 def build_platoon_nets(system, cfg: Optional[NetsConfig] = None) -> CertificateNets:

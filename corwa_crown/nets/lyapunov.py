@@ -15,6 +15,13 @@ phi="square" does the same for the MLP part: |phi(z)|_2^2 instead of |phi(z)|_1.
 With phi="abs" a trained phi has slope O(1) at x*, and the Lyapunov query at a
 disturbed equilibrium (platoon: leader off v*) then needs a slack of first order
 in the disturbance; only eps |z|_1 (eps small) keeps a kink.
+
+components = m > 1 gives a vector of m functions per agent (N, n) -> (N, m):
+component k sums the R rows and phi features of its own group (quad_rank and
+features are split evenly into m groups) plus eps |z|_1.  A vector Lyapunov
+function with one component per closed-loop mode lets every mode contract at its
+own rate in the comparison system (docs/theory.md section 5.10); each component
+is >= eps |z|_1, so every component is positive definite.
 """
 from __future__ import annotations
 
@@ -27,12 +34,25 @@ from torch import nn
 from .mlp import MLP, Normalize
 
 
+def _abs(x: torch.Tensor) -> torch.Tensor:
+    """|x| written as relu(x) + relu(-x).  Same values; but auto_LiRPA 0.3 bounds a
+    bare Abs whose interval crosses 0 from below by 0, while the two ReLUs get the
+    adaptive slopes, |x| >= x or >= -x: exact on a box that crosses 0 only by
+    rounding (a modal coordinate split at 0), which a bare Abs loses entirely."""
+    return torch.relu(x) + torch.relu(-x)
+
+
 class LyapunovNet(nn.Module):
     def __init__(self, x_star: Sequence[float], scale: Sequence[float], hidden: Sequence[int] = (16, 16),
                  features: int = 8, act: str = "tanh", eps: float = 0.05, quad_rank: int = 2,
-                 quad: str = "abs", phi: str = "abs") -> None:
+                 quad: str = "abs", phi: str = "abs", components: int = 1) -> None:
         super().__init__()
         n = len(x_star)
+        m = int(components)
+        if m < 1 or quad_rank % m or features % m:
+            raise ValueError(f"components={components} must be >= 1 and divide quad_rank ({quad_rank}) "
+                             f"and features ({features})")
+        self.components = m
         if eps <= 0:
             raise ValueError(f"eps must be > 0 for positive definiteness, got {eps}")
         if quad not in ("abs", "square"):
@@ -47,10 +67,33 @@ class LyapunovNet(nn.Module):
         self.R = nn.Linear(n, quad_rank, bias=False)
         self.x_star = tuple(float(v) for v in x_star)  # informational; forward uses self.norm
 
+    def split(self, x: torch.Tensor) -> tuple:
+        """(r, rest) with V = rest + |r| componentwise: r = R z (N, m) and rest the
+        phi and eps parts (N, m).  Only for quad "abs" with one R row per component.
+        Lets a condition write -V as min(-rest - r, -rest + r): two outputs that are
+        linear in r, which a linear relaxation bounds without the kink of |r|."""
+        if self.quad != "abs" or self.R.weight.shape[0] != self.components:
+            raise ValueError("split needs quad 'abs' and one R row per component")
+        z = self.norm(x)
+        p = self.phi.body(z)
+        p = p * p if self.phi_form == "square" else _abs(p)
+        e = self.eps * _abs(z).sum(dim=1, keepdim=True)
+        m = self.components
+        gp = p.shape[1] // m
+        rest = torch.cat([p[:, k * gp:(k + 1) * gp].sum(dim=1, keepdim=True) for k in range(m)], dim=1) + e
+        return self.R(z), rest
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         z = self.norm(x)
         p = self.phi.body(z)
-        v = (p * p if self.phi_form == "square" else p.abs()).sum(dim=1, keepdim=True)
+        p = p * p if self.phi_form == "square" else _abs(p)
         r = self.R(z)
-        v = v + (r * r if self.quad == "square" else r.abs()).sum(dim=1, keepdim=True)
-        return v + self.eps * z.abs().sum(dim=1, keepdim=True)
+        r = r * r if self.quad == "square" else _abs(r)
+        e = self.eps * _abs(z).sum(dim=1, keepdim=True)
+        if self.components == 1:
+            return p.sum(dim=1, keepdim=True) + r.sum(dim=1, keepdim=True) + e
+        m = self.components
+        gp, gr = p.shape[1] // m, r.shape[1] // m
+        cols = [p[:, k * gp:(k + 1) * gp].sum(dim=1, keepdim=True) + r[:, k * gr:(k + 1) * gr].sum(dim=1, keepdim=True)
+                for k in range(m)]
+        return torch.cat(cols, dim=1) + e

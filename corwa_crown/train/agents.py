@@ -25,8 +25,15 @@ def depends_on(system, i: int) -> List[int]:
     return [i] + [nb.index for nb in system.neighbours(i) if not nb.exogenous]
 
 
-def _edge_mask(cm, i: int) -> torch.Tensor:
-    return torch.tensor([r == i for r, _ in cm.edges], dtype=torch.bool)
+def _edge_mask(cm, rows) -> torch.Tensor:
+    rows = set(rows)
+    return torch.tensor([r in rows for r, _ in cm.edges], dtype=torch.bool)
+
+
+def _rows(nets, key: str, i: int) -> List[int]:
+    """Agent i's rows of Lambda / delta (one per Lyapunov component) or Upsilon."""
+    m = int(getattr(nets, "m", 1))
+    return [i] if key == "Upsilon" else list(range(i * m, (i + 1) * m))
 
 
 class AgentFreezer:
@@ -41,11 +48,12 @@ class AgentFreezer:
 
     def _coupling_state(self, i: int) -> dict:
         n = self.nets
-        out = {"delta": n.delta.param.detach()[i].clone()}
+        out = {"delta": n.delta.param.detach()[_rows(n, "delta", i)].clone()}
         for key in ("Lambda", "Upsilon"):
             cm = getattr(n, key)
-            out[key + "_diag"] = cm.diag_param.detach()[i].clone()
-            m = _edge_mask(cm, i)
+            rows = _rows(n, key, i)
+            out[key + "_diag"] = cm.diag_param.detach()[rows].clone()
+            m = _edge_mask(cm, rows)
             out[key + "_off"] = cm.off_param.detach()[m].clone()
         return out
 
@@ -68,11 +76,12 @@ class AgentFreezer:
             for k in ("V", "h", "pi"):
                 getattr(n, k)[i].load_state_dict(s["nets"][k])
             c = s["coupling"]
-            n.delta.param[i] = c["delta"]
+            n.delta.param[_rows(n, "delta", i)] = c["delta"]
             for key in ("Lambda", "Upsilon"):
                 cm = getattr(n, key)
-                cm.diag_param[i] = c[key + "_diag"]
-                m = _edge_mask(cm, i)
+                rows = _rows(n, key, i)
+                cm.diag_param[rows] = c[key + "_diag"]
+                m = _edge_mask(cm, rows)
                 if m.any():
                     cm.off_param[m] = c[key + "_off"]
 
@@ -103,12 +112,13 @@ def condition_fingerprint(cond: Condition, system) -> str:
                 h.update(t.detach().cpu().double().numpy().tobytes())
     C = mod.coeffs.get()
     arr = lambda v: np.asarray(v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
-    i = cond.agent
-    for key in ("Lambda", "Upsilon"):
-        h.update(arr(C[key])[i].tobytes())
-    h.update(arr(C["delta"])[i:i + 1].tobytes())
+    i, m = cond.agent, int(getattr(mod, "m", 1))
+    comps = lambda js: [j * m + k for j in js for k in range(m)]
+    h.update(arr(C["Lambda"])[comps([i])].tobytes())
+    h.update(arr(C["Upsilon"])[i].tobytes())
+    h.update(arr(C["delta"])[comps([i])].tobytes())
     for key in ("b", "c"):
-        h.update(arr(C[key])[deps].tobytes())
+        h.update(arr(C[key])[comps(deps)].tobytes())
     for lo, hi in cond.boxes:
         h.update(np.asarray(lo, dtype=np.float64).tobytes())
         h.update(np.asarray(hi, dtype=np.float64).tobytes())

@@ -346,6 +346,18 @@ class Cegis:
                     self.log(f"agent {i + 1} certified: frozen")
                     changed = True
 
+    def _round_zero(self, deadline: float) -> bool:
+        """verify_first: verdicts of the untrained certificate; True if all unsat."""
+        t0 = time.monotonic()
+        self.records = self.verify_all(self.cfg.verify_timeout, deadline)
+        self.update_freeze()
+        self.history.append(_round_zero_entry(self.records, time.monotonic() - t0))
+        self.history[-1]["frozen"] = sorted(self.freezer.frozen)
+        h = self.history[-1]
+        self.log(f"round 0 (before training): {h['unsat']}/{h['total']} unsat, not proven {h['failed']}")
+        self.save()
+        return h["unsat"] == h["total"]
+
     # -- the loop ----------------------------------------------------------------------
     def run(self, resume: bool = True) -> CegisResult:
         cfg = self.cfg
@@ -356,6 +368,8 @@ class Cegis:
         spent_before = self.train_seconds + self.verify_seconds
         deadline = t_start + max(0.0, cfg.time_budget - spent_before)
         done = bool(self.records) and all(r.verdict == "unsat" for r in self.records.values())
+        if cfg.verify_first and self.round == 0 and not self.history:
+            done = self._round_zero(deadline)
         while not done and self.round < cfg.max_rounds and time.monotonic() < deadline:
             t0 = time.monotonic()
             info = self.train_round()
@@ -376,6 +390,14 @@ class Cegis:
             done = n_ok == len(verdicts)
         return CegisResult(dict(self.records), self.round, bool(self.records) and done, self.history,
                            self.train_seconds, self.verify_seconds, time.monotonic() - t_start, self.resumed_from)
+
+
+def _round_zero_entry(records: Dict[str, QueryRecord], seconds: float) -> dict:
+    verdicts = {k: r.verdict for k, r in records.items()}
+    return {"round": 0, "epochs": 0, "lr": None, "loss": None, "val_violations": None,
+            "unsat": sum(v == "unsat" for v in verdicts.values()), "total": len(verdicts), "buffer": 0,
+            "frozen": [], "failed": sorted(k for k, v in verdicts.items() if v not in ("unsat", "deferred")),
+            "deferred": sorted(k for k, v in verdicts.items() if v == "deferred"), "seconds": seconds}
 
 
 def _bar(it, enabled: bool, desc: str):

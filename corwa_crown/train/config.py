@@ -101,6 +101,9 @@ class TrainConfig:
     cooperative: bool = True
     train_policy: bool = True        # False: pi_i keep their initial weights (the nominal law when pi_net_scale = 0);
                                      # their parameters' requires_grad is switched off and stays off
+    # verify the initial certificate before any training (round 0); a designed
+    # certificate that already holds is then kept exactly as designed
+    verify_first: bool = False
     freeze_certified: bool = True
     early_stop: bool = True          # leave the epoch loop once no sample violates any margin
     lazy_verify: bool = True         # run the verifier only for agents that survive the attacks
