@@ -1,9 +1,13 @@
-# Demo / default training config: the certified 3-follower platoon (corwa demo).
-# Sections system, nets, certificate: as configs/platoon.yaml (same values).
-# train  -> corwa_crown.train.config.TrainConfig (CEGIS; paper values in its docstring:
-#           30,000 samples, 80/20 split, lr 1e-3 with decay, <= 50 epochs/round, <= 100 rounds;
-#           this file uses smaller values to fit the demo's 300 s goal on 2 CPU cores)
-# prior  -> corwa_crown.certify.PriorConfig, export -> corwa_crown.certify.ExportConfig
+# Demo / default config: the certified 3-follower platoon (corwa demo).
+# A *modal vector* certificate: each follower has one Lyapunov component per mode of its
+# closed loop (nets.V_components = 2), Lambda and delta over the 6 components are designed
+# from the nominal law's linearisation (prior.kind = modal, train/priors.py), and the on-D
+# queries are stated in modal coordinates (certificate.coordinates = modal,
+# certificate/modal.py).  docs/theory.md sections 5.10-5.11 state what that proves;
+# docs/training.md why the scalar learned V (configs/train_platoon_scalar.yaml) cannot
+# certify this chain and how the set sizes and gains below were chosen.
+# Sections: system -> PlatoonConfig, nets -> NetsConfig, certificate -> CertificateConfig,
+# train -> TrainConfig, prior -> corwa_crown.certify.PriorConfig, export -> ExportConfig.
 system:
   name: platoon
   n_followers: 3
@@ -13,56 +17,45 @@ system:
   s_min: 5.0
   u_max: 5.0
   operating:
-    s:
-    - 0.0
-    - 40.0
-    v:
-    - 9.0
-    - 21.0
+    s: [0.0, 40.0]
+    v: [9.0, 21.0]
+  # +-3 m, +-1 m/s: with these gains no follower's control saturates anywhere in its
+  # domain (the modal inequalities are exact only without saturation)
   initial:
-    s:
-    - 12.0
-    - 28.0
-    v:
-    - 13.0
-    - 17.0
+    s: [17.0, 23.0]
+    v: [14.0, 16.0]
   goal:
-    s:
-    - 15.0
-    - 25.0
-    v:
-    - 12.5
-    - 17.5
+    s: [15.0, 25.0]
+    v: [12.5, 17.5]
   leader:
     kind: constant
     speed: 15.0
-    speed_range:
-    - 13.5
-    - 16.5
-    accel_range:
-    - -1.0
-    - 1.0
-    initial_speed_range:
-    - 13.5
-    - 16.5
+    speed_range: [13.5, 16.5]
+    accel_range: [-1.0, 1.0]
+    initial_speed_range: [13.5, 16.5]
     hold_steps: 10
     trace_csv: leader_trace.csv
+  # u = k_s (s - s* - headway (v - v*)) + k_v (v_pred - v), clipped to +-u_max.
+  # Softer than configs/train_platoon_scalar.yaml (0.3, 1.5, 1.0): modes 0.991 / 0.909
+  # per step, and |u| <= 4.7 m/s^2 on every domain (docs/training.md, "modal design")
   nominal:
-    k_s: 0.3
-    k_v: 1.5
-    headway: 1.0
+    k_s: 0.08
+    k_v: 0.9
+    headway: 1.2
 nets:
-  hidden:
-  - 16
-  - 16
+  hidden: [16, 16]
   act: tanh
+  V_components: 2     # one per closed-loop mode
   V_features: 8
-  V_eps: 0.005
-  V_quad_rank: 2
-  V_quad: square
+  V_eps: 0.0001       # eps |z|_1 keeps each component positive definite; tiny so it
+                      # barely perturbs the modal inequalities
+  V_quad_rank: 2      # one R row per component (the modal row)
+  V_quad: abs
+  V_abs: relu         # |x| = relu(x) + relu(-x): CROWN keeps the exact side on a box split at 0
+  V_input: state
   h_net_scale: 0.1
   pi_bound: clamp
-  pi_net_scale: 0.0
+  pi_net_scale: 0.0   # the policy is the clipped nominal law
   pi_anchor: true
   lambda_diag_init: -0.18
   lambda_diag_hi: -0.01
@@ -76,7 +69,10 @@ nets:
   headway_unit: 10.0
 certificate:
   beta: 6.0
-  guard: true
+  levels: init        # b: smallest levels with Lambda b + delta <= 0 above 1.01 x max V on X_I
+  init_factor: 1.01
+  coordinates: modal
+  guard: true         # used by the queries that stay in state coordinates
   margins:
     e_V: 0.0
     e_h: 0.0
@@ -85,14 +81,7 @@ certificate:
     domain: 0.0
     init_level: 0.0
     goal: 0.0
-  kinds:
-  - lyapunov
-  - barrier
-  - barrier_init
-  - barrier_unsafe
-  - domain
-  - init_level
-  - goal
+  kinds: [lyapunov, barrier, barrier_init, barrier_unsafe, domain, init_level, goal]
 train:
   seed: 0
   n_samples: 4000
@@ -110,11 +99,13 @@ train:
   attack_samples: 4096
   attack_restarts: 16
   attack_steps: 30
-  verify_timeout: 10.0
+  verify_first: true  # the designed certificate is verified before any training
+  verify_timeout: 30.0
   final_timeout: 60.0
   final_budget: 120.0
   time_budget: 200.0
   cooperative: true
+  train_policy: false
   freeze_certified: true
   early_stop: true
   threads: 1
@@ -124,7 +115,7 @@ train:
     sigma_clf: 1.0
     sigma_cbf: 1.0
     cex_weight: 1.0
-    margins:        # hinge slacks; lyapunov must stay << T * delta
+    margins:
       lyapunov: 0.0002
       barrier: 0.0005
       barrier_init: 0.02
@@ -139,8 +130,11 @@ train:
       init_level: 0.05
 prior:
   lyapunov: true
+  kind: modal
+  modal_slack: 0.02         # rates 2 % slower, gains 2 % larger than the design: strict inequalities
+  modal_delta_floor: 0.03   # delta_i >= 0.03: every Lyapunov output >= T * 0.03 = 3e-3
   V_scale: 1.0
-  phi_scale: 0.1
+  phi_scale: 0.0
 export:
   onnx: true
   reverify_onnx: false

@@ -228,6 +228,8 @@ class ConditionModule(nn.Module):
 
     def comp_levels(self, j: int, v: torch.Tensor) -> List[tuple]:
         """[(component index, (N, 1) value)] for agent j's V components v (N, m)."""
+        if self.m == 1:  # no slicing: keeps the exported graphs of scalar certificates unchanged
+            return [(j, v)]
         return [(j * self.m + k, v[:, k:k + 1]) for k in range(self.m)]
 
     def Vv(self, j: int, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -307,6 +309,8 @@ class LyapunovDecrease(ConditionModule):
         w = self.system.observe(i, nst)
         x_next = self.policy_step(i, x, w)
         vi = self.Vv(i, x, w)
+        if m == 1 and not self.split_abs:
+            return self._scalar(z, x, w, nst, x_next, vi, C)
         levels = self.comp_levels(i, vi)
         nbr_v = []
         for k, j in self.certified_nbrs():
@@ -314,16 +318,17 @@ class LyapunovDecrease(ConditionModule):
             vj = self.Vv(j, nst[k], self.col(z, f"aux{k}") if self.V_nbhd else None)
             nbr_v.append((j, vj))
             levels += self.comp_levels(j, vj)
+        col = (lambda v, a: v) if m == 1 else (lambda v, a: v[:, a:a + 1])
         rows = []
         for a in range(m):
             ia = i * m + a
-            r = vi[:, a:a + 1] * (1.0 + T * co.scalar(C["Lambda"][ia][ia]))
+            r = col(vi, a) * (1.0 + T * co.scalar(C["Lambda"][ia][ia]))
             for bb in range(m):
                 if bb != a:
-                    r = r + vi[:, bb:bb + 1] * (T * co.scalar(C["Lambda"][ia][i * m + bb]))
+                    r = r + col(vi, bb) * (T * co.scalar(C["Lambda"][ia][i * m + bb]))
             for j, vj in nbr_v:
                 for bb in range(m):
-                    r = r + vj[:, bb:bb + 1] * (T * co.scalar(C["Lambda"][ia][j * m + bb]))
+                    r = r + col(vj, bb) * (T * co.scalar(C["Lambda"][ia][j * m + bb]))
             rows.append(r + T * co.scalar(C["delta"][ia]) - T * self.margins.e_V)
         rhs = rows[0] if m == 1 else torch.cat(rows, dim=1)
         w_next = self.system.observe(i, self.neighbour_successors(z, nst)) if self.V_nbhd else None
@@ -334,7 +339,23 @@ class LyapunovDecrease(ConditionModule):
             out = rhs - self.Vv(i, x_next, w_next)
         return self.apply_guard(out, levels, C)
 
+    def _scalar(self, z, x, w, nst, x_next, vi, C) -> torch.Tensor:
+        """One component, unsplit: the original operation order (the exported
+        graphs of scalar certificates and the shipped benchmark stay byte-identical)."""
+        i, T, co = self.i, self.dt, self.coeffs
+        rhs = vi * (1.0 + T * co.scalar(C["Lambda"][i][i]))
+        levels = [(i, vi)]
+        for k, j in self.certified_nbrs():
+            vj = self.Vv(j, nst[k], self.col(z, f"aux{k}") if self.V_nbhd else None)
+            rhs = rhs + vj * (T * co.scalar(C["Lambda"][i][j]))
+            levels.append((j, vj))
+        rhs = rhs + T * co.scalar(C["delta"][i]) - T * self.margins.e_V
+        w_next = self.system.observe(i, self.neighbour_successors(z, nst)) if self.V_nbhd else None
+        out = rhs - self.Vv(i, x_next, w_next)
+        return self.apply_guard(out, levels, C)
+
     def enable_split(self) -> None:
+        self.V[str(self.i)].check_split()
         self.split_abs = True
         self.n_out = 2 * self.m
 
@@ -349,13 +370,18 @@ class BarrierInvariance(ConditionModule):
         nst = self.nbr_states(z)
         w = sysm.observe(i, nst)
         x_next = self.policy_step(i, x, w)
-        coupling, levels = None, []
-        for k, j in self.certified_nbrs():
+        nxt, coupling, levels = [], None, []
+        for k, nb in enumerate(sysm.neighbours(i)):
             aux = self.col(z, f"aux{k}")
-            term = self.h[str(j)](torch.cat([nst[k], aux], dim=1)) * (T * co.scalar(C["Upsilon"][i][j]))
-            coupling = term if coupling is None else coupling + term
-            levels += self.comp_levels(j, self.Vv(j, nst[k], aux))
-        w_next = sysm.observe(i, self.neighbour_successors(z, nst))
+            if nb.exogenous:
+                nxt.append(sysm.exogenous_agents[nb.index].step(nst[k], aux))
+            else:
+                j = nb.index
+                nxt.append(self.policy_step(j, nst[k], aux))
+                term = self.h[str(j)](torch.cat([nst[k], aux], dim=1)) * (T * co.scalar(C["Upsilon"][i][j]))
+                coupling = term if coupling is None else coupling + term
+                levels += self.comp_levels(j, self.Vv(j, nst[k], aux))
+        w_next = sysm.observe(i, nxt)
         hi_now = self.h[str(i)](torch.cat([x, w], dim=1))
         out = self.h[str(i)](torch.cat([x_next, w_next], dim=1)) - hi_now * (1.0 + T * co.scalar(C["Upsilon"][i][i]))
         if coupling is not None:
@@ -380,7 +406,8 @@ class BarrierUnsafe(ConditionModule):
         x = self.col(z, "x")
         y = torch.cat([x, self.col(z, "w")], dim=1)
         out = -self.h[str(self.i)](y) - self.margins.unsafe
-        return self.apply_guard(out, self.comp_levels(self.i, self.Vv(self.i, x, self.col(z, "w"))), self._coef())
+        w = self.col(z, "w") if self.V_nbhd else None
+        return self.apply_guard(out, self.comp_levels(self.i, self.Vv(self.i, x, w)), self._coef())
 
 
 class DomainInvariance(ConditionModule):
@@ -413,8 +440,10 @@ class InitialLevel(ConditionModule):
     def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         v = self.Vv(self.i, self.col(z, "x"), self.col(z, "w") if self.V_nbhd else None)
         C, i, m = self._coef(), self.i, self.m
+        if m == 1:
+            return self.coeffs.scalar(C["b"][i]) - v - self.margins.init_level
         cols = [self.coeffs.scalar(C["b"][i * m + a]) - v[:, a:a + 1] for a in range(m)]
-        return (cols[0] if m == 1 else torch.cat(cols, dim=1)) - self.margins.init_level
+        return torch.cat(cols, dim=1) - self.margins.init_level
 
 
 class GoalLevel(ConditionModule):
@@ -425,6 +454,8 @@ class GoalLevel(ConditionModule):
     def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         v = self.Vv(self.i, self.col(z, "x"), self.col(z, "w") if self.V_nbhd else None)
         C, i, m = self._coef(), self.i, self.m
+        if m == 1:
+            return v - self.coeffs.scalar(C["c"][i]) - self.margins.goal
         out = None
         for a in range(m):
             t = v[:, a:a + 1] - self.coeffs.scalar(C["c"][i * m + a])

@@ -46,6 +46,7 @@ class NetsConfig:
     # m > 1: a vector of m Lyapunov components per agent, Lambda and delta over all
     # q*m components (agent i owns components i*m .. i*m+m-1); docs/theory.md 5.10
     V_components: int = 1
+    V_abs: str = "abs"    # "relu": |x| as relu(x) + relu(-x) in V (tighter CROWN bounds; nets/lyapunov.py)
     h_net_scale: float = 0.1
     pi_bound: str = "clamp"
     pi_net_scale: float = 0.0
@@ -150,7 +151,7 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
             v_centre, v_half = system.equilibrium(i), np.maximum(0.5 * op.width, 1e-6)
         V.append(LyapunovNet(v_centre, v_half, cfg.hidden,
                              cfg.V_features, cfg.act, cfg.V_eps, cfg.V_quad_rank, cfg.V_quad,
-                             cfg.V_phi, cfg.V_components))
+                             cfg.V_phi, cfg.V_components, cfg.V_abs))
         h.append(BarrierNet(yb.dim, barrier_prior(i) if barrier_prior else None, cfg.hidden, cfg.act,
                             yb.centre, half, cfg.h_net_scale))
         ub = system.control_box(i)

@@ -34,19 +34,24 @@ from torch import nn
 from .mlp import MLP, Normalize
 
 
-def _abs(x: torch.Tensor) -> torch.Tensor:
-    """|x| written as relu(x) + relu(-x).  Same values; but auto_LiRPA 0.3 bounds a
-    bare Abs whose interval crosses 0 from below by 0, while the two ReLUs get the
-    adaptive slopes, |x| >= x or >= -x: exact on a box that crosses 0 only by
-    rounding (a modal coordinate split at 0), which a bare Abs loses entirely."""
+def _relu_abs(x: torch.Tensor) -> torch.Tensor:
+    """|x| written as relu(x) + relu(-x) (abs_form "relu").  Same values; but
+    auto_LiRPA 0.3 bounds a bare Abs whose interval crosses 0 from below by 0,
+    while the two ReLUs get the adaptive slopes, |x| >= x or >= -x: exact on a box
+    that crosses 0 only by rounding (a modal coordinate split at 0), which a bare
+    Abs loses entirely.  "abs" (the default) keeps the exported graphs of earlier
+    certificates and benchmarks unchanged."""
     return torch.relu(x) + torch.relu(-x)
 
 
 class LyapunovNet(nn.Module):
     def __init__(self, x_star: Sequence[float], scale: Sequence[float], hidden: Sequence[int] = (16, 16),
                  features: int = 8, act: str = "tanh", eps: float = 0.05, quad_rank: int = 2,
-                 quad: str = "abs", phi: str = "abs", components: int = 1) -> None:
+                 quad: str = "abs", phi: str = "abs", components: int = 1, abs_form: str = "abs") -> None:
         super().__init__()
+        if abs_form not in ("abs", "relu"):
+            raise ValueError(f"abs_form must be 'abs' or 'relu', got {abs_form!r}")
+        self.abs_form = abs_form
         n = len(x_star)
         m = int(components)
         if m < 1 or quad_rank % m or features % m:
@@ -67,17 +72,24 @@ class LyapunovNet(nn.Module):
         self.R = nn.Linear(n, quad_rank, bias=False)
         self.x_star = tuple(float(v) for v in x_star)  # informational; forward uses self.norm
 
+    def _abs(self, x: torch.Tensor) -> torch.Tensor:
+        return _relu_abs(x) if self.abs_form == "relu" else x.abs()
+
+    def check_split(self) -> None:
+        if self.quad != "abs" or self.R.weight.shape[0] != self.components:
+            raise ValueError("split needs V_quad 'abs' and one R row per component")
+
     def split(self, x: torch.Tensor) -> tuple:
         """(r, rest) with V = rest + |r| componentwise: r = R z (N, m) and rest the
         phi and eps parts (N, m).  Only for quad "abs" with one R row per component.
         Lets a condition write -V as min(-rest - r, -rest + r): two outputs that are
-        linear in r, which a linear relaxation bounds without the kink of |r|."""
-        if self.quad != "abs" or self.R.weight.shape[0] != self.components:
-            raise ValueError("split needs quad 'abs' and one R row per component")
+        linear in r, which a linear relaxation bounds without the kink of |r|.
+        Call :meth:`check_split` once first (kept out of forward so tracing for
+        ONNX export sees no Python branch on shapes)."""
         z = self.norm(x)
         p = self.phi.body(z)
-        p = p * p if self.phi_form == "square" else _abs(p)
-        e = self.eps * _abs(z).sum(dim=1, keepdim=True)
+        p = p * p if self.phi_form == "square" else self._abs(p)
+        e = self.eps * self._abs(z).sum(dim=1, keepdim=True)
         m = self.components
         gp = p.shape[1] // m
         rest = torch.cat([p[:, k * gp:(k + 1) * gp].sum(dim=1, keepdim=True) for k in range(m)], dim=1) + e
@@ -86,12 +98,16 @@ class LyapunovNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         z = self.norm(x)
         p = self.phi.body(z)
-        p = p * p if self.phi_form == "square" else _abs(p)
-        r = self.R(z)
-        r = r * r if self.quad == "square" else _abs(r)
-        e = self.eps * _abs(z).sum(dim=1, keepdim=True)
         if self.components == 1:
-            return p.sum(dim=1, keepdim=True) + r.sum(dim=1, keepdim=True) + e
+            # this operation order is the one earlier certificates were exported with
+            v = (p * p if self.phi_form == "square" else self._abs(p)).sum(dim=1, keepdim=True)
+            r = self.R(z)
+            v = v + (r * r if self.quad == "square" else self._abs(r)).sum(dim=1, keepdim=True)
+            return v + self.eps * self._abs(z).sum(dim=1, keepdim=True)
+        p = p * p if self.phi_form == "square" else self._abs(p)
+        r = self.R(z)
+        r = r * r if self.quad == "square" else self._abs(r)
+        e = self.eps * self._abs(z).sum(dim=1, keepdim=True)
         m = self.components
         gp, gr = p.shape[1] // m, r.shape[1] // m
         cols = [p[:, k * gp:(k + 1) * gp].sum(dim=1, keepdim=True) + r[:, k * gr:(k + 1) * gr].sum(dim=1, keepdim=True)

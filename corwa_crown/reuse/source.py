@@ -86,6 +86,11 @@ class SourceCertificate:
         q = int(self.system.q)
         self.Lambda = np.asarray(self.Lambda, dtype=np.float64)
         self.Upsilon = np.asarray(self.Upsilon, dtype=np.float64)
+        if self.Lambda.ndim == 2 and self.Lambda.shape[0] == self.Lambda.shape[1] and \
+                self.Lambda.shape[0] > q and self.Lambda.shape[0] % q == 0:
+            raise ValueError(f"{self.origin}: the certificate has {self.Lambda.shape[0] // q} Lyapunov components "
+                             f"per agent (nets.V_components; Lambda is {self.Lambda.shape}); reuse maps one "
+                             f"component per agent and does not handle vector certificates yet")
         for name in ("Lambda", "Upsilon"):
             if getattr(self, name).shape != (q, q):
                 raise ValueError(f"{self.origin}: {name} must be ({q}, {q}), got {getattr(self, name).shape}")
