@@ -410,23 +410,36 @@ class BarrierUnsafe(ConditionModule):
         return self.apply_guard(out, self.comp_levels(self.i, self.Vv(self.i, x, w)), self._coef())
 
 
-class DomainInvariance(ConditionModule):
+class _BoxOutputs(ConditionModule):
+    """Outputs (x_d - lo_d, hi_d - x_d) per dimension of a box given by ``box_of``."""
+
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
-        box = self.system.operating_box(self.i)
+        box = self.box_of()
         self.lo = [float(v) for v in box.lo]
         self.hi = [float(v) for v in box.hi]
         self.n_out = 2 * len(self.lo)
 
+    def box_of(self) -> Box:
+        raise NotImplementedError
+
+    def inside(self, x: torch.Tensor) -> torch.Tensor:
+        # plain constants (no buffers): see nets.mlp.frozen
+        cols = []
+        for d in range(len(self.lo)):
+            cols.append(x[:, d:d + 1] - self.lo[d])
+            cols.append(self.hi[d] - x[:, d:d + 1])
+        return torch.cat(cols, dim=1)
+
+
+class DomainInvariance(_BoxOutputs):
+    def box_of(self) -> Box:
+        return self.system.operating_box(self.i)
+
     def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         x, w = self.col(z, "x"), self.col(z, "w")
         xn = self.policy_step(self.i, x, w)
-        # x+ - lo and hi - x+ per dimension, via constant scaling (no buffers)
-        cols = []
-        for d in range(len(self.lo)):
-            cols.append(xn[:, d:d + 1] - self.lo[d])
-            cols.append(self.hi[d] - xn[:, d:d + 1])
-        out = torch.cat(cols, dim=1) - self.margins.domain
+        out = self.inside(xn) - self.margins.domain
         return self.apply_guard(out, self.comp_levels(self.i, self.Vv(self.i, x, w)), self._coef())
 
 
@@ -463,26 +476,17 @@ class GoalLevel(ConditionModule):
         return out - self.margins.goal
 
 
-class GoalInclusion(ConditionModule):
+class GoalInclusion(_BoxOutputs):
     """Goal query in modal coordinates: every x(y) with |y_k| <= c_hat_k lies in the
     open goal box (outputs x_d - lo_d and hi_d - x_d, minus m_goal).  Since
     V_k >= |y_k|, {V_i <= c_hat_i} is inside that parallelogram, so this implies
     the state-coordinate goal query's claim (certificate/modal.py)."""
 
-    def __init__(self, *args, **kw) -> None:
-        super().__init__(*args, **kw)
-        g = self.system.goal_box(self.i)
-        self.lo = [float(v) for v in g.lo]
-        self.hi = [float(v) for v in g.hi]
-        self.n_out = 2 * len(self.lo)
+    def box_of(self) -> Box:
+        return self.system.goal_box(self.i)
 
     def evaluate(self, z: torch.Tensor) -> torch.Tensor:
-        x = self.col(z, "x")
-        cols = []
-        for d in range(len(self.lo)):
-            cols.append(x[:, d:d + 1] - self.lo[d])
-            cols.append(self.hi[d] - x[:, d:d + 1])
-        return torch.cat(cols, dim=1) - self.margins.goal
+        return self.inside(self.col(z, "x")) - self.margins.goal
 
 
 # -- condition objects ------------------------------------------------------------
