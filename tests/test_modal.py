@@ -174,3 +174,21 @@ def test_designed_controller_1000_runs_safe_and_reach_goal(designed):
         last = st[:, -1]
         inside = np.all((last >= goal.lo) & (last <= goal.hi), axis=(1, 2))
         assert inside.all(), (name, int((~inside).sum()))
+
+
+def test_goal_levels_of_earlier_agents_do_not_move_when_later_rows_change():
+    """c = (-Lambda)^-1 delta by forward substitution for a lower-triangular Lambda:
+    changing a later agent's row leaves earlier entries bit-identical (a dense
+    solve moved them by ~1e-15, which changed frozen agents' proof fingerprints)."""
+    from corwa_crown.certificate.checks import goal_levels
+    rng = np.random.default_rng(0)
+    L = np.tril(rng.uniform(0.0, 0.5, (12, 12)), -1) - np.diag(rng.uniform(0.1, 2.0, 12))
+    d = rng.uniform(0.0, 1.0, 12)
+    c1 = goal_levels(L, d)
+    np.testing.assert_allclose(c1, np.linalg.solve(-L, d), rtol=1e-12)
+    L2, d2 = L.copy(), d.copy()
+    L2[8:, :] *= 1.7
+    L2[8:, 8:] = np.diag(np.diag(L)[8:]) * 1.3
+    d2[8:] += 5.0
+    c2 = goal_levels(L2, d2)
+    assert np.array_equal(c1[:8], c2[:8])

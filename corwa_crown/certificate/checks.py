@@ -80,6 +80,14 @@ def goal_levels(Lambda, delta) -> np.ndarray:
     """c = (-Lambda)^{-1} delta: where the comparison system z+ = (I+dt Λ) z + dt δ
     settles.  c >= 0 for Metzler Hurwitz Λ and δ >= 0."""
     L, d = _arr(Lambda), _arr(delta).reshape(-1)
+    if np.allclose(np.triu(L, 1), 0.0, atol=0.0, rtol=0.0) and np.all(np.diag(L) != 0):
+        # forward substitution: c_i then depends only on rows <= i, bit for bit, so
+        # training a later agent cannot change the goal level (and with it the
+        # proof fingerprint) of an agent already certified and frozen
+        c = np.zeros_like(d)
+        for i in range(d.shape[0]):
+            c[i] = (d[i] + L[i, :i] @ c[:i]) / (-L[i, i])
+        return c
     return np.linalg.solve(-L, d)
 
 

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..certificate.checks import goal_levels
 from ..certificate.conditions import KINDS, CertificateConfig, freeze_coefficients, level_rule
 from ..systems.base import InterconnectedSystem
 
@@ -143,7 +144,7 @@ def source_from_nets(system: InterconnectedSystem, nets, verdicts: Dict[str, str
         b = level_rule(system, cert)(nets)
     gf = cert.goal_factors(system.q)
     if c_hat is None and np.any(gf != 1.0):
-        c_hat = gf * np.linalg.solve(-nets.Lambda.numpy(), nets.delta.numpy())
+        c_hat = gf * goal_levels(nets.Lambda.numpy(), nets.delta.numpy())
     co = freeze_coefficients(nets, cert.beta, b, c_hat).get()
     return SourceCertificate(system, co["Lambda"], co["Upsilon"], co["delta"], co["b"], co["c"], dict(verdicts),
                              [agent_net_key(nets, i) for i in range(system.q)], nets=nets,
