@@ -192,3 +192,18 @@ def test_goal_levels_of_earlier_agents_do_not_move_when_later_rows_change():
     d2[8:] += 5.0
     c2 = goal_levels(L2, d2)
     assert np.array_equal(c1[:8], c2[:8])
+
+
+def test_verify_first_keeps_a_certificate_that_already_holds(tmp_path):
+    """train.verify_first: round 0 verifies before any training; when every query
+    is proven nothing is trained and the nets stay exactly as designed."""
+    from corwa_crown.train.cegis import Cegis
+
+    cfg, system, nets = _designed()
+    cert = dataclasses.replace(cfg.certificate, kinds=["init_level", "goal", "domain"])
+    tc = dataclasses.replace(cfg.train, verify_first=True, progress=False, time_budget=120.0, max_rounds=3)
+    before = {k: v.clone() for k, v in nets.state_dict().items()}
+    res = Cegis(system, nets, cert, tc, out=tmp_path).run()
+    assert res.all_unsat and res.rounds == 0
+    assert res.history[0]["round"] == 0 and res.history[0]["unsat"] == 9 and res.train_seconds == 0.0
+    assert all(torch.equal(before[k], v) for k, v in nets.state_dict().items())

@@ -143,6 +143,7 @@ class Cegis:
         self.verify_seconds = 0.0
         self.gen = torch.Generator().manual_seed(cfg.seed + 2)
         self.resumed_from: Optional[int] = None
+        self._in_round_zero = False
 
     # -- checkpoints -------------------------------------------------------------
     def checkpoint_path(self) -> Optional[Path]:
@@ -312,7 +313,8 @@ class Cegis:
                     out[c.name] = QueryRecord(c.name, c.agent, c.kind, "sat", time.monotonic() - t1, 0, 0.0,
                                               self.round, "attack", fp, int(bad.shape[0]),
                                               "falsified by sampling/PGD")
-        for c in _bar(order, self.cfg.progress, f"round {self.round + 1} verify"):
+        label = "final" if not allow_attack else f"round {self.round + (0 if self._in_round_zero else 1)}"
+        for c in _bar(order, self.cfg.progress, f"{label} verify"):
             if c.name in out:
                 continue
             fp = condition_fingerprint(c, self.system)
@@ -349,7 +351,11 @@ class Cegis:
     def _round_zero(self, deadline: float) -> bool:
         """verify_first: verdicts of the untrained certificate; True if all unsat."""
         t0 = time.monotonic()
-        self.records = self.verify_all(self.cfg.verify_timeout, deadline)
+        self._in_round_zero = True
+        try:
+            self.records = self.verify_all(self.cfg.verify_timeout, deadline)
+        finally:
+            self._in_round_zero = False
         self.update_freeze()
         self.history.append(_round_zero_entry(self.records, time.monotonic() - t0))
         self.history[-1]["frozen"] = sorted(self.freezer.frozen)
