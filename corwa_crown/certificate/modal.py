@@ -77,6 +77,10 @@ def to_modal(cond, system, nets, layout, b: np.ndarray) -> None:
             if np.any(bj <= 0) or not np.all(np.isfinite(bj)):
                 raise ValueError(f"{cond.name}: levels b of agent {j + 1} must be finite and > 0, got {bj}")
             names[sl] = [f"y{k + 1}_{j + 1}" for k in range(m)]
+            # the input map is stored in float32: widen the boxes a little so that
+            # every point of D still maps inside them after rounding (a larger box
+            # only claims more)
+            bj = bj * (1.0 + 1e-6) + 1e-9
             parts.append([tuple(zip(*sides)) for sides in itertools.product(*[[(-bk, 0.0), (0.0, bk)] for bk in bj])])
         else:
             parts.append(_group_alternatives(layout, cond.boxes, gname))

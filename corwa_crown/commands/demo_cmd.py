@@ -51,6 +51,13 @@ def _run_robots(args) -> int:
     certified = bool(verdicts) and n_ok == len(verdicts)
     print(f"robots: {n_ok}/{len(verdicts)} queries unsat; {'certified' if certified else 'NOT certified'}; "
           f"report {Path(args.out) / 'report.json'}")
+    if getattr(args, "quick", False):
+        # as for the platoon: --quick is a smoke run of the whole pipeline (CI-sized
+        # budgets), judged by having run end to end, not by its verdicts
+        ran = bool(verdicts) and (Path(args.out) / "report.json").is_file()
+        print(f"robots --quick: smoke run {'completed' if ran else 'FAILED'} (budgets too small to certify; "
+              f"the default run is the one that proves)")
+        return 0 if ran else 1
     return 0 if certified else 1
 
 
