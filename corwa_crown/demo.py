@@ -43,7 +43,8 @@ def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=Non
     """Nominal vs learned rollouts (table + Monte Carlo check + one plot);
     noncoop: optional (nets, certified) of the non-cooperative baseline."""
     from .sim import monte_carlo_check, nets_controller, nominal_controller, plot_rollout, rollout
-    from .sim import leader_profiles, sample_initial_states, simulate_table
+    from .sim import leader_profiles, rollout_values, sample_initial_states, simulate_table
+    from .sim.plots import plot_contours
 
     t0 = time.monotonic()
     steps, runs = (300, 10) if quick else (1000, 50)
@@ -59,7 +60,11 @@ def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=Non
     try:
         x0 = sample_initial_states(system, 1, seed=0)
         res = rollout(system, ctrls[coop], profiles["random"], x0, min(steps, 600), 0)
-        files.append(str(plot_rollout(res, system, out / "plots" / "rollout_cooperative.png")))
+        V, h = rollout_values(system, nets, res)  # V_p(t), h_p(t) panels
+        files.append(str(plot_rollout(res, system, out / "plots" / "rollout_cooperative.png", V, h,
+                                      title="cooperative controller, random leader, seed 0")))
+        for i in range(system.q):
+            files.append(str(plot_contours(nets, system, i, out / "plots" / f"contours_agent{i + 1}.png")))
     except Exception as e:  # plotting is a convenience; the table is the result
         files.append(f"plot failed: {type(e).__name__}: {e}")
     return {"rows": rows, "table_md": table, "monte_carlo": mc, "files": files,

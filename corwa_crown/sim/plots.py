@@ -79,7 +79,8 @@ def plot_rollout(result: RolloutResult, system, path, V: Optional[np.ndarray] = 
 
 def plot_contours(nets, system, agent: int, path, n_grid: int = 81, levels: int = 20,
                   pred_speed: Optional[float] = None, V_levels: Optional[Sequence[float]] = None) -> Path:
-    """Contours of V_agent(s, v) and h_agent(s, v, v_pred) over the agent's
+    """Contours of V_agent(s, v) (one panel per Lyapunov component) and
+    h_agent(s, v, v_pred) over the agent's
     operating box, with the predecessor speed fixed at its equilibrium v*
     (or ``pred_speed``).  Marks the unsafe strip s < s_min, the initial and goal
     boxes, the zero level of h and (optionally) V level sets ``V_levels``."""
@@ -98,10 +99,16 @@ def plot_contours(nets, system, agent: int, path, n_grid: int = 81, levels: int 
     xs = torch.as_tensor(np.stack([S.ravel(), Vg.ravel()], axis=1), dtype=dtype)
     y = torch.cat([xs, torch.full((xs.shape[0], 1), vp, dtype=dtype)], dim=1)
     with torch.no_grad():
-        Vv = nets.V_value(agent, xs, y[:, 2:]).double().numpy().reshape(S.shape)
+        Vall = nets.V_value(agent, xs, y[:, 2:]).double().numpy()      # (N, m)
         hv = nets.h[agent](y).double().numpy().reshape(S.shape)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, Z, name in ((axes[0], Vv, f"V_{agent + 1}(s, v)" + (f", v_pred={vp:g}" if nets.V_on_neighbourhood else "")), (axes[1], hv, f"h_{agent + 1}(s, v, v_pred={vp:g})")):
+    m = Vall.shape[1]
+    Vs = [Vall[:, k].reshape(S.shape) for k in range(m)]
+    tail = f", v_pred={vp:g}" if nets.V_on_neighbourhood else ""
+    vnames = [f"V_{agent + 1}(s, v){tail}"] if m == 1 else \
+        [f"V_{agent + 1},{k + 1}(s, v){tail} (component {k + 1})" for k in range(m)]
+    fig, axes = plt.subplots(1, m + 1, figsize=(5.5 * (m + 1), 4.2))
+    panels = list(zip(axes[:m], Vs, vnames)) + [(axes[m], hv, f"h_{agent + 1}(s, v, v_pred={vp:g})")]
+    for ax, Z, name in panels:
         cs = ax.contourf(S, Vg, Z, levels=levels, cmap="viridis")
         fig.colorbar(cs, ax=ax)
         ax.axvspan(op.lo[0], c.s_min, color="red", alpha=0.15, label="unsafe s < s_min")
@@ -112,12 +119,15 @@ def plot_contours(nets, system, agent: int, path, n_grid: int = 81, levels: int 
         ax.plot([c.s_star], [c.v_star], "r*", ms=8, label="(s*, v*)")
         ax.set_xlabel("spacing s [m]")
         ax.set_ylabel("speed v [m/s]")
-        ax.set_title(name)
+        ax.set_title(name, fontsize=9)
     if np.nanmin(hv) < 0.0 < np.nanmax(hv):
-        axes[1].contour(S, Vg, hv, levels=[0.0], colors="red", linewidths=1.5)
+        axes[m].contour(S, Vg, hv, levels=[0.0], colors="red", linewidths=1.5)
     if V_levels:
-        lv = sorted(float(a) for a in V_levels)
-        axes[0].contour(S, Vg, Vv, levels=lv, colors="white", linewidths=1.0)
+        # one level per component (agent-major, as the certificate's b or c)
+        lv = np.asarray([float(a) for a in V_levels]).reshape(-1)
+        for k in range(m):
+            vals = sorted(lv[k::m]) if lv.size == m else sorted(lv)
+            axes[k].contour(S, Vg, Vs[k], levels=vals, colors="white", linewidths=1.0)
     axes[0].legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
