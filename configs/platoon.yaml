@@ -15,9 +15,9 @@ system:
   operating:            # X_i: where every condition is checked (contains the unsafe strip s < s_min)
     s: [0.0, 40.0]
     v: [9.0, 21.0]
-  initial:              # X_I,i (+-3 m, +-1 m/s: no saturation on the modal domains; docs/training.md)
-    s: [17.0, 23.0]
-    v: [14.0, 16.0]
+  initial:              # X_I,i (+-4 m, +-1.5 m/s: no saturation on the modal domains; docs/training.md)
+    s: [16.0, 24.0]
+    v: [13.5, 16.5]
   goal:                 # G_i (contains (s*, v*))
     s: [15.0, 25.0]
     v: [12.5, 17.5]
@@ -30,9 +30,9 @@ system:
     hold_steps: 10
     trace_csv: leader_trace.csv  # used when kind = trace (package data folder, then CWD)
   nominal:              # u = k_s (s - s* - headway (v - v*)) + k_v (v_pred - v), clipped
-    k_s: 0.08
-    k_v: 0.9
-    headway: 1.2        # constant time-headway [s]: string stable (0 = constant spacing, string unstable)
+    k_s: 0.05
+    k_v: 0.7
+    headway: 1.5        # constant time-headway [s]: string stable (0 = constant spacing, string unstable)
 
 nets:
   hidden: [16, 16]

@@ -19,11 +19,12 @@ system:
   operating:
     s: [0.0, 40.0]
     v: [9.0, 21.0]
-  # +-3 m, +-1 m/s: with these gains no follower's control saturates anywhere in its
-  # domain (the modal inequalities are exact only without saturation)
+  # +-4 m, +-1.5 m/s (initial speeds anywhere in the leader's range): with these gains no
+  # follower's control saturates anywhere in its domain (the modal inequalities are exact
+  # only without saturation)
   initial:
-    s: [17.0, 23.0]
-    v: [14.0, 16.0]
+    s: [16.0, 24.0]
+    v: [13.5, 16.5]
   goal:
     s: [15.0, 25.0]
     v: [12.5, 17.5]
@@ -36,12 +37,12 @@ system:
     hold_steps: 10
     trace_csv: leader_trace.csv
   # u = k_s (s - s* - headway (v - v*)) + k_v (v_pred - v), clipped to +-u_max.
-  # Softer than configs/train_platoon_scalar.yaml (0.3, 1.5, 1.0): modes 0.991 / 0.909
-  # per step, and |u| <= 4.7 m/s^2 on every domain (docs/training.md, "modal design")
+  # Softer than configs/train_platoon_scalar.yaml (0.3, 1.5, 1.0): modes 0.993 / 0.930
+  # per step, and |u| <= 4.6 m/s^2 on every domain (docs/training.md, "modal design")
   nominal:
-    k_s: 0.08
-    k_v: 0.9
-    headway: 1.2
+    k_s: 0.05
+    k_v: 0.7
+    headway: 1.5
 nets:
   hidden: [16, 16]
   act: tanh
@@ -100,7 +101,7 @@ train:
   attack_restarts: 16
   attack_steps: 30
   verify_first: true  # the designed certificate is verified before any training
-  verify_timeout: 30.0
+  verify_timeout: 60.0
   final_timeout: 60.0
   final_budget: 120.0
   time_budget: 200.0
