@@ -139,4 +139,4 @@ prior:
 export:
   onnx: true
   reverify_onnx: false
-  instance_timeout: 60.0
+  instance_timeout: 120.0   # timeout column of instances.csv (file-based re-verification is slower than in-memory)
