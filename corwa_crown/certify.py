@@ -113,7 +113,30 @@ def certify_config_from_mapping(data: dict, where: str = "config") -> CertifyCon
     if isinstance(gf, list) and q is not None and len(gf) != q:
         raise ConfigError(f"{where}: certificate.goal_factor has {len(gf)} entries, "
                           f"system.n_followers is {q} (one factor per follower, or one number)")
+    _check_modal(kw["nets"], kw["certificate"], kw["prior"], where)
     return CertifyConfig(system_name=name, **kw)
+
+
+def _check_modal(nets: NetsConfig, cert: CertificateConfig, prior: "PriorConfig", where: str) -> None:
+    """The modal prior and modal coordinates need one V component per state
+    dimension with one abs R row each (platoon: 2), on the state (not the
+    neighbourhood); say so at load time, naming the fields."""
+    users = [f for f, on in (("prior.kind: modal", prior.lyapunov and prior.kind == "modal"),
+                             ("certificate.coordinates: modal", cert.coordinates == "modal")) if on]
+    if not users:
+        return
+    n = 2  # the platoon state (s, v); the robot team has its own certificate code
+    bad = []
+    if nets.V_components != n:
+        bad.append(f"nets.V_components is {nets.V_components}, needs {n}")
+    if nets.V_quad_rank != nets.V_components:
+        bad.append(f"nets.V_quad_rank is {nets.V_quad_rank}, needs {nets.V_components} (one row per component)")
+    if nets.V_quad != "abs":
+        bad.append(f"nets.V_quad is {nets.V_quad!r}, needs 'abs'")
+    if nets.V_input != "state":
+        bad.append(f"nets.V_input is {nets.V_input!r}, needs 'state'")
+    if bad:
+        raise ConfigError(f"{where}: {' and '.join(users)} need a modal vector V: " + "; ".join(bad))
 
 
 def load_certify_config(path: Union[str, Path]) -> CertifyConfig:

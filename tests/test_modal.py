@@ -207,3 +207,37 @@ def test_verify_first_keeps_a_certificate_that_already_holds(tmp_path):
     assert res.all_unsat and res.rounds == 0
     assert res.history[0]["round"] == 0 and res.history[0]["unsat"] == 9 and res.train_seconds == 0.0
     assert all(torch.equal(before[k], v) for k, v in nets.state_dict().items())
+
+
+def test_modal_config_mismatch_is_a_clear_error(tmp_path):
+    """prior.kind / certificate.coordinates modal with a scalar V, or a bad V_abs:
+    a ConfigError at load time naming the file and the fields."""
+    import yaml
+    from corwa_crown.systems.configio import ConfigError
+
+    d = yaml.safe_load((ROOT / "configs" / "train_platoon.yaml").read_text())
+    d["nets"]["V_components"] = 1
+    p = tmp_path / "bad_modal.yaml"
+    p.write_text(yaml.safe_dump(d))
+    with pytest.raises(ConfigError, match=r"bad_modal.yaml: .*nets.V_components is 1, needs 2"):
+        load_certify_config(p)
+    d["nets"]["V_components"], d["nets"]["V_abs"] = 2, "relux"
+    p.write_text(yaml.safe_dump(d))
+    with pytest.raises(ConfigError, match=r"bad_modal.yaml: nets.*V_abs"):
+        load_certify_config(p)
+
+
+def test_goal_inclusion_implies_the_state_goal_condition(designed):
+    """Outside the goal box (state coordinates, dense samples) some component of the
+    designed V exceeds its goal level: what the modal GoalInclusion query stands for."""
+    cfg, system, nets = designed
+    conds = build_conditions(system, nets, cfg.certificate)
+    c = conds[0].module.coeffs.get()["c"]
+    from corwa_crown.certificate.domains import goal_complement_boxes, sample_boxes
+    g = torch.Generator().manual_seed(4)
+    for i in range(3):
+        x = sample_boxes(goal_complement_boxes(system, i), 100000, g, torch.float64)
+        with torch.no_grad():
+            V = nets.V[i].double()(x).numpy()
+            nets.V[i].float()
+        assert np.all(np.max(V - c[2 * i:2 * i + 2][None, :], axis=1) > 0), i

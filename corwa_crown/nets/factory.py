@@ -28,8 +28,14 @@ class NetsConfig:
     def __post_init__(self) -> None:
         if self.V_input not in ("state", "neighbourhood"):
             raise ValueError(f"nets.V_input must be 'state' or 'neighbourhood', got {self.V_input!r}")
-        if int(self.V_components) < 1:
+        m = int(self.V_components)
+        if m < 1:
             raise ValueError(f"nets.V_components must be >= 1, got {self.V_components}")
+        if self.V_quad_rank % m or self.V_features % m:
+            raise ValueError(f"nets.V_quad_rank ({self.V_quad_rank}) and nets.V_features ({self.V_features}) "
+                             f"must be multiples of nets.V_components ({m})")
+        if self.V_abs not in ("abs", "relu"):
+            raise ValueError(f"nets.V_abs must be 'abs' or 'relu', got {self.V_abs!r}")
 
     hidden: List[int] = field(default_factory=lambda: [16, 16])
     act: str = "tanh"
