@@ -46,6 +46,12 @@ class RobotCertConfig:
     lyap_min_sep [m]: the Lyapunov queries take every present neighbour at L-inf
     distance >= this (closer neighbours are not covered); v_eps: LyapunovNet eps;
     unsafe_margin: h < -unsafe_margin on U.
+    plant_model: "sampled" (default): the queries cover the continuous-time plant with
+    wheel speeds held over each period (drift inputs widened by the sound bound eta of
+    :func:`~corwa_crown.certificate.robots_margins.sampled_data_bound`, unsafe set grown
+    by one period's reach); "euler": the paper's forward-Euler model exactly.
+    e_V, e_h: margins subtracted from the decrease conditions (the paper's Theorem 3;
+    :func:`~corwa_crown.certificate.robots_margins.theorem3_margins` computes them).
     agent_band [m], agent_gain [1/s], agent_slope [1/m]: neighbour repulsion
     (:class:`AgentPush`) inside the learned term's clamp: away from every present
     neighbour at L-inf distance < agent_band, magnitude gain * min(band - |r|_inf,
@@ -81,8 +87,9 @@ class RobotCertConfig:
     lyap_min_sep: float = 0.5
     v_eps: float = 0.02
     unsafe_margin: float = 0.0
-    e_V: float = 0.0   # exact plant: no surrogate margin
+    e_V: float = 0.0   # Theorem 3 margins: not needed by either plant model (see robots_margins)
     e_h: float = 0.0
+    plant_model: str = "sampled"
     agent_band: float = 0.5
     agent_gain: float = 4.0
     agent_slope: float = 10.0
@@ -98,6 +105,8 @@ class RobotCertConfig:
         for k in ("mu_c", "lam_c", "delta", "a_h", "eps0", "h_margin", "safe_margin", "unsafe_margin", "e_V", "e_h"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)}")
+        if self.plant_model not in ("sampled", "euler"):
+            raise ValueError(f"plant_model must be 'sampled' or 'euler', got {self.plant_model!r}")
         if self.leader_scale > 1.0:
             raise ValueError(f"leader_scale must be <= 1, got {self.leader_scale}")
         if self.e_box > self.e_clamp:
@@ -137,14 +146,21 @@ class RobotGeometry:
         sq = [(float(c[0]), float(c[1]), float(r)) for c, r in zip(system.obstacle_centres, system.obstacle_radii)]
         return cls(squares=sq, X=X, X_in=X_in)
 
-    def unsafe_boxes(self) -> List[Box]:
-        """Obstacle squares clipped to X, and the four wall strips X minus int X_in."""
+    def unsafe_boxes(self, grow: float = 0.0) -> List[Box]:
+        """Obstacle squares clipped to X, and the four wall strips X minus int X_in;
+        ``grow`` [m] >= 0 widens every square and strip by that much (inside X), so that
+        a point outside the grown set is at L-inf distance >= grow from the unsafe set."""
+        if grow < 0:
+            raise ValueError(f"grow must be >= 0, got {grow}")
+        if not np.all(self.X_in.width > 2 * grow):
+            raise ValueError(f"grow = {grow} m leaves nothing of X_in")
         out = []
         for cx, cy, r in self.squares:
-            b = self.X.intersect(Box(np.array([cx - r, cy - r]), np.array([cx + r, cy + r])))
+            w = r + grow
+            b = self.X.intersect(Box(np.array([cx - w, cy - w]), np.array([cx + w, cy + w])))
             if b is not None:
                 out.append(b)
-        return out + self.X.minus_interior(self.X_in)
+        return out + self.X.minus_interior(Box(self.X_in.lo + grow, self.X_in.hi - grow))
 
     def linf_to_unsafe(self, p: np.ndarray) -> np.ndarray:
         """(N,) min over squares of (L-inf distance - half-width) and over walls of the

@@ -128,6 +128,7 @@ from torch import nn
 from ..nets.robots_policy import _clamp, _max
 from ..systems.base import Box
 from ..systems.robots import RobotTeamSystem
+from .robots_margins import sampled_data_bound
 from .robots_certificate import RobotCertificate
 
 
@@ -376,6 +377,9 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
     ring = Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(Box(np.full(2, -c.lyap_min_sep), np.full(2, c.lyap_min_sep)))
     ring = [(b.lo, b.hi) for b in ring]
     fol = follower_regions(cert) if ok("lyap_follower") else []
+    # continuous plant: every drift input widened by eta, the unsafe set grown by one period's reach
+    sd = sampled_data_bound(sysm, c) if c.plant_model == "sampled" else None
+    eta, reach = (sd.eta, sd.step_reach) if sd is not None else (0.0, 0.0)
     h_max = h_upper_bound(cert) if c.mu_c > 0 and (ok("barrier") or ok("barrier_hmax")) else 0.0
     out: List[RobotQuery] = []
     rn = lambda k: [f"r{j}_{a}" for j in range(k) for a in "xy"]  # noqa: E731
@@ -383,11 +387,11 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
         # one query for every neighbour count: D_k lies in D_K and T mu_c k H <= T mu_c K H,
         # so the k = K inequality implies the k < K ones (same p, a, d)
         A = ([-c.v_box] * 2, [c.v_box] * 2)
-        D = ([-K * gain] * 2, [K * gain] * 2)
+        D = ([-(K * gain + eta)] * 2, [K * gain + eta] * 2)
         out.append(RobotQuery("barrier_decrease", "barrier", K, BarrierQuery(cert, K, True, h_max),
                               [_cat_boxes([X, A, D])], ["p_x", "p_y", "a_x", "a_y", "d_x", "d_y"]))
     for k in range(K + 1):
-        D = ([-k * gain] * 2, [k * gain] * 2)
+        D = ([-(k * gain + eta)] * 2, [k * gain + eta] * 2)
         if ok("barrier") and not agnostic_barrier:
             bx = _cat_boxes([X, Ec] + [R] * k + [D, ([c.leader_scale], [1.0])])
             names = ["p_x", "p_y", "e_x", "e_y"] + rn(k) + ["d_x", "d_y", "s"]
@@ -402,10 +406,11 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
                 names = ["p_x", "p_y", "e_x", "e_y"] + rn(k) + ["d_x", "d_y"]
             out.append(RobotQuery(f"lyap_leader_n{k}", "lyap_leader", k, m, bx, names))
         for i, P, v0 in fol:
+            v0 = v0 + eta   # the leader's own period-mean deviation
             V0 = ([-v0] * 2, [v0] * 2)
             m = LyapunovQuery(cert, k, False, P)
             if m.reduced:
-                w = k * gain + v0
+                w = k * gain + eta + v0
                 bx, names = [_cat_boxes([EL, ([-w] * 2, [w] * 2)])], ["e_x", "e_y", "w_x", "w_y"]
             else:
                 bx = [_cat_boxes([(P.lo, P.hi), EL] + list(cb) + [D, V0]) for cb in combos]
@@ -415,7 +420,7 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
         out.append(RobotQuery("barrier_hmax", "barrier_hmax", None, BarrierMaxQuery(cert, h_max), [X], ["p_x", "p_y"]))
     if ok("barrier_unsafe"):
         out.append(RobotQuery("barrier_unsafe", "barrier_unsafe", None, BarrierUnsafeQuery(cert),
-                              [(b.lo, b.hi) for b in g.unsafe_boxes()], ["p_x", "p_y"]))
+                              [(b.lo, b.hi) for b in g.unsafe_boxes(reach)], ["p_x", "p_y"]))
     if ok("barrier_safe"):
         out.append(RobotQuery("barrier_safe", "barrier_safe", None, BarrierSafeQuery(cert),
                               [(b.lo, b.hi) for b in g.safe_boxes(c.safe_margin)], ["p_x", "p_y"]))
