@@ -29,8 +29,10 @@ from .certificate.robots_certificate import RobotCertConfig, RobotCertificate
 from .nets.robots_policy import team_policies
 from .sim.robots_metrics import plot_robots, robot_metrics, simulate
 from .systems.robots import RobotTeamConfig, RobotTeamSystem
+from .systems.robots_continuous import SampledRobotTeam
 from .systems.robots_nominal import policies_controller
-from .train.robots_cegis import RobotCegisConfig, run_robots_cegis
+from .certificate.robots_queries import build_queries, initial_positions_safe
+from .train.robots_cegis import RobotCegisConfig, run_robots_cegis, verify_queries
 
 METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
            "final_formation_error", "leader_final_distance")
@@ -40,7 +42,7 @@ PROVEN = (
     "that starts in S_0 never enters an obstacle's bounding square and never leaves X_in, for any team size and "
     "any neighbourhood (one policy-agnostic decrease query covers k = 0..M-1 present neighbours: the learned term "
     "is a free input in the twist box, the coupling mu_c sum_j h_j is bounded by k H with H >= h proven by "
-    "barrier_hmax), on the exact Euler plant (no surrogate; e^h = 0). Lyapunov queries (lyap_*), when all unsat: "
+    "barrier_hmax), {plant}. Lyapunov queries (lyap_*), when all unsat: "
     "while a robot is in its arrival box (leader: P_L; follower i: P_i, chosen so that the leader is then in the "
     "push-free gate region Q) with V(e) <= b and every present neighbour at L-inf distance >= lyap_min_sep, "
     "V(e+) <= (1 - T a_V) V(e) + T delta, {V <= b} stays inside E_L and {V <= delta/a_V} inside the goal box of e. "
@@ -50,6 +52,21 @@ PROVEN = (
     "anything outside P_L, inter-robot collision avoidance (the neighbour push keeps robots apart in simulation "
     "only). A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
     "(same function and boxes, by fingerprint) verified earlier in the same run.")
+
+PLANTS = {
+    "sampled": "on the continuous-time plant with wheel speeds held over each period, at the sample instants, and "
+               "between samples for the unsafe set (drift inputs widened by the sound bound eta, barrier_unsafe on "
+               "the unsafe set grown by one period's reach: see model_error)",
+    "euler": "on the forward-Euler model of the plant (no statement about the continuous-time plant)",
+    "theorem3": "on the forward-Euler model with the paper's Theorem 3 margins e^V, e^h subtracted; those margins are "
+                "built from estimated constants (model_error.theorem3), so the continuous-time reading rests on "
+                "estimates, not bounds",
+}
+
+
+def what_is_proven(margins: str) -> str:
+    """The statement an all-unsat set makes, for plant reading ``margins``."""
+    return PROVEN.replace("{plant}", PLANTS[margins])
 
 
 def sixteen_robot_config(base: RobotTeamConfig) -> RobotTeamConfig:
@@ -147,18 +164,79 @@ def _plots(out: Path, system, rollouts: Dict[str, object], cert: RobotCertificat
     files.append(str(out / "certificate_slices.png"))
 
 
+MARGINS = ("sampled", "euler", "theorem3")
+
+
+def model_error_section(system, margins: str, quick: bool) -> tuple:
+    """(RobotCertConfig for the cooperative variants, report section) for ``margins``:
+    "sampled" (default): queries on the continuous plant via the sound bound eta;
+    "euler": the forward-Euler model exactly; "theorem3": the Euler model with the
+    paper's e^V, e^h subtracted (computed here; built from estimates, so labelled)."""
+    if margins not in MARGINS:
+        raise ValueError(f"margins must be one of {MARGINS}, got {margins!r}")
+    from .certificate.robots_margins import sampled_data_bound
+    from .certificate.robots_theorem3 import robot_theorem3_margins, surrogate_eps_hat
+    base = RobotCertConfig(plant_model="euler" if margins != "sampled" else "sampled")
+    eps, sur = surrogate_eps_hat(system, n_runs=2 if quick else 4, steps=400 if quick else 1500)
+    # V and h are not trained (RobotCegisConfig train_V / train_h off), so these constants,
+    # computed on the untrained certificate, are those of every trained one
+    t3 = robot_theorem3_margins(RobotCertificate(system, base), eps, n=1000 if quick else 4000)
+    cc = dataclasses.replace(base, e_V=t3.e_V, e_h=t3.e_h) if margins == "theorem3" else base
+    sec = {"margins": margins, "plant_model": cc.plant_model,
+           "sampled_data": sampled_data_bound(system, cc).to_dict(), "surrogate": sur,
+           "theorem3": t3.to_dict(), "theorem3_used_in_queries": margins == "theorem3",
+           "per_step_budget": {"T_e_V": system.dt * t3.e_V, "T_e_h": system.dt * t3.e_h,
+                               # the same with eps_hat = 0 (an exact model): the discretisation part alone
+                               "T_e_V_exact_model": system.dt * (t3.e_V - t3.constants["L_V"].value * eps.value),
+                               "T_e_h_exact_model": system.dt * (t3.e_h - t3.constants["L_h"].value * eps.value),
+                               "T_delta": system.dt * cc.delta, "b": cc.b},
+           "reading": ("sampled: every drift input of the queries is widened by eta and barrier_unsafe is posed on "
+                       "the unsafe set grown by step_reach, all sound bounds, so an all-unsat set covers the "
+                       "continuous plant (wheels held over each period) at the sample instants and keeps it out of "
+                       "the unsafe set between them. euler: the forward-Euler model only. theorem3: the paper's "
+                       "margins, whose L_Vdot, L_hdot and eps_hat are estimates (their premise fails for these "
+                       "nonsmooth V and h), so even an all-unsat set would rest on estimates.")}
+    return cc, sec
+
+
+def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotCegisConfig,
+                 cache: dict, deadline: Optional[float] = None) -> dict:
+    """Verify the queries of a (larger) team ``system`` for the trained nets of ``trained``
+    (same K, obstacles and constants): the barrier and leader queries, and every follower
+    query whose function and boxes match one already verified, are taken from ``cache``
+    by fingerprint; the rest are verified.  Returns {n_queries, n_unsat, n_reused,
+    initial_positions_safe, all_unsat, seconds, queries}."""
+    t0 = time.monotonic()
+    cert = RobotCertificate(system, trained.cfg, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
+                            blind=cfg.blind, h_net_scale=cfg.h_net_scale)
+    cert.load_state_dict(trained.state_dict())
+    qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
+    res = verify_queries(qs, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
+                         barrier_timeout=cfg.barrier_timeout_s)
+    n_unsat = sum(r.verdict == "unsat" for r in res)
+    safe0 = initial_positions_safe(system, cert)
+    return {"n_robots": system.q, "n_queries": len(res), "n_unsat": n_unsat,
+            "n_reused": sum("reused" in r.message for r in res), "initial_positions_safe": bool(safe0),
+            "all_unsat": n_unsat == len(res) and safe0, "seconds": time.monotonic() - t0,
+            "queries": [dataclasses.asdict(r) for r in res]}
+
+
 def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Sequence[str] = ("mlp", "deepsets", "gnn"),
                  noncoop: bool = True, steps: Optional[int] = None, rounds: Optional[int] = None,
                  query_timeout: Optional[float] = None, budget_per_variant: Optional[float] = None,
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
-                 show_progress: bool = True, barrier_timeout: Optional[float] = None) -> dict:
-    """Train, verify, simulate, plot; write report.json under out_dir and return it."""
+                 show_progress: bool = True, barrier_timeout: Optional[float] = None,
+                 margins: str = "sampled") -> dict:
+    """Train, verify, simulate (forward-Euler and continuous plant), plot; write
+    report.json under out_dir and return it.  margins: see :func:`model_error_section`."""
     from tqdm import tqdm
     torch.set_num_threads(1)
     t0 = time.monotonic()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     system = RobotTeamSystem()
+    cont = SampledRobotTeam(system.cfg)
+    base_cc, model_error = model_error_section(system, margins, quick)
     steps = steps if steps is not None else (150 if quick else 800)
     rounds = rounds if rounds is not None else (1 if quick else 2)
     qt = query_timeout if query_timeout is not None else (1.5 if quick else 30.0)
@@ -170,36 +248,47 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         xs = [system.initial_states(1, torch.Generator().manual_seed(s))[0] for s in range(n_seeds)]
         x0 = torch.stack(xs)
     rows: Dict[str, Dict[str, float]] = {}
+    rows_cont: Dict[str, Dict[str, float]] = {}   # the same controllers on the continuous plant
     cegis: Dict[str, dict] = {}
     rollouts = {}
     certs: Dict[str, RobotCertificate] = {}
+    cfgs: Dict[str, RobotCegisConfig] = {}
     variants = _variants(encoders, noncoop)
     cache: dict = {}   # verdicts of identical queries (same function, same boxes) are shared between variants
     bar = tqdm(variants, desc="robots ablation", disable=not show_progress)
     for v in bar:
         bar.set_postfix_str(v["name"])
-        cc = RobotCertConfig() if not v["blind"] else dataclasses.replace(RobotCertConfig(), mu_c=0.0)
+        cc = base_cc if not v["blind"] else dataclasses.replace(base_cc, mu_c=0.0)
         cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
                                query_timeout_s=qt, barrier_timeout_s=bt, time_budget_s=budget, cert=cc,
                                imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100)
         res = run_robots_cegis(system, cfg, cache=cache)
+        cfgs[v["name"]] = cfg
         cegis[v["name"]] = res.to_dict()
         certs[v["name"]] = res.cert
         pols = res.cert.policies()
         r = simulate(system, policies_controller(system, pols), x0=x0, n_steps=T_sim)
         rollouts[v["name"]] = r
         rows[v["name"]] = _summ(robot_metrics(system, r))
+        rc = simulate(cont, policies_controller(cont, team_policies(cont, res.cert.core, res.cert.cfg, v["blind"])),
+                      x0=x0, n_steps=T_sim)
+        rows_cont[v["name"]] = _summ(robot_metrics(cont, rc))
     r = simulate(system, None, x0=x0, n_steps=T_sim)
     rollouts["apf"] = r
     rows["apf"] = _summ(robot_metrics(system, r))
+    rows_cont["apf"] = _summ(robot_metrics(cont, simulate(cont, None, x0=x0, n_steps=T_sim)))
     files: List[str] = []
     main = "deepsets" if "deepsets" in certs else next(iter(certs))
     _plots(out, system, rollouts, certs[main], files)
-    big = {}
+    big, cert16 = {}, {}
     if sixteen:
         s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
         x16 = s16.initial_states(n_seeds, torch.Generator().manual_seed(0))
         for name, cert in certs.items():
+            cert16[name] = certify_team(s16, cert, cfgs[name], cache, time.monotonic() + budget)
+            c16 = cert16[name]
+            c16["summary"] = (f"{c16['n_unsat']}/{c16['n_queries']} unsat ({c16['n_reused']} reused from the 4-robot "
+                              f"run), initial positions in S_0: {c16['initial_positions_safe']}")
             pols = team_policies(s16, cert.core, cert.cfg, cert.blind)
             r16 = simulate(s16, policies_controller(s16, pols), x0=x16, n_steps=T_sim)
             big[name] = _summ(robot_metrics(s16, r16))
@@ -212,18 +301,21 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         "quick": bool(quick), "n_seeds": n_seeds, "sim_steps": T_sim, "dt": system.dt,
         "train": {"steps_per_round": steps, "rounds": rounds, "query_timeout_s": qt, "barrier_timeout_s": bt,
                   "budget_per_variant_s": budget, "train_seed": train_seed},
-        "cert_config": dataclasses.asdict(RobotCertConfig()),
-        "table": rows, "table_16_robots": big, "verification": cegis,
-        "what_is_proven": PROVEN,
+        "cert_config": dataclasses.asdict(base_cc),
+        "model_error": model_error,
+        "table": rows, "table_continuous_plant": rows_cont, "table_16_robots": big, "verification": cegis,
+        "verification_16_robots": cert16,
+        "what_is_proven": what_is_proven(margins),
         "files": files, "seconds": time.monotonic() - t0,
     }
     report["markdown"] = markdown_table(rows)
+    report["markdown_continuous"] = markdown_table(rows_cont)
     report["markdown_16_robots"] = markdown_table(big) if big else ""
     report["markdown_verdicts"] = verdict_table(cegis)
     (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     return report
 
 
-def run_robots_demo(out_dir, quick: bool) -> dict:
+def run_robots_demo(out_dir, quick: bool, margins: str = "sampled") -> dict:
     """``corwa demo robots``: the ablation (quick: small budget, CI-sized)."""
-    return run_ablation(out_dir, quick=quick)
+    return run_ablation(out_dir, quick=quick, margins=margins)

@@ -250,3 +250,31 @@ def test_cegis_smoke_result_fields(system):
     ctrl = policies_controller(system, res.cert.policies())
     x = system.initial_states(2)
     assert ctrl(x).shape == x.shape
+
+
+def test_sixteen_robot_team_queries_are_the_four_robot_queries(system):
+    """Every query of the 16-robot team (same K, obstacles, constants, trained nets) is,
+    by fingerprint, one of the 4-robot team's: its certification is pure reuse, and
+    certify_team takes every verdict from the cache."""
+    from corwa_crown.robots_demo import certify_team, sixteen_robot_config
+    from corwa_crown.train.robots_cegis import QueryResult, query_fingerprint
+    c4 = RobotCertificate(system, RobotCertConfig(), seed=2)
+    s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
+    q4 = build_queries(c4, agnostic_barrier=True)
+    # a stand-in cache: these verdicts are not computed here; only the plumbing is tested
+    cache = {query_fingerprint(q): (QueryResult(q.name, q.kind, q.k, "unsat" if i % 2 else "timeout", 1.0, 1.0), 1e9)
+             for i, q in enumerate(q4)}
+    cfg = RobotCegisConfig(seed=2)
+    out = certify_team(s16, c4, cfg, cache)
+    assert out["n_robots"] == 16 and out["n_queries"] > len(q4)
+    assert out["n_reused"] == out["n_queries"] and out["initial_positions_safe"]
+    names = [q["name"] for q in out["queries"]]
+    assert "lyap_follower15_n2" in names
+    unsat4 = {q.name for i, q in enumerate(q4) if i % 2}
+    assert not out["all_unsat"] and 0 < out["n_unsat"] < out["n_queries"]
+    # a follower query of the big team gets the verdict of the 4-robot query with its fingerprint
+    c16 = RobotCertificate(s16, RobotCertConfig(), seed=2)
+    c16.load_state_dict(c4.state_dict())
+    fp4 = {query_fingerprint(q): q.name for q in q4}
+    for q, r in zip(build_queries(c16, agnostic_barrier=True), out["queries"]):
+        assert (r["verdict"] == "unsat") == (fp4[query_fingerprint(q)] in unsat4)

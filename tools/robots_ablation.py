@@ -36,15 +36,21 @@ def main(argv=None) -> int:
     ap.add_argument("--barrier-timeout", type=float, default=None, help="timeout of the barrier decrease query [s]")
     ap.add_argument("--budget", type=float, default=None, help="CEGIS wall-clock budget per variant [s]")
     ap.add_argument("--sim-steps", type=int, default=None, help="simulation steps (dt = 0.05 s)")
+    ap.add_argument("--margins", default="sampled", choices=["sampled", "euler", "theorem3"],
+                    help="plant the queries are about: sampled (continuous-time plant, sound bound eta; default), "
+                         "euler (forward-Euler model only), theorem3 (Euler model minus the paper's margins, "
+                         "built from estimates)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     rep = run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
                        noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
-                       show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout)
+                       show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins)
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])
+    print("\nsame controllers on the continuous-time plant (wheels held over each period):\n")
+    print(rep["markdown_continuous"])
     if rep["markdown_16_robots"]:
         print("\n16 robots:\n")
         print(rep["markdown_16_robots"])

@@ -25,11 +25,21 @@ R R^T = I; float64 round-off ~1e-15 m, checked in the tests), and because
 wheel speeds stay <= (||v|| + L |omega|) / r = 39.4 < u_max = 40 rad/s and
 ||v|| <= 0.71 < v_max = 1 m/s: neither the wheel saturation nor the speed clip
 ever acts.  So, exactly, p_i+ = p_i + T (v_i + f_i), f_i the interaction drift.
-e^V = e^h = 0: no surrogate error margin is needed, because the certified model
-*is* the plant.  (train/surrogate.py's eps-hat is a grid maximum: an *estimate*,
-not a bound; it is therefore not used for any verdict.)  The heading never
-enters the position dynamics under this policy, so the certificates are over
-positions only.
+The heading never enters the position dynamics under this policy, so the
+certificates are over positions only.
+
+**Continuous-time plant** (``plant_model: sampled``, the default).  With the wheel
+speeds held over each period the twist rotates with the heading and f_i varies;
+the period-mean velocity is v_i + fbar_i + r_i with fbar_i in D_K (convexity) and
+|r_i| <= eta = T omega_max sqrt(2) v_box / 2 (7.1e-3 m/s), a bound
+(:func:`~corwa_crown.certificate.robots_margins.sampled_data_bound`).  Every drift
+input below is therefore widened by eta (the followers' w by 2 eta: theirs and the
+leader's), and ``barrier_unsafe`` is posed on the unsafe set grown by one period's
+reach T (sqrt(2) v_box + K gain) (0.040 m), so that h >= 0 at a sample keeps the
+robot out of the unsafe set until the next one.  ``plant_model: euler`` drops both
+(eta = 0, no growth): the forward-Euler model only.  The paper's Theorem 3 margins
+e^V, e^h (cfg.e_V, e_h, subtracted below) are not needed by either reading; their
+constants are computed and reported by :mod:`corwa_crown.certificate.robots_theorem3`.
 
 **Policy** (:class:`~corwa_crown.nets.robots_policy.TwistCore`), role scale s
 (``leader_scale`` for the leader, 1 else):
@@ -72,7 +82,7 @@ ring and checks it against the reduced modules.
 |---|---|---|---|
 | ``barrier_decrease`` (guarded) | p, a, d | X x A x D_K | h(p+) - (1 - T a_h) h(p) - T mu_c K H, p+ = p + T (clamp(push(p) + a) + d) |
 | ``barrier_hmax`` | p | X | H - h(p) |
-| ``barrier_unsafe`` | p | obstacle squares, wall strips (in X) | -h(p) - m_unsafe |
+| ``barrier_unsafe`` | p | obstacle squares, wall strips (in X), grown by the reach | -h(p) - m_unsafe |
 | ``barrier_safe`` | p | boxes covering S_0 (see below) | h(p) - eps0 |
 | ``lyap_leader_n{k}`` (guarded) | e, d | E_L x D_k | (1 - T a_V) V(e) + T delta - V(e+), e+ = e + T (v + d) |
 | ``lyap_follower{i}_n{k}`` (guarded) | e, w | E_L x W_k | same, e+ = e + T (v + w), W_k = D_k - V_0 |
@@ -97,9 +107,11 @@ diag(-a_h) plus mu_c on every present neighbour, with 0 <= T a_h, T a_V <= 1):
    every k, hence no robot ever enters an obstacle's bounding square or leaves
    X_in.  Induction: all h >= 0 at k puts every p_i in X_in (barrier_unsafe), so
    robot i's step is covered by barrier_decrease (its learned term lies in A, its
-   drift in D_K); with barrier_hmax, h_i(k+1) >= (1 - T a_h) h_i(k) +
-   T mu_c sum_j h_j(k) >= 0.  p_i(k+1) stays in X because one step moves at
-   most T (v_box + K gain) = 0.03 m < ``wall``.  This holds for every encoder.
+   drift, plus the sampled-data deviation, in D_K widened by eta); with barrier_hmax,
+   h_i(k+1) >= (1 - T a_h) h_i(k) + T mu_c sum_j h_j(k) >= 0.  p_i(k+1) stays in X
+   because one step moves at most the reach 0.040 m < ``wall``, and (sampled) p_i(s)
+   between samples lies within the reach of p_i(k), outside the unsafe set because
+   p_i(k) is outside its grown copy.  This holds for every encoder.
 2. Formation (reach to a level set, conditional): whenever robot i is in its box
    (P_L / P_i) with V(e_i) <= b, V(e_i+) <= (1 - T a_V) V(e_i) + T delta <= b
    (coupling terms lam_c V_j >= 0 only enlarge the right-hand side); by

@@ -173,9 +173,15 @@ def surrogate_eps_hat(system, i: int = 1, n_runs: int = 4, steps: int = 1500, hi
     ub = Box(np.full(3, -ua), np.full(3, ua))
     ppd = [2 if w > 0 else 1 for w in zb.width] + [3, 3, 3]
     grid = surrogate_error_on_grid(affine_rhs(robot_true_fg(system, i)), model, zb, ub, ppd)
+    # for contrast: the largest error on fresh transitions drawn like the training ones
+    zt, ut, xt = robot_transitions(system, i, n_runs=2, seed=seed + 1)
+    mdt = next(model.parameters()).dtype
+    with torch.no_grad():
+        held = float(torch.linalg.norm(model(zt.to(mdt), ut.to(mdt)).double() - xt, dim=1).max())
     det = {"robot": i, "n_transitions": int(z.shape[0]), "train_mse": fit.train_mse, "val_mse": fit.val_mse,
            "grid_points": grid.n_points, "eps_hat": grid.eps_hat,
-           "eps_hat_per_dim": [float(v) for v in grid.eps_hat_per_dim]}
+           "eps_hat_per_dim": [float(v) for v in grid.eps_hat_per_dim], "max_error_fresh_transitions": held,
+           "grid_box": {"lo": zb.lo.tolist() + ub.lo.tolist(), "hi": zb.hi.tolist() + ub.hi.tolist()}}
     const = Constant(grid.eps_hat, "estimate",
                      f"max ||F - F~||_2 over a {grid.n_points}-point grid on the bounding box of {z.shape[0]} "
                      f"simulated transitions of robot {i} (a grid maximum, not a sup over the box)")
