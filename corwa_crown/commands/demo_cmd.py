@@ -43,9 +43,17 @@ def _run_robots(args) -> int:
         return 2
     from ..robots_demo import run_robots_demo
     report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)))
-    for key in ("markdown", "markdown_16_robots", "markdown_verdicts"):
+    for key in ("markdown", "markdown_continuous", "markdown_16_robots", "markdown_verdicts"):
         if report.get(key):
             print(report[key] + "\n")
+    for name, c16 in report.get("verification_16_robots", {}).items():
+        print(f"16 robots, {name}: {c16['summary']}")
+    me = report.get("model_error", {})
+    if me:
+        sd, t3 = me["sampled_data"], me["theorem3"]
+        print(f"plant: {me['plant_model']} (eta {sd['eta']:.2e} m/s, a bound); Theorem 3 margins for comparison: "
+              f"T e^V {me['per_step_budget']['T_e_V']:.3g}, T e^h {me['per_step_budget']['T_e_h']:.3g} "
+              f"({t3['note']})")
     verdicts = _verdicts(report.get("verification", {}))
     n_ok = sum(v == "unsat" for v in verdicts)
     certified = bool(verdicts) and n_ok == len(verdicts)

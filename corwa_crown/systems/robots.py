@@ -384,19 +384,23 @@ class RobotTeamSystem(InterconnectedSystem):
              ) -> torch.Tensor:
         """Joint next state x+ (B, q, 3) for x (B, q, 3), u (B, q, 3) [rad/s]; e unused
         (no exogenous agents; pass None or (B, 0)).  Wheel speeds are saturated first."""
-        if u is None:
-            raise ValueError("u (B, q, 3) is required")
-        if x.dim() != 3 or x.shape[1:] != (self.q, 3):
-            raise ValueError(f"x must be (B, {self.q}, 3), got {tuple(x.shape)}")
-        if u.shape != x.shape:
-            raise ValueError(f"u must be (B, {self.q}, 3), got {tuple(u.shape)}")
-        u = torch.clamp(u.to(x.dtype), -self.cfg.u_max, self.cfg.u_max)
+        u = self.saturated_wheels(x, u)
         nbh = self.neighbourhood(x)
         slots = gather_slots(x, nbh, self.cfg.pad_state)
         fxy = interaction_drift(x[..., :2], slots[..., :2], nbh.slot_mask(x.dtype),
                                 self.cfg.interaction_gain, self.cfg.interaction_eps)
         fx = torch.cat([fxy, torch.zeros_like(x[..., 2:3])], dim=-1)
         return x + self.dt * (fx + clip_speed(self.wheel_velocity(x, u), self.cfg.v_max))
+
+    def saturated_wheels(self, x: torch.Tensor, u: Optional[torch.Tensor]) -> torch.Tensor:
+        """u clamped to +-u_max in x's dtype, after checking x (B, q, 3) and u (B, q, 3)."""
+        if u is None:
+            raise ValueError("u (B, q, 3) is required")
+        if x.dim() != 3 or x.shape[1:] != (self.q, 3):
+            raise ValueError(f"x must be (B, {self.q}, 3), got {tuple(x.shape)}")
+        if u.shape != x.shape:
+            raise ValueError(f"u must be (B, {self.q}, 3), got {tuple(u.shape)}")
+        return torch.clamp(u.to(x.dtype), -self.cfg.u_max, self.cfg.u_max)
 
     # -- domains -------------------------------------------------------------
     def operating_box(self, i: int) -> Box:

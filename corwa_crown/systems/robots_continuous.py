@@ -52,13 +52,7 @@ class SampledRobotTeam(RobotTeamSystem):
     def step(self, x: torch.Tensor, e: Optional[torch.Tensor] = None, u: Optional[torch.Tensor] = None
              ) -> torch.Tensor:
         """x((k+1)T) (B, q, 3) from x(kT) (B, q, 3) and held wheel speeds u (B, q, 3) [rad/s]."""
-        if u is None:
-            raise ValueError("u (B, q, 3) is required")
-        if x.dim() != 3 or x.shape[1:] != (self.q, 3):
-            raise ValueError(f"x must be (B, {self.q}, 3), got {tuple(x.shape)}")
-        if u.shape != x.shape:
-            raise ValueError(f"u must be (B, {self.q}, 3), got {tuple(u.shape)}")
-        u = torch.clamp(u.to(x.dtype), -self.cfg.u_max, self.cfg.u_max)
+        u = self.saturated_wheels(x, u)
         nbh = self.neighbourhood(x)
         mask = nbh.slot_mask(x.dtype)
         h = self.dt / self.substeps
