@@ -199,6 +199,47 @@ def model_error_section(system, margins: str, quick: bool) -> tuple:
     return cc, sec
 
 
+def plot_sampled_deviation(out: Path, system, cfg: RobotCertConfig, n: int = 20000, seed: int = 0) -> dict:
+    """Dense check of the sampled-data bound, with a PNG: random joint states (robots within
+    +-1.5 m of each other, any heading) and twists anywhere in the policy's clamp box, one
+    period of the continuous plant.  Returns the measured maxima next to the bounds."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from .certificate.robots_margins import sampled_data_bound
+    from .systems.robots_continuous import period_mean_deviation
+    sd = sampled_data_bound(system, cfg)
+    g = torch.Generator().manual_seed(seed)
+    B, q = n, system.q
+    x = torch.zeros((B, q, 3), dtype=torch.float64)
+    x[..., :2] = torch.tensor([10.0, 0.0], dtype=torch.float64) + 1.5 * (2 * torch.rand((B, q, 2), generator=g,
+                                                                                         dtype=torch.float64) - 1)
+    x[..., 2] = np.pi * (2 * torch.rand((B, q), generator=g, dtype=torch.float64) - 1)
+    tw = (2 * torch.rand((B, q, 3), generator=g, dtype=torch.float64) - 1) * \
+        torch.tensor([cfg.v_box, cfg.v_box, cfg.omega_max], dtype=torch.float64)
+    quiet = SampledRobotTeam(dataclasses.replace(system.cfg, interaction_gain=0.0))
+    rot = period_mean_deviation(quiet, x, tw).norm(dim=-1).flatten().numpy()
+    tot = period_mean_deviation(SampledRobotTeam(system.cfg), x, tw).abs().amax(dim=-1).flatten().numpy()
+    Kk = system.n_slots * float(system.cfg.interaction_gain)
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
+    axs[0].hist(rot, bins=80, color="tab:blue")
+    axs[0].axvline(sd.eta, color="k", ls="--", label=f"eta = {sd.eta:.2e} m/s (bound)")
+    axs[0].set_xlabel("||mean twist - sampled twist|| [m/s] (no interaction)")
+    axs[0].legend()
+    axs[1].hist(tot, bins=80, color="tab:orange")
+    axs[1].axvline(Kk + sd.eta, color="k", ls="--", label=f"K k + eta = {Kk + sd.eta:.3f} m/s (query box)")
+    axs[1].set_xlabel("per-axis |mean velocity - sampled twist| [m/s]")
+    axs[1].legend()
+    fig.suptitle(f"continuous plant, one period, {n} random team states x {q} robots")
+    fig.tight_layout()
+    path = out / "sampled_data_deviation.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return {"samples": int(rot.size), "max_rotation_deviation": float(rot.max()), "eta": sd.eta,
+            "max_axis_deviation": float(tot.max()), "query_drift_half_width": Kk + sd.eta, "plot": str(path),
+            "kind": "sampled check of the bounds (the bounds themselves are analytic)"}
+
+
 def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotCegisConfig,
                  cache: dict, deadline: Optional[float] = None) -> dict:
     """Verify the queries of a (larger) team ``system`` for the trained nets of ``trained``
@@ -278,6 +319,8 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     rows["apf"] = _summ(robot_metrics(system, r))
     rows_cont["apf"] = _summ(robot_metrics(cont, simulate(cont, None, x0=x0, n_steps=T_sim)))
     files: List[str] = []
+    model_error["dense_check"] = plot_sampled_deviation(out, system, base_cc, n=2000 if quick else 20000)
+    files.append(model_error["dense_check"]["plot"])
     main = "deepsets" if "deepsets" in certs else next(iter(certs))
     _plots(out, system, rollouts, certs[main], files)
     big, cert16 = {}, {}

@@ -19,8 +19,8 @@ from corwa_crown.nets.mlp import MLP
 from corwa_crown.nets.robots_policy import team_policies
 from corwa_crown.sim.robots_metrics import simulate
 from corwa_crown.systems.base import Box
-from corwa_crown.systems.robots import RobotTeamConfig, RobotTeamSystem, wheels_from_body
-from corwa_crown.systems.robots_continuous import SampledRobotTeam
+from corwa_crown.systems.robots import RobotTeamConfig, RobotTeamSystem
+from corwa_crown.systems.robots_continuous import SampledRobotTeam, period_mean_deviation, wheels_for_twist
 from corwa_crown.systems.robots_nominal import policies_controller
 
 torch.set_num_threads(1)
@@ -32,11 +32,7 @@ def system():
 
 
 def _twist_to_wheels(system, x, tw):
-    """Wheel speeds (B, q, 3) realising world twists tw (B, q, 3) at headings x[..., 2]."""
-    W = torch.as_tensor(wheels_from_body(system.cfg.wheel_radius, system.cfg.wheel_distance), dtype=torch.float64)
-    c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
-    body = torch.stack([c * tw[..., 0] + s * tw[..., 1], -s * tw[..., 0] + c * tw[..., 1], tw[..., 2]], -1)
-    return body @ W.T
+    return wheels_for_twist(system, x, tw)
 
 
 def _random_team(system, B, g, spread=1.5):
@@ -86,8 +82,8 @@ def test_eta_bounds_the_period_mean_deviation_on_dense_samples(system, extreme):
     x = _random_team(cont, 20000, g)
     tw = _policy_twists(cont, cfg, 20000, g, extreme)
     x1 = cont.step(x, None, _twist_to_wheels(cont, x, tw))
-    mean_v = (x1[..., :2] - x[..., :2]) / system.dt
-    dev = (mean_v - tw[..., :2]).abs()
+    dev = period_mean_deviation(cont, x, tw).abs()
+    torch.testing.assert_close(dev, ((x1[..., :2] - x[..., :2]) / system.dt - tw[..., :2]).abs())
     # the queries' drift input: D_K widened by eta, per axis
     assert float(dev.max()) <= K * k + sd.eta + 1e-12
     # the rotation part alone (no interaction): within eta, and eta is nearly attained
