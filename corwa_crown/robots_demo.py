@@ -25,7 +25,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from .certificate.robots_certificate import RobotCertConfig, RobotCertificate
+from .certificate.robots_certificate import RobotCertConfig, RobotCertificate, coupling_report
 from .nets.robots_policy import team_policies
 from .sim.robots_metrics import plot_robots, robot_metrics, simulate
 from .systems.robots import RobotTeamConfig, RobotTeamSystem
@@ -256,9 +256,11 @@ def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotC
                          barrier_timeout=cfg.barrier_timeout_s)
     n_unsat = sum(r.verdict == "unsat" for r in res)
     safe0 = initial_positions_safe(system, cert)
+    cpl = coupling_report(system, cert.cfg)
     return {"n_robots": system.q, "n_queries": len(res), "n_unsat": n_unsat,
             "n_reused": sum("reused" in r.message for r in res), "initial_positions_safe": bool(safe0),
-            "all_unsat": n_unsat == len(res) and safe0, "seconds": time.monotonic() - t0,
+            "coupling_ok": cpl["ok"], "coupling": cpl,
+            "all_unsat": n_unsat == len(res) and safe0 and cpl["ok"], "seconds": time.monotonic() - t0,
             "queries": [dataclasses.asdict(r) for r in res]}
 
 
@@ -331,7 +333,8 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
             cert16[name] = certify_team(s16, cert, cfgs[name], cache, time.monotonic() + budget)
             c16 = cert16[name]
             c16["summary"] = (f"{c16['n_unsat']}/{c16['n_queries']} unsat ({c16['n_reused']} reused from the 4-robot "
-                              f"run), initial positions in S_0: {c16['initial_positions_safe']}")
+                              f"run), initial positions in S_0: {c16['initial_positions_safe']}, Lambda / Upsilon "
+                              f"checks: {'ok' if c16['coupling_ok'] else 'FAILED'}")
             pols = team_policies(s16, cert.core, cert.cfg, cert.blind)
             r16 = simulate(s16, policies_controller(s16, pols), x0=x16, n_steps=T_sim)
             big[name] = _summ(robot_metrics(s16, r16))
@@ -346,6 +349,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                   "budget_per_variant_s": budget, "train_seed": train_seed},
         "cert_config": dataclasses.asdict(base_cc),
         "model_error": model_error,
+        "coupling": {name: coupling_report(system, c.cfg) for name, c in certs.items()},
         "table": rows, "table_continuous_plant": rows_cont, "table_16_robots": big, "verification": cegis,
         "verification_16_robots": cert16,
         "what_is_proven": what_is_proven(margins),

@@ -204,3 +204,25 @@ def test_L_x_bounds_the_plant_jacobian_with_held_wheels(system):
 
 def _slice(nbh, b):
     return dataclasses.replace(nbh, index=nbh.index[b:b + 1], valid=nbh.valid[b:b + 1], dist=nbh.dist[b:b + 1])
+
+
+# -- assembled coupling matrices --------------------------------------------------------------
+def test_assembled_coupling_matrices_and_their_checks(system):
+    from corwa_crown.certificate.robots_certificate import coupling_matrices, coupling_report
+    from corwa_crown.robots_demo import sixteen_robot_config
+    cfg = RobotCertConfig()
+    rep = coupling_report(system, cfg)
+    assert rep["ok"] and rep["Lambda"]["hurwitz"] and rep["Upsilon"]["metzler"] and rep["Upsilon"]["order_preserving"]
+    big = RobotTeamSystem(sixteen_robot_config(system.cfg))
+    assert coupling_report(big, cfg)["potential_edges"] == 16 * 15 and coupling_report(big, cfg)["ok"]
+    # a Lyapunov coupling too strong for the dense graph: row sum -a_V + 3 lam_c > 0
+    strong = dataclasses.replace(cfg, lam_c=0.1)
+    Lam, _ = coupling_matrices(system, strong)
+    assert Lam[0, 1] == pytest.approx(0.1) and Lam[0, 0] == pytest.approx(-cfg.a_V)
+    bad = coupling_report(system, strong)
+    assert not bad["ok"] and not bad["Lambda"]["hurwitz"] and bad["Lambda"]["spectral_abscissa"] > 0
+    # the same coupling is fine for 4 robots on a chain graph (fewer potential edges)
+    chain = RobotTeamSystem(dataclasses.replace(system.cfg, communicable=[[1], [0, 2], [1, 3], [2]]))
+    assert coupling_report(chain, strong)["Lambda"]["hurwitz"]
+    # T a_h > 1 breaks order preservation of the barrier comparison system
+    assert not coupling_report(system, dataclasses.replace(cfg, a_h=25.0))["Upsilon"]["order_preserving"]

@@ -241,6 +241,36 @@ class RobotGeometry:
                             raise ValueError(f"push regions of obstacles {a} and {b} overlap; use a smaller push_band")
 
 
+# -- coupling matrices ------------------------------------------------------------------------------
+def coupling_matrices(system: RobotTeamSystem, cfg: RobotCertConfig) -> Tuple[np.ndarray, np.ndarray]:
+    """(Lambda, Upsilon), both (q, q), over the potential-communication graph N^c:
+    -a_V / -a_h on the diagonal, the shared weights lam_c / mu_c on every potential edge.
+    Any neighbourhood A(x) the Top-(M-1) rule selects switches a subset of these edges
+    on, so the matrix of every state is <= these elementwise."""
+    comm = system.comm.numpy().astype(bool) & ~np.eye(system.q, dtype=bool)
+    Lam = -cfg.a_V * np.eye(system.q) + cfg.lam_c * comm
+    Ups = -cfg.a_h * np.eye(system.q) + cfg.mu_c * comm
+    return Lam, Ups
+
+
+def coupling_report(system: RobotTeamSystem, cfg: RobotCertConfig) -> dict:
+    """Metzler, I + T M >= 0 and (Lambda) Hurwitz for the assembled matrices.
+
+    Hurwitz is certified by p > 0 with Lambda p < 0 (Metzler); for a masked Lambda(x) <=
+    Lambda elementwise, Lambda(x) p <= Lambda p < 0 with the same p, so one p serves every
+    neighbourhood sequence (a common linear copositive Lyapunov function of the switching
+    comparison system).  Upsilon needs no Hurwitz property (barrier argument)."""
+    from .checks import check_coupling
+    Lam, Ups = coupling_matrices(system, cfg)
+    edges = [(i, j) for i in range(system.q) for j in range(system.q) if i != j and bool(system.comm[i, j])]
+    lam = check_coupling(Lam, system.dt, edges, require_hurwitz=True)
+    ups = check_coupling(Ups, system.dt, edges, require_hurwitz=False)
+    return {"n_robots": system.q, "potential_edges": len(edges), "Lambda": lam, "Upsilon": ups,
+            "ok": bool(lam["ok"] and ups["ok"]),
+            "switching": "every selected neighbourhood's matrix is <= the assembled one elementwise, so its "
+                         "Hurwitz certificate p covers all of them"}
+
+
 # -- certificate nets --------------------------------------------------------------------------------
 class RobotCertificate(nn.Module):
     """The shared nets: policy core, V (formation error, 2 inputs) and h (position, 2 inputs).

@@ -56,8 +56,10 @@ def _run_robots(args) -> int:
               f"({t3['note']})")
     verdicts = _verdicts(report.get("verification", {}))
     n_ok = sum(v == "unsat" for v in verdicts)
-    certified = bool(verdicts) and n_ok == len(verdicts)
-    print(f"robots: {n_ok}/{len(verdicts)} queries unsat; {'certified' if certified else 'NOT certified'}; "
+    coupling_ok = all(c.get("ok", False) for c in report.get("coupling", {}).values())
+    certified = bool(verdicts) and n_ok == len(verdicts) and coupling_ok
+    print(f"robots: {n_ok}/{len(verdicts)} queries unsat; Lambda / Upsilon checks "
+          f"{'ok' if coupling_ok else 'FAILED'}; {'certified' if certified else 'NOT certified'}; "
           f"report {Path(args.out) / 'report.json'}")
     if getattr(args, "quick", False):
         # as for the platoon: --quick is a smoke run of the whole pipeline (CI-sized
