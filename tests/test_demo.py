@@ -64,3 +64,11 @@ def test_demo_robots_refuses_platoon_only_flags():
     r = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "demo", "robots", "--noncoop", "--out", "unused"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--noncoop" in r.stderr
+
+
+def test_demo_platoon_refuses_the_robots_only_margins_flag():
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "demo", "--margins", "euler", "--out", "unused"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--margins" in r.stderr and "robots" in r.stderr

@@ -21,6 +21,10 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sim", action="store_true", help="skip the closed-loop simulation table")
     p.add_argument("--noncoop", action="store_true",
                    help="also train the non-cooperative baseline (diagonal couplings) and add it to the table")
+    p.add_argument("--margins", default=None, choices=["sampled", "euler", "theorem3"],
+                   help="robots only: which plant the queries are about: sampled (default; the continuous-time "
+                        "plant with wheels held over each period, sound bound), euler (the forward-Euler model "
+                        "only) or theorem3 (Euler model minus the paper's margins, built from estimates)")
 
 
 def _verdicts(obj) -> list:
@@ -42,7 +46,8 @@ def _run_robots(args) -> int:
               f"(use tools/robots_ablation.py for robot settings)", file=sys.stderr)
         return 2
     from ..robots_demo import run_robots_demo
-    report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)))
+    report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)),
+                             margins=getattr(args, "margins", None) or "sampled")
     for key in ("markdown", "markdown_continuous", "markdown_16_robots", "markdown_verdicts"):
         if report.get(key):
             print(report[key] + "\n")
@@ -74,6 +79,9 @@ def _run_robots(args) -> int:
 def _run(args) -> int:
     if getattr(args, "scenario", "platoon") == "robots":
         return _run_robots(args)
+    if getattr(args, "margins", None):
+        print("corwa demo: error: --margins only applies to the robots scenario", file=sys.stderr)
+        return 2
     from ..demo import run_demo
     cfg = getattr(args, "config", None)
     report = run_demo(Path(args.out), config_path=Path(cfg) if cfg else None, quick=bool(getattr(args, "quick", False)),
