@@ -46,10 +46,14 @@ PROVEN = (
     "while a robot is in its arrival box (leader: P_L; follower i: P_i, chosen so that the leader is then in the "
     "push-free gate region Q) with V(e) <= b and every present neighbour at L-inf distance >= lyap_min_sep, "
     "V(e+) <= (1 - T a_V) V(e) + T delta, {V <= b} stays inside E_L and {V <= delta/a_V} inside the goal box of e. "
+    "Leader reach queries (lyap_reach_*), when all unsat: from V(e) <= reach_level (|e| up to about 3 m, inside "
+    "Q) the leader's V drops by T reach_rate per step until V <= b, so it reaches the level set above in at most "
+    "(reach_level - b) / (T reach_rate) steps, under the same neighbour-separation condition. "
     "Inside Q the policy is the fixed formation prior (the learned encoder term is gated off there and the "
     "neighbour push is off at that separation), so the Lyapunov verdicts do not depend on the encoder; the "
-    "queries are posed over (e, d) / (e, d - v0) only, which is exact on their boxes. NOT proven: reaching P_L, "
-    "anything outside P_L, inter-robot collision avoidance (the neighbour push keeps robots apart in simulation "
+    "queries are posed over (e, d) / (e, d - v0) only, which is exact on their boxes. NOT proven: the leader reaching "
+    "{V <= reach_level} through the obstacle field, the followers' convergence outside their boxes P_i, "
+    "inter-robot collision avoidance (the neighbour push keeps robots apart in simulation "
     "only). A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
     "(same function and boxes, by fingerprint) verified earlier in the same run.")
 

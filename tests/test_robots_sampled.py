@@ -11,7 +11,7 @@ import torch
 
 from corwa_crown.certificate.robots_certificate import RobotCertConfig, RobotCertificate
 from corwa_crown.certificate.robots_margins import Constant, combine_theorem3, sampled_data_bound, theorem3_formula
-from corwa_crown.certificate.robots_queries import build_queries
+from corwa_crown.certificate.robots_queries import _slot_feat, build_queries
 from corwa_crown.certificate.robots_theorem3 import (lyapunov_gradient_bound, mlp_lipschitz_bound,
                                                      robot_theorem3_margins)
 from corwa_crown.nets.lyapunov import LyapunovNet
@@ -226,3 +226,51 @@ def test_assembled_coupling_matrices_and_their_checks(system):
     assert coupling_report(chain, strong)["Lambda"]["hurwitz"]
     # T a_h > 1 breaks order preservation of the barrier comparison system
     assert not coupling_report(system, dataclasses.replace(cfg, a_h=25.0))["Upsilon"]["order_preserving"]
+
+
+# -- the leader's reach queries -----------------------------------------------------------------
+def test_leader_reach_queries_prove_and_refute_and_hold_in_simulation(system):
+    from corwa_crown.train.robots_cegis import verify_queries
+    cert = RobotCertificate(system, RobotCertConfig())
+    c = cert.cfg
+    qs = {q.name: q for q in build_queries(cert, kinds=["lyap_reach", "lyap_reach_level"])}
+    assert set(qs) == {f"lyap_reach_n{k}" for k in range(system.n_slots + 1)} | {"lyap_reach_level"}
+    q = qs[f"lyap_reach_n{system.n_slots}"]
+    assert q.module.reduced and q.n_in == 4
+    res = verify_queries([q, qs["lyap_reach_level"]], timeout=60.0, cache={})
+    assert [r.verdict for r in res] == ["unsat", "unsat"], [(r.name, r.verdict, r.message) for r in res]
+    for qq in (q, qs["lyap_reach_level"]):
+        z = qq.sample(50000, torch.Generator().manual_seed(5)).double()
+        with torch.no_grad():
+            assert float(qq.module.double()(z).min()) > 0.0, qq.name
+        qq.module.float()
+    # the chain of statements: {V <= b} inside E_L, and target + E_L inside the arrival box P_L
+    tgt = np.asarray(system.cfg.target)
+    assert np.all(tgt - c.e_box >= np.array([c.arrival[0], c.arrival[2]]))
+    assert np.all(tgt + c.e_box <= np.array([c.arrival[1], c.arrival[3]]))
+    # a rate the policy cannot deliver near {V = b} is refuted, with a counterexample
+    fast = RobotCertificate(system, dataclasses.replace(RobotCertConfig(), reach_rate=1.0))
+    qf = build_queries(fast, kinds=["lyap_reach"])[0]
+    rf = verify_queries([qf], timeout=60.0, cache={})[0]
+    assert rf.verdict == "sat"
+    with torch.no_grad():
+        assert float(qf.module(torch.tensor([rf.counterexample])).min()) <= 0.0
+    # closed loop of the reduced leader step with the worst-case-sized random drift: from
+    # V <= reach_level, V never increases while V > b and reaches b within the proven step count
+    g = torch.Generator().manual_seed(6)
+    e = (2 * torch.rand(400, 2, generator=g) - 1) * c.reach_box
+    with torch.no_grad():
+        e = e[cert.V(e)[:, 0] <= c.reach_level]
+        dmax = q.boxes[0][1][2]
+        n_max = int(math.ceil((c.reach_level - c.b) / (system.dt * c.reach_rate)))
+        done = torch.zeros(e.shape[0], dtype=torch.bool)
+        for _ in range(n_max):
+            z = torch.cat([e, (2 * torch.rand(e.shape, generator=g) - 1) * dmax], 1)
+            assert bool((q.module(z)[:, 0] > 0).all())
+            d = z[:, 2:4]
+            p = torch.as_tensor(tgt, dtype=torch.float32) + e
+            feat = _slot_feat(p, e, [torch.zeros_like(e)] * q.k, cert.K)
+            vel = torch.clamp(c.leader_scale * cert.core.learned(feat, False, False), -c.v_box, c.v_box)
+            e = e + system.dt * (vel + d)
+            done |= cert.V(e)[:, 0] <= c.b
+        assert bool(done.all())

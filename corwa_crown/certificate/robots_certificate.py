@@ -50,6 +50,10 @@ class RobotCertConfig:
     wheel speeds held over each period (drift inputs widened by the sound bound eta of
     :func:`~corwa_crown.certificate.robots_margins.sampled_data_bound`, unsafe set grown
     by one period's reach); "euler": the paper's forward-Euler model exactly.
+    reach_box [m], reach_rate [V units / s], reach_level: the leader's reach queries: on
+    E_R = [-reach_box, reach_box]^2 (target + E_R inside the gate region Q) V drops by
+    T reach_rate per step while V > b, and {V <= reach_level} lies inside E_R
+    (reach_box 0: no reach queries).
     e_V, e_h: margins subtracted from the decrease conditions (the paper's Theorem 3;
     :func:`~corwa_crown.certificate.robots_margins.theorem3_margins` computes them).
     agent_band [m], agent_gain [1/s], agent_slope [1/m]: neighbour repulsion
@@ -90,6 +94,9 @@ class RobotCertConfig:
     e_V: float = 0.0   # Theorem 3 margins: not needed by either plant model (see robots_margins)
     e_h: float = 0.0
     plant_model: str = "sampled"
+    reach_box: float = 3.0
+    reach_rate: float = 0.05
+    reach_level: float = 9.0
     agent_band: float = 0.5
     agent_gain: float = 4.0
     agent_slope: float = 10.0
@@ -107,6 +114,12 @@ class RobotCertConfig:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)}")
         if self.plant_model not in ("sampled", "euler"):
             raise ValueError(f"plant_model must be 'sampled' or 'euler', got {self.plant_model!r}")
+        if self.reach_box < 0 or self.reach_rate < 0 or self.reach_level < 0:
+            raise ValueError("reach_box, reach_rate and reach_level must be >= 0")
+        if self.reach_box > self.e_clamp:
+            raise ValueError("reach_box must be <= e_clamp (the reach box must see the unclamped error)")
+        if self.reach_box and self.reach_level <= self.b:
+            raise ValueError("reach_level must be > b (the reach queries lead from {V <= reach_level} into {V <= b})")
         if self.leader_scale > 1.0:
             raise ValueError(f"leader_scale must be <= 1, got {self.leader_scale}")
         if self.e_box > self.e_clamp:

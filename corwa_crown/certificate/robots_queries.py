@@ -88,11 +88,15 @@ ring and checks it against the reduced modules.
 | ``lyap_follower{i}_n{k}`` (guarded) | e, w | E_L x W_k | same, e+ = e + T (v + w), W_k = D_k - V_0 |
 | ``lyap_level`` | e | ring E_big minus int E_L | V(e) - b |
 | ``lyap_goal`` | e | E_L minus int G_e | V(e) - c,  c = delta / a_V |
+| ``lyap_reach_n{k}`` (guarded) | e, d | E_R x D_k | V(e) - V(e+) - T reach_rate, e+ as for the leader |
+| ``lyap_reach_level`` | e | ring E_big' minus int E_R | V(e) - reach_level |
 
 (``agnostic_barrier=False`` instead gives ``barrier_n{k}`` over (p, e^, r_1..r_k, d, s)
 through the trained encoder.)  "Guarded": barrier: max(out, -h(p)), so the
 inequality is claimed where h(p) >= 0; Lyapunov: max(out, V(e) - b), claimed on
-{V <= b}.  X: the operating box (x, y); X_in: X shrunk by ``wall``; unsafe set U =
+{V <= b}; reach: max(out, b - V(e)), claimed where V(e) >= b.  E_R = [-reach_box,
+reach_box]^2 (target + E_R lies in Q, so the reduction holds there too); E_big' =
+[-reach_level/eps_V, reach_level/eps_V]^2.  X: the operating box (x, y); X_in: X shrunk by ``wall``; unsafe set U =
 obstacle bounding squares (they cover the discs) u (X minus X_in); S_0 =
 positions at L-inf distance >= ``safe_margin`` from every square and from the
 boundary of X_in (initial positions must lie there).  P_L (leader): the arrival
@@ -119,8 +123,17 @@ diag(-a_h) plus mu_c on every present neighbour, with 0 <= T a_h, T a_V <= 1):
    with V(e_i(k0)) <= b, then V(e_i(k)) <= c + (1 - T a_V)^(k - k0) (b - c) and, by
    lyap_goal, e_i(k) enters G_e.  Both need every present neighbour at L-inf
    distance >= lyap_min_sep.  Inside Q the policy is the fixed prior, so these
-   verdicts hold for every encoder too.  **Not proven**: that the robots reach
-   their boxes and stay there (observed in simulation only), anything about
+   verdicts hold for every encoder too.
+3. Leader reach (``lyap_reach_*``): if the leader has V(e) <= reach_level (which puts
+   e in E_R, by lyap_reach_level, so p in Q) and every present neighbour is at L-inf
+   distance >= lyap_min_sep, then V drops by at least T reach_rate per step while
+   V > b, so V(e) <= b within (reach_level - b) / (T reach_rate) steps (3280 with the
+   defaults, 164 s), and 2. applies from then on (target + E_L lies in P_L, checked in
+   the tests).  This extends the leader's proven region of attraction from
+   {V <= b} (|e| <= ~0.9 m) to {V <= reach_level} (|e| up to ~3 m).
+   **Not proven**: that the robots reach
+   their boxes and stay there (observed in simulation only; for the leader, reaching
+   the reach region through the obstacle field), anything about
    inter-robot collisions (the neighbour push keeps them apart in simulation; a
    pair distance is not a box in one agent's coordinates), and anything while a
    robot is outside its box.
@@ -259,9 +272,25 @@ class LyapunovQuery(_Query):
         else:
             v = self.twist(p, e, rs, s0)
         e_next = e + T * (v + d) if self.leader else e + T * (v + d - v0)
-        ve = self.V(e)
-        out = (1.0 - T * c.a_V) * ve + (T * c.delta - T * c.e_V) - self.V(e_next)
+        return self.condition(self.V(e), self.V(e_next))
+
+    def condition(self, ve: torch.Tensor, ve_next: torch.Tensor) -> torch.Tensor:
+        c, T = self.cfg, self.T
+        out = (1.0 - T * c.a_V) * ve + (T * c.delta - T * c.e_V) - ve_next
         return _max(out, ve - c.b)
+
+
+class ReachQuery(LyapunovQuery):
+    """The leader's reach from E_R into {V <= b}: same inputs and step as the leader's
+    LyapunovQuery, output max(V(e) - V(e+) - T reach_rate - T e_V, b - V(e)): V drops
+    by at least T reach_rate per step wherever V > b."""
+
+    def __init__(self, cert: RobotCertificate, k: int, p_box: Box) -> None:
+        super().__init__(cert, k, True, p_box)
+
+    def condition(self, ve: torch.Tensor, ve_next: torch.Tensor) -> torch.Tensor:
+        c, T = self.cfg, self.T
+        return _max(ve - ve_next - (T * c.reach_rate + T * c.e_V), c.b - ve)
 
 
 class BarrierMaxQuery(_Query):
@@ -376,7 +405,7 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
                   agnostic_barrier: bool = False) -> List[RobotQuery]:
     """Every query of the robot certificate (see the module docstring), in a fixed order.
     kinds: subset of ('barrier', 'barrier_hmax', 'barrier_unsafe', 'barrier_safe',
-    'lyap_leader', 'lyap_follower', 'lyap_level', 'lyap_goal')."""
+    'lyap_leader', 'lyap_follower', 'lyap_level', 'lyap_goal', 'lyap_reach', 'lyap_reach_level')."""
     c, sysm, g = cert.cfg, cert.system, cert.geom
     K, Rc, gain = cert.K, float(sysm.cfg.sensing_radius), float(sysm.cfg.interaction_gain)
     want = set(kinds) if kinds is not None else None
@@ -417,6 +446,16 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
                 bx = [_cat_boxes([PL, EL] + list(cb) + [D]) for cb in combos]
                 names = ["p_x", "p_y", "e_x", "e_y"] + rn(k) + ["d_x", "d_y"]
             out.append(RobotQuery(f"lyap_leader_n{k}", "lyap_leader", k, m, bx, names))
+        if ok("lyap_reach") and c.reach_box > 0:
+            PR = Box(np.asarray(sysm.cfg.target, float) - c.reach_box, np.asarray(sysm.cfg.target, float) + c.reach_box)
+            m = ReachQuery(cert, k, PR)
+            ER = ([-c.reach_box] * 2, [c.reach_box] * 2)
+            if m.reduced:
+                bx, names = [_cat_boxes([ER, D])], ["e_x", "e_y", "d_x", "d_y"]
+            else:
+                bx = [_cat_boxes([(PR.lo, PR.hi), ER] + list(cb) + [D]) for cb in combos]
+                names = ["p_x", "p_y", "e_x", "e_y"] + rn(k) + ["d_x", "d_y"]
+            out.append(RobotQuery(f"lyap_reach_n{k}", "lyap_reach", k, m, bx, names))
         for i, P, v0 in fol:
             v0 = v0 + eta   # the leader's own period-mean deviation
             V0 = ([-v0] * 2, [v0] * 2)
@@ -442,6 +481,12 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
         ring = [b for b in ring if np.all(b.width > 0)] or [Box(np.full(2, c.e_box), np.full(2, c.e_box))]
         out.append(RobotQuery("lyap_level", "lyap_level", None, LevelQuery(cert, c.b),
                               [(b.lo, b.hi) for b in ring], ["e_x", "e_y"]))
+    if ok("lyap_reach_level") and c.reach_box > 0:
+        big = max(c.reach_level / cert.V.eps, c.reach_box)
+        ring = Box(np.full(2, -big), np.full(2, big)).minus_interior(Box(np.full(2, -c.reach_box),
+                                                                         np.full(2, c.reach_box)))
+        out.append(RobotQuery("lyap_reach_level", "lyap_reach_level", None, LevelQuery(cert, c.reach_level),
+                              [(b.lo, b.hi) for b in ring if np.all(b.width > 0)], ["e_x", "e_y"]))
     if ok("lyap_goal"):
         rest = Box(np.full(2, -c.e_box), np.full(2, c.e_box)).minus_interior(Box(np.full(2, -c.goal), np.full(2, c.goal)))
         out.append(RobotQuery("lyap_goal", "lyap_goal", None, LevelQuery(cert, c.c),

@@ -86,14 +86,16 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
             v = twist(p, e, rs, s)
         out = h(p + T * (v + d)) - (1 - T * c.a_h) * h(p) - T * (c.mu_c * k * m.h_max + c.e_h)
         return torch.maximum(out, -h(p))
-    if q.kind in ("lyap_leader", "lyap_follower"):
+    if q.kind in ("lyap_leader", "lyap_follower", "lyap_reach"):
         if getattr(m, "reduced", False):   # z = (e, d[, v0]); p, r_j: pass full ones via full_lyapunov_inputs
             z = full_lyapunov_inputs(q, z)
         p, e = z[:, 0:2], z[:, 2:4]
         rs = [z[:, 4 + 2 * j:6 + 2 * j] for j in range(k)]
         d = z[:, 4 + 2 * k:6 + 2 * k]
-        en = e + T * (twist(p, e, rs, c.leader_scale) + d) if q.kind == "lyap_leader" else \
-            e + T * (twist(p, e, rs) + d - z[:, 6 + 2 * k:8 + 2 * k])
+        en = e + T * (twist(p, e, rs) + d - z[:, 6 + 2 * k:8 + 2 * k]) if q.kind == "lyap_follower" else \
+            e + T * (twist(p, e, rs, c.leader_scale) + d)
+        if q.kind == "lyap_reach":
+            return torch.maximum(V(e) - V(en) - T * c.reach_rate - T * c.e_V, c.b - V(e))
         out = (1 - T * c.a_V) * V(e) + T * c.delta - T * c.e_V - V(en)
         return torch.maximum(out, V(e) - c.b)
     if q.kind == "barrier_hmax":
@@ -106,6 +108,8 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
         return V(z) - c.b
     if q.kind == "lyap_goal":
         return V(z) - c.c
+    if q.kind == "lyap_reach_level":
+        return V(z) - c.reach_level
     raise KeyError(q.kind)
 
 

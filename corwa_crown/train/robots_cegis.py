@@ -221,7 +221,7 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
         t = min(tq, max(0.5, deadline - time.monotonic())) if deadline is not None else tq
         try:
             r = verify(q.module, q.spec(), timeout=t,
-                       config=vcfgs["crown" if q.kind in ("lyap_leader", "lyap_follower") else "crown+ibp"])
+                       config=vcfgs["crown" if q.kind in ("lyap_leader", "lyap_follower", "lyap_reach") else "crown+ibp"])
             cex = r.counterexample.x.tolist() if r.counterexample is not None else None
             res = QueryResult(q.name, q.kind, q.k, r.verdict, float(r.time_s), float(r.certified_fraction),
                               r.message, cex)
@@ -237,11 +237,11 @@ def _depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
     m = q.module
     if q.kind in ("barrier_unsafe", "barrier_safe", "barrier_hmax"):
         return cfg.train_h
-    if q.kind in ("lyap_level", "lyap_goal"):
+    if q.kind in ("lyap_level", "lyap_goal", "lyap_reach_level"):
         return cfg.train_V
     if q.kind == "barrier":
         return cfg.train_h or not getattr(m, "agnostic", False)
-    if q.kind in ("lyap_leader", "lyap_follower"):
+    if q.kind in ("lyap_leader", "lyap_follower", "lyap_reach"):
         return cfg.train_V or not getattr(m, "reduced", False)
     return True
 
