@@ -117,6 +117,38 @@ def verdict_table(results: Dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def _plot_inter_agent(out: Path, rollouts: Dict[str, object], plt) -> Path:
+    """Inter-agent distance statistics: the closest pair over time (every seed: median line,
+    min-max band) and the distribution of every pairwise distance over all seeds and steps."""
+    fig, axs = plt.subplots(1, 2, figsize=(12, 3.8), gridspec_kw={"width_ratios": [2, 1]})
+    dists = {}
+    for name, r in rollouts.items():
+        p = r.positions                                   # (B, T + 1, q, 2)
+        q = p.shape[2]
+        iu = np.triu_indices(q, 1)
+        d = np.linalg.norm(p[:, :, :, None, :] - p[:, :, None, :, :], axis=-1)[:, :, iu[0], iu[1]]
+        closest = d.min(axis=2)                           # (B, T + 1)
+        t = np.arange(closest.shape[1]) * r.dt
+        line, = axs[0].plot(t, np.median(closest, axis=0), lw=1, label=name)
+        axs[0].fill_between(t, closest.min(axis=0), closest.max(axis=0), color=line.get_color(), alpha=0.2)
+        dists[name] = d.ravel()
+    axs[0].set_yscale("log")
+    axs[0].set_xlabel("t [s]")
+    axs[0].set_ylabel("closest pair distance [m]")
+    axs[0].legend(fontsize=7)
+    axs[0].grid(alpha=0.3)
+    axs[1].boxplot(list(dists.values()), whis=(0, 100))
+    axs[1].set_xticks(range(1, len(dists) + 1), list(dists), rotation=30, fontsize=8)
+    axs[1].set_yscale("log")
+    axs[1].set_ylabel("pairwise distance [m] (all pairs, seeds, steps)")
+    axs[1].grid(alpha=0.3)
+    fig.tight_layout()
+    path = out / "inter_agent_distance.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _plots(out: Path, system, rollouts: Dict[str, object], cert: RobotCertificate, files: List[str]) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -139,6 +171,7 @@ def _plots(out: Path, system, rollouts: Dict[str, object], cert: RobotCertificat
     fig.savefig(out / "min_obstacle_distance.png", dpi=110)
     plt.close(fig)
     files.append(str(out / "min_obstacle_distance.png"))
+    files.append(str(_plot_inter_agent(out, rollouts, plt)))
     fig, axs = plt.subplots(1, 2, figsize=(12, 3.8))
     X = cert.geom.X
     gx, gy = np.meshgrid(np.linspace(X.lo[0], X.hi[0], 281), np.linspace(X.lo[1], X.hi[1], 101))
