@@ -11,8 +11,10 @@ same learned controllers on a 16-robot team, writes PNG plots and a report.json
 with every query's verdict.  ``run_robots_demo(out_dir, quick)`` is the entry
 point for ``corwa demo robots``.
 
-Seeds are initial-condition seeds; each variant is trained once (training seed
-``train_seed``), so the std says nothing about training variance.
+Seeds are initial-condition seeds; by default each variant is trained once (training
+seed ``train_seed``), so the std says nothing about training variance; with
+``train_seeds`` > 1 every variant is trained and verified that many times and the
+tables pool all runs (mean +- std over training seeds x initial states).
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ import torch
 
 from .certificate.robots_certificate import RobotCertConfig, RobotCertificate, coupling_report
 from .nets.robots_policy import team_policies
-from .sim.robots_metrics import plot_robots, robot_metrics, simulate
+from .sim.robots_metrics import RobotRollout, plot_robots, robot_metrics, simulate
 from .systems.robots import RobotTeamConfig, RobotTeamSystem
 from .systems.robots_continuous import SampledRobotTeam
 from .systems.robots_nominal import policies_controller
@@ -77,6 +79,14 @@ def sixteen_robot_config(base: RobotTeamConfig) -> RobotTeamConfig:
     """The same scene with 16 robots: 15 followers on a 3 x 5 grid behind the leader."""
     offs = [[-float(r + 1), 0.8 * (c - 2)] for r in range(3) for c in range(5)]
     return dataclasses.replace(base, n_robots=16, formation_offsets=offs)
+
+
+def _pool(runs: List[RobotRollout]) -> RobotRollout:
+    """One rollout holding the runs of several (same length, same dt)."""
+    if len(runs) == 1:
+        return runs[0]
+    return RobotRollout(states=np.concatenate([r.states for r in runs]), u=np.concatenate([r.u for r in runs]),
+                        dt=runs[0].dt)
 
 
 def _summ(m) -> Dict[str, float]:
@@ -306,9 +316,15 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  query_timeout: Optional[float] = None, budget_per_variant: Optional[float] = None,
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
-                 margins: str = "sampled") -> dict:
+                 margins: str = "sampled", train_seeds: int = 1) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
-    report.json under out_dir and return it.  margins: see :func:`model_error_section`."""
+    report.json under out_dir and return it.  margins: see :func:`model_error_section`.
+    train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
+    train_seeds - 1 and every one is verified; the tables pool the runs of all of them
+    (mean +- std over training seeds x initial states); plots, the verdict table and the
+    16-robot team use the first."""
+    if int(train_seeds) < 1:
+        raise ValueError(f"train_seeds must be >= 1, got {train_seeds}")
     from tqdm import tqdm
     torch.set_num_threads(1)
     t0 = time.monotonic()
@@ -342,16 +358,23 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
                                query_timeout_s=qt, barrier_timeout_s=bt, time_budget_s=budget, cert=cc,
                                imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100)
-        res = run_robots_cegis(system, cfg, cache=cache)
-        cfgs[v["name"]] = cfg
-        cegis[v["name"]] = res.to_dict()
-        certs[v["name"]] = res.cert
-        pols = res.cert.policies()
-        r = simulate(system, policies_controller(system, pols), x0=x0, n_steps=T_sim)
+        runs, runs_c = [], []
+        for ts in range(int(train_seeds)):
+            cfg_s = dataclasses.replace(cfg, seed=train_seed + ts)
+            res = run_robots_cegis(system, cfg_s, cache=cache)
+            if ts == 0:   # the first training seed's certificate: verdict table, plots, 16 robots
+                cfgs[v["name"]], cegis[v["name"]], certs[v["name"]] = cfg_s, res.to_dict(), res.cert
+                cegis[v["name"]]["other_train_seeds"] = []
+            else:
+                cegis[v["name"]]["other_train_seeds"].append(res.to_dict())
+            pols = res.cert.policies()
+            runs.append(simulate(system, policies_controller(system, pols), x0=x0, n_steps=T_sim))
+            runs_c.append(simulate(cont, policies_controller(cont, team_policies(cont, res.cert.core, res.cert.cfg,
+                                                                                 v["blind"])),
+                                   x0=x0, n_steps=T_sim))
+        r, rc = _pool(runs), _pool(runs_c)
         rollouts[v["name"]] = r
         rows[v["name"]] = _summ(robot_metrics(system, r))
-        rc = simulate(cont, policies_controller(cont, team_policies(cont, res.cert.core, res.cert.cfg, v["blind"])),
-                      x0=x0, n_steps=T_sim)
         rows_cont[v["name"]] = _summ(robot_metrics(cont, rc))
     r = simulate(system, None, x0=x0, n_steps=T_sim)
     rollouts["apf"] = r
@@ -383,7 +406,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     report = {
         "quick": bool(quick), "n_seeds": n_seeds, "sim_steps": T_sim, "dt": system.dt,
         "train": {"steps_per_round": steps, "rounds": rounds, "query_timeout_s": qt, "barrier_timeout_s": bt,
-                  "budget_per_variant_s": budget, "train_seed": train_seed},
+                  "budget_per_variant_s": budget, "train_seed": train_seed, "train_seeds": int(train_seeds)},
         "cert_config": dataclasses.asdict(base_cc),
         "model_error": model_error,
         "coupling": {name: coupling_report(system, c.cfg) for name, c in certs.items()},

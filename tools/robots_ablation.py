@@ -40,12 +40,15 @@ def main(argv=None) -> int:
                     help="plant the queries are about: sampled (continuous-time plant, sound bound eta; default), "
                          "euler (forward-Euler model only), theorem3 (Euler model minus the paper's margins, "
                          "built from estimates)")
+    ap.add_argument("--train-seeds", type=int, default=1,
+                    help="train (and verify) every learned variant with this many seeds; the tables pool them")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     rep = run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
                        noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
-                       show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins)
+                       show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
+                       train_seeds=a.train_seeds)
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])
