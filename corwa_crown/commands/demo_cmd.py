@@ -12,7 +12,8 @@ from . import register
 def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", nargs="?", default="platoon", choices=["platoon", "robots"],
                    help="platoon (default: train and verify the 3-follower platoon certificate) or robots (omnidirectional "
-                        "robot team: encoder ablation, work in progress, see its report.json)")
+                        "robot team: MLP / DeepSets / GNN ablation, every query verified on the continuous-time plant; "
+                        "report.json says exactly what is proven)")
     p.add_argument("--out", default="corwa_demo", help="output folder (default corwa_demo)")
     p.add_argument("--config", default=None,
                    help="training config YAML (default configs/train_platoon.yaml, or _ci with --quick)")
