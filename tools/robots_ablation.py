@@ -44,6 +44,8 @@ def main(argv=None) -> int:
                     help="train (and verify) every learned variant with this many seeds; the tables pool them")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
+    if a.train_seeds < 1 or a.seeds < 1:
+        ap.error("--train-seeds and --seeds must be >= 1")
     rep = run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
                        noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
