@@ -278,3 +278,26 @@ def test_sixteen_robot_team_queries_are_the_four_robot_queries(system):
     fp4 = {query_fingerprint(q): q.name for q in q4}
     for q, r in zip(build_queries(c16, agnostic_barrier=True), out["queries"]):
         assert (r["verdict"] == "unsat") == (fp4[query_fingerprint(q)] in unsat4)
+
+
+def test_fingerprint_ignores_layers_behind_a_zero_output_layer(system):
+    """V's phi and h's residual net start with a zero last layer (so they are constant):
+    certificates built with different seeds are then the same function, and share verdicts;
+    once the last layer is non-zero the hidden weights count again."""
+    from corwa_crown.train.robots_cegis import query_fingerprint
+    a = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=0)
+    b = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=7)
+    assert not torch.equal(a.V.phi.body[0].weight, b.V.phi.body[0].weight)
+    names = ("barrier_decrease", "lyap_follower1_n2", "lyap_reach_n1", "lyap_level")
+    fa = {q.name: query_fingerprint(q) for q in build_queries(a, agnostic_barrier=True) if q.name in names}
+    fb = {q.name: query_fingerprint(q) for q in build_queries(b, agnostic_barrier=True) if q.name in names}
+    assert fa == fb and len(fa) == len(names)
+    with torch.no_grad():
+        b.V.phi.body[-1].weight.fill_(1e-3)
+    fb2 = {q.name: query_fingerprint(q) for q in build_queries(b, agnostic_barrier=True) if q.name in names}
+    assert fb2["lyap_follower1_n2"] != fa["lyap_follower1_n2"] and fb2["lyap_reach_n1"] != fa["lyap_reach_n1"]
+    c = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=7)
+    with torch.no_grad():
+        c.h.net.body[-1].weight.fill_(1e-3)
+    fc = {q.name: query_fingerprint(q) for q in build_queries(c, agnostic_barrier=True) if q.name in names}
+    assert fc["barrier_decrease"] != fa["barrier_decrease"] and fc["lyap_follower1_n2"] == fa["lyap_follower1_n2"]

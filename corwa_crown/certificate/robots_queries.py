@@ -320,7 +320,8 @@ class BarrierSafeQuery(_Query):
 
 
 class LevelQuery(_Query):
-    """V(e) - level (level = b for lyap_level, c for lyap_goal)."""
+    """V(e) - level (level = b for lyap_level, c for lyap_goal, reach_level)."""
+    policy_free = True
 
     def __init__(self, cert: RobotCertificate, level: float) -> None:
         super().__init__(cert)

@@ -23,9 +23,11 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+from torch import nn
 
 from ..certificate.robots_certificate import RobotCertConfig, RobotCertificate
 from ..certificate.robots_queries import RobotQuery, build_queries
+from ..nets.mlp import MLP
 from ..nets.robots_policy import robot_features
 from ..systems.robots import RobotTeamSystem
 from ..systems.robots_nominal import apf_velocity, visited_states
@@ -148,7 +150,7 @@ def query_fingerprint(q: RobotQuery) -> str:
     import hashlib
     m = q.module
     skip_enc = bool(getattr(m, "policy_free", False) or getattr(m, "reduced", False))
-    skip_h = bool(getattr(m, "reduced", False)) or q.kind in ("lyap_level", "lyap_goal")
+    skip_h = bool(getattr(m, "reduced", False)) or q.kind in ("lyap_level", "lyap_goal", "lyap_reach_level")
     hsh = hashlib.sha256()
     reduced = bool(getattr(m, "reduced", False))
     flags = {k: getattr(m, k, None) for k in ("agnostic", "leader", "reduced", "use_enc", "use_agent", "blind",
@@ -163,12 +165,35 @@ def query_fingerprint(q: RobotQuery) -> str:
     for lo, hi in q.boxes:
         hsh.update(np.asarray(lo, np.float64).tobytes())
         hsh.update(np.asarray(hi, np.float64).tobytes())
+    dead = _dead_prefixes(m)
     for name, t in sorted(m.state_dict().items()):
         if (skip_enc and name.startswith("core.enc.")) or (skip_h and name.startswith("h.")):
             continue
+        if any(name.startswith(d) for d in dead):
+            continue
         hsh.update(name.encode())
-        hsh.update(t.detach().cpu().contiguous().numpy().tobytes())
+        t = t.detach().cpu().contiguous()
+        if t.is_floating_point():
+            t = t + 0.0   # -0.0 -> +0.0: equal values, equal bytes (a zeroed layer keeps its signs)
+        hsh.update(t.numpy().tobytes())
     return hsh.hexdigest()
+
+
+def _dead_prefixes(m: nn.Module) -> List[str]:
+    """State-dict prefixes of the layers *before* the last Linear of every MLP whose last
+    Linear weight is exactly zero: that MLP is the constant last bias whatever those layers
+    hold (untrained V phi / h residual nets), so two such queries are the same function."""
+    out = []
+    for name, mod in m.named_modules():
+        if isinstance(mod, MLP):
+            lins = [i for i, layer in enumerate(mod.body) if isinstance(layer, nn.Linear)]
+            last = mod.body[lins[-1]]
+            finite = all(bool(torch.isfinite(p).all()) for layer in list(mod.body)[:lins[-1]]
+                         for p in layer.parameters())   # 0 * inf is not 0
+            if finite and bool(torch.all(last.weight == 0)):
+                pre = f"{name}." if name else ""
+                out += [f"{pre}body.{i}." for i in range(lins[-1])] + [f"{pre}norm."]
+    return out
 
 
 def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
