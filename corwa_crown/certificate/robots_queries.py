@@ -14,8 +14,9 @@ statement of what they prove.  The constants, the geometry and the shared nets a
 
 The sub-problem that is certified (read this before quoting a verdict)
 -------------------------------------------------------------------------
-**Plant.**  The exact forward-Euler robot plant of :mod:`corwa_crown.systems.robots`
-(no surrogate).  All robots (leader and followers) run the *same* policy
+**Plant.**  The queries are built on the forward-Euler robot model of
+:mod:`corwa_crown.systems.robots` (no surrogate) and, by default, widened to cover the
+continuous-time plant (next paragraph).  All robots (leader and followers) run the *same* policy
 (:class:`~corwa_crown.nets.robots_policy.RobotPolicy`), which outputs a bounded
 *world-frame* twist and turns it into wheel speeds u = W R(theta)^T (v, omega),
 W = (J^T R_w^{-1}) the wheel map.
