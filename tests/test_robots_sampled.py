@@ -11,7 +11,7 @@ import torch
 
 from corwa_crown.certificate.robots_certificate import RobotCertConfig, RobotCertificate
 from corwa_crown.certificate.robots_margins import Constant, combine_theorem3, sampled_data_bound, theorem3_formula
-from corwa_crown.certificate.robots_queries import _slot_feat, build_queries
+from corwa_crown.certificate.robots_queries import build_queries, prior_twist
 from corwa_crown.certificate.robots_theorem3 import (lyapunov_gradient_bound, mlp_lipschitz_bound,
                                                      robot_theorem3_margins)
 from corwa_crown.nets.lyapunov import LyapunovNet
@@ -20,7 +20,8 @@ from corwa_crown.nets.robots_policy import team_policies
 from corwa_crown.sim.robots_metrics import simulate
 from corwa_crown.systems.base import Box
 from corwa_crown.systems.robots import RobotTeamConfig, RobotTeamSystem
-from corwa_crown.systems.robots_continuous import SampledRobotTeam, period_mean_deviation, wheels_for_twist
+from corwa_crown.systems.robots import wheels_for_twist
+from corwa_crown.systems.robots_continuous import SampledRobotTeam, period_mean_deviation
 from corwa_crown.systems.robots_nominal import policies_controller
 
 torch.set_num_threads(1)
@@ -29,10 +30,6 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def system():
     return RobotTeamSystem()
-
-
-def _twist_to_wheels(system, x, tw):
-    return wheels_for_twist(system, x, tw)
 
 
 def _random_team(system, B, g, spread=1.5):
@@ -57,14 +54,14 @@ def test_continuous_plant_integrates_accurately_and_reduces_to_euler_without_rot
     coarse = SampledRobotTeam()
     g = torch.Generator().manual_seed(0)
     x = _random_team(coarse, 64, g)
-    u = _twist_to_wheels(coarse, x, _policy_twists(coarse, RobotCertConfig(), 64, g))
+    u = wheels_for_twist(coarse, x, _policy_twists(coarse, RobotCertConfig(), 64, g))
     d = (coarse.step(x, None, u) - fine.step(x, None, u)).abs().max()
     assert float(d) < 1e-10
     # omega = 0 and no interaction: the twist is constant over the period, so the flow is Euler
     quiet = RobotTeamConfig(interaction_gain=0.0)
     tw = _policy_twists(coarse, RobotCertConfig(), 64, g)
     tw[..., 2] = 0.0
-    u0 = _twist_to_wheels(coarse, x, tw)
+    u0 = wheels_for_twist(coarse, x, tw)
     torch.testing.assert_close(SampledRobotTeam(quiet).step(x, None, u0), RobotTeamSystem(quiet).step(x, None, u0),
                                rtol=0, atol=1e-12)
     # with rotation it is not Euler: the sampled-data deviation is real
@@ -81,14 +78,14 @@ def test_eta_bounds_the_period_mean_deviation_on_dense_samples(system, extreme):
     K, k = system.n_slots, system.cfg.interaction_gain
     x = _random_team(cont, 20000, g)
     tw = _policy_twists(cont, cfg, 20000, g, extreme)
-    x1 = cont.step(x, None, _twist_to_wheels(cont, x, tw))
+    x1 = cont.step(x, None, wheels_for_twist(cont, x, tw))
     dev = period_mean_deviation(cont, x, tw).abs()
     torch.testing.assert_close(dev, ((x1[..., :2] - x[..., :2]) / system.dt - tw[..., :2]).abs())
     # the queries' drift input: D_K widened by eta, per axis
     assert float(dev.max()) <= K * k + sd.eta + 1e-12
     # the rotation part alone (no interaction): within eta, and eta is nearly attained
     quiet = SampledRobotTeam(RobotTeamConfig(interaction_gain=0.0))
-    xq = quiet.step(x, None, _twist_to_wheels(quiet, x, tw))
+    xq = quiet.step(x, None, wheels_for_twist(quiet, x, tw))
     rot = ((xq[..., :2] - x[..., :2]) / system.dt - tw[..., :2]).norm(dim=-1)
     assert float(rot.max()) <= sd.eta + 1e-12
     if extreme:
@@ -183,7 +180,7 @@ def test_L_x_bounds_the_plant_jacobian_with_held_wheels(system):
     L_x = m.constants["L_x"].value
     g = torch.Generator().manual_seed(4)
     x = _random_team(system, 200, g, spread=0.6)
-    u = _twist_to_wheels(system, x, _policy_twists(system, cfg, 200, g))
+    u = wheels_for_twist(system, x, _policy_twists(system, cfg, 200, g))
     cont = SampledRobotTeam()
     nbh = cont.neighbourhood(x)
     mask = nbh.slot_mask(x.dtype)
@@ -198,8 +195,10 @@ def test_L_x_bounds_the_plant_jacobian_with_held_wheels(system):
     assert kinds["M_x"] == kinds["L_x"] == kinds["L_V"] == kinds["L_h"] == "bound"
     assert kinds["L_Vdot"] == kinds["L_hdot"] == "estimate" and not m.sound
     # the finite-difference "constants" grow as the radius shrinks: no Lipschitz constant exists
-    m2 = robot_theorem3_margins(cert, Constant(0.0, "bound", "exact model"), n=2000, radii=(1e-1, 1e-3))
-    assert "at radius 0.001" in m2.constants["L_hdot"].how
+    coarse = robot_theorem3_margins(cert, Constant(0.0, "bound", "exact model"), n=2000, radii=(1e-1,))
+    fine = robot_theorem3_margins(cert, Constant(0.0, "bound", "exact model"), n=2000, radii=(1e-3,))
+    for k in ("L_Vdot", "L_hdot"):
+        assert fine.constants[k].value > 3.0 * coarse.constants[k].value, k
 
 
 def _slice(nbh, b):
@@ -268,9 +267,7 @@ def test_leader_reach_queries_prove_and_refute_and_hold_in_simulation(system):
             z = torch.cat([e, (2 * torch.rand(e.shape, generator=g) - 1) * dmax], 1)
             assert bool((q.module(z)[:, 0] > 0).all())
             d = z[:, 2:4]
-            p = torch.as_tensor(tgt, dtype=torch.float32) + e
-            feat = _slot_feat(p, e, [torch.zeros_like(e)] * q.k, cert.K)
-            vel = torch.clamp(c.leader_scale * cert.core.learned(feat, False, False), -c.v_box, c.v_box)
+            vel = prior_twist(cert.core, e, c.leader_scale, c.v_box, cert.K)
             e = e + system.dt * (vel + d)
             done |= cert.V(e)[:, 0] <= c.b
         assert bool(done.all())

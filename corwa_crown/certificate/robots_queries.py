@@ -167,6 +167,16 @@ def _slot_feat(p: torch.Tensor, e: torch.Tensor, rs: List[torch.Tensor], K: int)
     return torch.cat(parts, dim=1)
 
 
+def prior_twist(core, e: torch.Tensor, scale: float, v_box: float, K: int) -> torch.Tensor:
+    """The policy's twist (N, 2) where the reduced Lyapunov / reach queries live (p in the
+    push-free gate region Q, every neighbour at L-inf distance >= agent_band): there the
+    encoder, the pushes and the neighbours drop out, v = clamp(s a(e)), which depends on the
+    formation error e (N, 2) only."""
+    zero = e * 0.0
+    feat = _slot_feat(zero, e, [], K)
+    return _clamp(scale * core.learned(feat, False, False), -v_box, v_box)
+
+
 class _Query(nn.Module):
     n_out = 1
 
@@ -255,22 +265,16 @@ class LyapunovQuery(_Query):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         c, T, k = self.cfg, self.T, self.k
-        if self.reduced:
+        s0 = c.leader_scale if self.leader else 1.0
+        if self.reduced:   # push(p) = 0 on p_box: v = clamp(s a), a without encoder / neighbour push
             e, d = z[:, 0:2], z[:, 2:4]
-            zero = e[:, 0:1] * 0.0
-            p = torch.cat([zero + self.p_ref[0], zero + self.p_ref[1]], dim=1)
-            rs = [torch.cat([zero, zero], dim=1)] * k
             v0 = None if self.leader else d * 0.0   # follower: d already holds w = d - v_0
+            v = prior_twist(self.core, e, s0, c.v_box, self.K)
         else:
             p, e = z[:, 0:2], z[:, 2:4]
             rs = self.rs(z, 4)
             d = z[:, 4 + 2 * k:6 + 2 * k]
             v0 = None if self.leader else z[:, 6 + 2 * k:8 + 2 * k]
-        s0 = c.leader_scale if self.leader else 1.0
-        if self.reduced:   # push(p) = 0 on p_box: v = clamp(s a), a without encoder / neighbour push
-            feat = _slot_feat(p, e, rs, self.K)
-            v = _clamp(s0 * self.core.learned(feat, False, False), -c.v_box, c.v_box)
-        else:
             v = self.twist(p, e, rs, s0)
         e_next = e + T * (v + d) if self.leader else e + T * (v + d - v0)
         return self.condition(self.V(e), self.V(e_next))

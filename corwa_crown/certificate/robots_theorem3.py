@@ -40,7 +40,7 @@ from ..nets.mlp import MLP
 from ..systems.base import Box
 from .robots_certificate import RobotCertificate
 from .robots_margins import Constant, Theorem3Margins, combine_theorem3
-from .robots_queries import _slot_feat
+from .robots_queries import prior_twist
 
 
 def _spec(W: torch.Tensor) -> float:
@@ -117,15 +117,11 @@ def robot_theorem3_margins(cert: RobotCertificate, eps_hat: Constant, n: int = 4
     w = 2 * K * k + c.v_box   # drift, leader speed bound: the follower query's w box (sampled: + 2 eta)
     EW = Box(np.r_[E.lo, -w, -w], np.r_[E.hi, w, w])
     XAD = Box(np.r_[X.lo, -c.v_box, -c.v_box, -K * k, -K * k], np.r_[X.hi, c.v_box, c.v_box, K * k, K * k])
-    p_ref = torch.as_tensor(cert.geom.X.centre, dtype=torch.float64)
 
     def vdot(z: torch.Tensor) -> torch.Tensor:
         e, ww = z[:, :2], z[:, 2:]
-        p = p_ref.to(torch.float32).expand(e.shape[0], 2)
-        zero = torch.zeros_like(p)
         with torch.no_grad():
-            feat = _slot_feat(p, e.float(), [zero] * K, K)
-            v = torch.clamp(cert.core.learned(feat, False, False), -c.v_box, c.v_box).to(torch.float64)
+            v = prior_twist(cert.core, e.float(), 1.0, c.v_box, K).to(torch.float64)
         return _grad_dot(lambda x: cert.V(x.float()).to(torch.float64), e, v + ww)
 
     def hdot(z: torch.Tensor) -> torch.Tensor:

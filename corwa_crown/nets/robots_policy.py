@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..systems.robots import RobotTeamSystem, wheels_from_body
+from ..systems.robots import RobotTeamSystem, wheels_for_twist
 from .encoders import SlotLayout, make_encoder
 
 if TYPE_CHECKING:   # annotations only: the certificate package imports this module
@@ -219,8 +219,6 @@ class RobotPolicy(nn.Module):
         super().__init__()
         self.system, self.i, self.core, self.cfg, self.blind = system, int(i), core, cfg, bool(blind)
         self.scale = cfg.leader_scale if i == 0 else 1.0
-        W = wheels_from_body(system.cfg.wheel_radius, system.cfg.wheel_distance)
-        self.register_buffer("W", torch.as_tensor(W, dtype=torch.float64), persistent=False)
 
     def features(self, y: torch.Tensor) -> torch.Tensor:
         return robot_features(self.system, self.i, y, self.cfg, blind=self.blind)
@@ -234,11 +232,7 @@ class RobotPolicy(nn.Module):
         return torch.cat([v, om.unsqueeze(1)], dim=1)
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
-        tw = self.twist(y)
-        th = y[:, 2]
-        c, s = torch.cos(th), torch.sin(th)
-        body = torch.stack([c * tw[:, 0] + s * tw[:, 1], -s * tw[:, 0] + c * tw[:, 1], tw[:, 2]], dim=1)
-        return body @ self.W.to(y.dtype).T
+        return wheels_for_twist(self.system, y[:, :3], self.twist(y))
 
 
 def reference_position(system: RobotTeamSystem, i: int, w: torch.Tensor) -> torch.Tensor:

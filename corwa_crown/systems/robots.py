@@ -79,6 +79,16 @@ def wheels_from_body(r: float, L: float) -> np.ndarray:
     return wheel_matrix(L).T / float(r)
 
 
+def wheels_for_twist(system: "RobotTeamSystem", x: torch.Tensor, twist: torch.Tensor) -> torch.Tensor:
+    """Wheel speeds (B, q, 3) [rad/s] that realise world twists ``twist`` (B, q, 3) =
+    (v_x, v_y, omega) at the headings x[..., 2] (the policy's wheel map W R(theta)^T)."""
+    W = torch.as_tensor(wheels_from_body(system.cfg.wheel_radius, system.cfg.wheel_distance), dtype=x.dtype)
+    c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
+    body = torch.stack([c * twist[..., 0] + s * twist[..., 1], -s * twist[..., 0] + c * twist[..., 1], twist[..., 2]],
+                       -1)
+    return body @ W.T
+
+
 def rotation(theta: torch.Tensor) -> torch.Tensor:
     """R(theta) (N, 3, 3), body -> world, for theta (N,)."""
     c, s = torch.cos(theta), torch.sin(theta)

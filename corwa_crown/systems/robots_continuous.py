@@ -27,7 +27,7 @@ from typing import Optional
 import torch
 
 from .neighbourhood import gather_slots
-from .robots import RobotTeamConfig, RobotTeamSystem, clip_speed, interaction_drift, wheels_from_body
+from .robots import RobotTeamConfig, RobotTeamSystem, clip_speed, interaction_drift, wheels_for_twist
 
 
 class SampledRobotTeam(RobotTeamSystem):
@@ -64,16 +64,6 @@ class SampledRobotTeam(RobotTeamSystem):
             k4 = self.rhs(y + h * k3, u, nbh, mask)
             y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         return y
-
-
-def wheels_for_twist(system: RobotTeamSystem, x: torch.Tensor, twist: torch.Tensor) -> torch.Tensor:
-    """Wheel speeds (B, q, 3) [rad/s] that realise world twists ``twist`` (B, q, 3) =
-    (v_x, v_y, omega) at the headings x[..., 2] (the policy's wheel map W R(theta)^T)."""
-    W = torch.as_tensor(wheels_from_body(system.cfg.wheel_radius, system.cfg.wheel_distance), dtype=x.dtype)
-    c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
-    body = torch.stack([c * twist[..., 0] + s * twist[..., 1], -s * twist[..., 0] + c * twist[..., 1], twist[..., 2]],
-                       -1)
-    return body @ W.T
 
 
 def period_mean_deviation(plant: SampledRobotTeam, x: torch.Tensor, twist: torch.Tensor) -> torch.Tensor:
