@@ -49,6 +49,9 @@ class BabConfig:
     min_width: float = 1e-7        # boxes narrower than this in every dimension are not split
     confirm_float64: bool = True   # re-bound provisionally certified boxes in float64
     float64_margin: float = 1e-9   # float64 lower bounds must exceed this to count
+    search_float64: bool = False   # search in float64 from the start (no float32 stage): for
+                                   # margins below float32 resolution (a slack of 1e-7 on
+                                   # states of size 10 is lost in float32 rounding)
     seed: int = 0
 
 
@@ -223,7 +226,12 @@ class CaseSearch:
     def _search(self, lo0, hi0, main: Frontier, strict: Frontier, sink) -> CaseOutcome:
         cfg = self.cfg
         vol0 = torch.ones(1, dtype=torch.float64)
-        if self._classify(lo0, hi0, vol0, self.b32, torch.float32, main, sink):
+        if cfg.search_float64:
+            lo0 = torch.as_tensor(self.case.lower, dtype=torch.float64).unsqueeze(0)
+            hi0 = torch.as_tensor(self.case.upper, dtype=torch.float64).unsqueeze(0)
+            if self._classify(lo0, hi0, vol0, self.b64, torch.float64, strict, None):
+                return self._outcome(SAT)
+        elif self._classify(lo0, hi0, vol0, self.b32, torch.float32, main, sink):
             return self._outcome(SAT)
         while len(main) or len(strict) or self._pending:
             if time.monotonic() > self.deadline:
