@@ -14,4 +14,4 @@ def register(name: str, help_text: str, add_args: Callable, run: Callable) -> No
     REGISTRY[name] = (help_text, add_args, run)
 
 
-from . import verify_cmd, batch_cmd, demo_cmd, simulate_cmd, reuse_cmd, export_cmd, crosscheck_cmd  # noqa: E402,F401  (registration side effect)
+from . import verify_cmd, batch_cmd, demo_cmd, simulate_cmd, reuse_cmd, export_cmd, crosscheck_cmd, band_cmd  # noqa: E402,F401  (registration side effect)

@@ -18,7 +18,8 @@ from . import register
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("cert_dir", help="certificate directory written by corwa certify (config.yaml, nets.pt, report.json)")
+    p.add_argument("cert_dir", help="certificate directory written by corwa certify (config.yaml, nets.pt, "
+                   "report.json) or by corwa band-certify (report.json kind band_chain)")
     p.add_argument("--agents", type=int, required=True, help="number of followers N of the target platoon")
     p.add_argument("--out", required=True, help="output directory for report.json")
     p.add_argument("--topology", choices=("chain", "ring"), default="chain",
@@ -38,6 +39,9 @@ def _run(args) -> int:
     if args.agents < 1:
         print(f"corwa reuse: error: --agents must be >= 1, got {args.agents}", file=sys.stderr)
         return 2
+    from ..certificate.band_certify import is_band_dir
+    if is_band_dir(d):
+        return _run_band(args, d)
     t0 = time.perf_counter()
     try:
         src = load_source(d)
@@ -54,6 +58,27 @@ def _run(args) -> int:
     else:
         rep = reuse_certificate(src, n_agents=args.agents, trace_memory=args.trace_memory)
     rep.seconds["load_source"] = load_s  # reading the directory, not part of the reuse step
+    return _finish(rep, args)
+
+
+def _run_band(args, d: Path) -> int:
+    """A band-chain source (corwa band-certify; docs/theory.md 6.2)."""
+    from ..certificate.band_certify import load_band_source
+    from ..reuse.band import band_chain_target, reuse_band
+
+    t0 = time.perf_counter()
+    try:
+        src = load_band_source(d)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"corwa reuse: error: {e}", file=sys.stderr)
+        return 2
+    load_s = time.perf_counter() - t0
+    rep = reuse_band(src, band_chain_target(src, args.agents, args.topology), trace_memory=args.trace_memory)
+    rep.seconds["load_source"] = load_s
+    return _finish(rep, args)
+
+
+def _finish(rep, args) -> int:
     path = rep.write(args.out)
     print(json.dumps({"verdict": rep.verdict, "n_agents": rep.n_agents, "mapping": rep.mapping["counts"],
                       "seconds": round(rep.seconds.get("total", 0.0), 4), "report": str(path)}))
