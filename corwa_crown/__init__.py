@@ -10,6 +10,9 @@ on first use):
     make, register                       the system registry (systems.registry)
     certify, CertifyConfig, Certificate, load_certificate, load_certify_config
     reuse_certificate                    certificate transfer to larger systems
+    certify_band, load_band_source, reuse_band, BandConfig
+                                         the speed-band chain certificate and its reuse
+                                         to long platoons (docs/theory.md 6.2)
 """
 from .spec.spec import Case, Spec, SpecError, Term
 from .spec.vnnlib import VnnlibError, parse_vnnlib, read_vnnlib, write_vnnlib
@@ -22,6 +25,9 @@ from .verify.result import Counterexample, VerifyResult
 from .systems.registry import make, register
 from .certify import Certificate, CertifyConfig, certify, load_certificate, load_certify_config
 from .reuse import reuse_certificate
+from .certificate.band import BandConfig
+from .certificate.band_certify import certify_band, load_band_source
+from .reuse.band import reuse_band
 
 __version__ = "0.1.0"
 
@@ -31,5 +37,5 @@ __all__ = [
     "OnnxError", "load_onnx", "export_onnx",
     "Verifier", "VerifyConfig", "verify", "BabConfig", "Counterexample", "VerifyResult",
     "make", "register", "Certificate", "CertifyConfig", "certify", "load_certificate",
-    "load_certify_config", "reuse_certificate",
+    "load_certify_config", "reuse_certificate", "BandConfig", "certify_band", "load_band_source", "reuse_band",
 ]

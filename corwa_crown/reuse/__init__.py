@@ -1,7 +1,8 @@
 """corwa_crown.reuse: certify an N-agent system by reusing a verified q-agent certificate ("RedVer").
 
 See transfer.py for the pipeline, maps.py for when a local query transfers, checks.py for
-the scalable side-condition checks (no dense eigendecompositions)."""
+the scalable side-condition checks (no dense eigendecompositions), band.py for the reuse of a
+band-chain source (certificate/band.py), which transfers to chains of any length up to a computed limit."""
 from .assemble import Assembled, assemble, edge_arrays
 from .checks import affine_sign, check_goal_level, check_hurwitz, check_levels, check_metzler, check_order_preserving
 from .maps import AgentStructure, MapResult, agent_structure, agent_structures, find_map, local_mismatch
@@ -9,10 +10,11 @@ from .source import (SourceCertificate, agent_net_key, fake_verdicts, load_sourc
                      share_agents, source_from_nets, tie_agents)
 from .targets import PlatoonTarget
 from .transfer import ReuseReport, chain_target, reuse_certificate, run_checks, transferred_controller
+from .band import band_chain_target, reuse_band
 
 __all__ = ["Assembled", "assemble", "edge_arrays", "affine_sign", "check_goal_level", "check_hurwitz",
            "check_levels", "check_metzler", "check_order_preserving", "AgentStructure", "MapResult",
            "agent_structure", "agent_structures", "find_map", "local_mismatch", "SourceCertificate",
            "agent_net_key", "fake_verdicts", "module_fingerprint", "set_couplings", "source_from_nets",
            "tie_agents", "share_agents", "load_source", "PlatoonTarget", "ReuseReport", "chain_target", "reuse_certificate", "run_checks",
-           "transferred_controller"]
+           "transferred_controller", "band_chain_target", "reuse_band"]
