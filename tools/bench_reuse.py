@@ -1,5 +1,11 @@
 """Benchmark of certificate reuse (paper Table 2 analogue): RedVer vs full retraining.
 
+    python tools/bench_reuse.py --band [ARGS]   the study with a VERIFIED source: the
+                                                band-chain certificate (tools/bench_band_reuse.py)
+
+What follows is the generic reuse machinery on the learned per-vehicle certificates
+(corwa certify directories), which a long chain cannot reuse (docs/theory.md 6.1):
+
     python tools/bench_reuse.py [--cert-dir DIR] [--sizes 3,6,30,300,10000,100000]
                                 [--full-cap SECONDS --full-sizes 3,6,30] [--sim] [--out DIR]
 
@@ -219,6 +225,11 @@ def table(reuse_rows, full_rows, origin: str = "") -> str:
 def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[1:]
+    if argv and argv[0] == "--band":
+        # the study with a verified source (the band-chain certificate): tools/bench_band_reuse.py
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_band_reuse import main as band_main
+        return band_main(argv[1:])
     if argv and argv[0] == "--_full-child":
         _full_child(int(argv[1]), float(argv[2]), argv[3], argv[4])
         return 0

@@ -137,6 +137,19 @@ def _export(queries: List[BandQuery], out: Path) -> None:
                      comment=f"{q.name}: violation of the band-chain query (inputs {', '.join(q.labels)})")
 
 
+def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Path) -> None:
+    """Re-evaluate every counterexample on the exported ONNX file with onnxruntime."""
+    from ..spec.ort import run_onnx
+
+    for q, r in zip(queries, recs):
+        cex = r.get("counterexample")
+        if cex is None:
+            continue
+        y = run_onnx(str(out / "queries" / f"{q.name}.onnx"), np.asarray(cex["x"], dtype=np.float64).reshape(1, -1))
+        cex["onnxruntime_y"] = y[0].tolist()
+        cex["confirmed_by_onnxruntime"] = bool(y.min() <= 0.0)
+
+
 def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = None, timeout: float = 120.0,
                  export: bool = False, progress: bool = True,
                  log: Optional[Callable[[str], None]] = None) -> BandSource:
@@ -146,6 +159,9 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
     k = BandConstants.make(p, b)
     queries = build_band_queries(k, p.n_followers)
     recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log)
+    if out is not None and export:
+        _export(queries, Path(out))
+        _confirm_onnx(queries, recs, Path(out))
     total = time.perf_counter() - t0
     src = BandSource(k, p, p.n_followers, {r["name"]: r["verdict"] for r in recs},
                      {r["name"]: r["fingerprint"] for r in recs}, origin=str(out) if out else "in-memory",
@@ -154,8 +170,6 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
         d = Path(out)
         d.mkdir(parents=True, exist_ok=True)
         (d / "config.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
-        if export:
-            _export(queries, d)
         rep = {"kind": KIND, "n_followers": p.n_followers, "all_unsat": src.all_unsat, "constants": asdict(k),
                "queries": recs, "times": {"total_s": round(total, 3)},
                "verifier": {"search_float64": True, "timeout_s": timeout}}

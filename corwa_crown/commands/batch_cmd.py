@@ -32,7 +32,8 @@ def _run(args) -> int:
     from ..verify.batch import InstancesError, run_batch
     inst = Path(args.instances)
     root = Path(args.root) if args.root else inst.parent
-    opts = {"branching": args.branching, "method": args.method, "batch_size": args.batch_size}
+    opts = {"branching": args.branching, "method": args.method, "batch_size": args.batch_size,
+            "search_float64": args.float64_search}
     try:
         summary = run_batch(inst, root, Path(args.results), workers=args.workers,
                             threads=args.threads, cex_dir=args.cex_dir,

@@ -42,13 +42,9 @@ def _run(args) -> int:
     from ..certificate.band_certify import is_band_dir
     if is_band_dir(d):
         return _run_band(args, d)
-    t0 = time.perf_counter()
-    try:
-        src = load_source(d)
-    except (OSError, ValueError, KeyError) as e:
-        print(f"corwa reuse: error: {e}", file=sys.stderr)
+    src, load_s = _load(load_source, d)
+    if src is None:
         return 2
-    load_s = time.perf_counter() - t0
     if args.topology == "ring":
         if not isinstance(src.system, PlatoonSystem):
             print("corwa reuse: error: --topology ring needs a platoon certificate", file=sys.stderr)
@@ -66,16 +62,22 @@ def _run_band(args, d: Path) -> int:
     from ..certificate.band_certify import load_band_source
     from ..reuse.band import band_chain_target, reuse_band
 
-    t0 = time.perf_counter()
-    try:
-        src = load_band_source(d)
-    except (OSError, ValueError, KeyError) as e:
-        print(f"corwa reuse: error: {e}", file=sys.stderr)
+    src, load_s = _load(load_band_source, d)
+    if src is None:
         return 2
-    load_s = time.perf_counter() - t0
     rep = reuse_band(src, band_chain_target(src, args.agents, args.topology), trace_memory=args.trace_memory)
     rep.seconds["load_source"] = load_s
     return _finish(rep, args)
+
+
+def _load(loader, d: Path):
+    """(source, seconds) or (None, 0) after printing the error (names the file)."""
+    t0 = time.perf_counter()
+    try:
+        return loader(d), time.perf_counter() - t0
+    except (OSError, ValueError, KeyError) as e:
+        print(f"corwa reuse: error: {e}", file=sys.stderr)
+        return None, 0.0
 
 
 def _finish(rep, args) -> int:

@@ -17,13 +17,17 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=["crown", "ibp", "crown+ibp", "alpha-crown"], default="crown",
                    help="bound method for the float32 search (default crown)")
     p.add_argument("--batch-size", type=int, default=512, help="boxes per bound call (default 512)")
+    p.add_argument("--float64-search", action="store_true",
+                   help="branch and bound in float64 from the start (for margins below float32 "
+                        "resolution, e.g. the band-chain queries of corwa band-certify)")
 
 
 def config_from_args(args):
     from ..verify.api import VerifyConfig
     from ..verify.bab import BabConfig
     return VerifyConfig(bab=BabConfig(batch_size=args.batch_size, branching=args.branching,
-                                      method=args.method),
+                                      method=args.method,
+                                      search_float64=bool(getattr(args, "float64_search", False))),
                         threads=getattr(args, "threads", None))
 
 
