@@ -105,6 +105,19 @@ def test_source_is_fully_proven_and_exported(source_dir):
     assert "band_lyapunov_1.onnx" in files and "band_lyapunov_1.vnnlib" in files
 
 
+def test_exported_lyapunov_query_is_float64_and_proven_from_the_files(source_dir):
+    import onnx
+
+    from corwa_crown.verify.instance import verify_files
+    from corwa_crown.verify.api import Verifier
+
+    onnx_path = source_dir / "queries" / "band_lyapunov_1.onnx"
+    assert onnx.load(str(onnx_path)).graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.DOUBLE
+    v = Verifier(VerifyConfig(threads=1, bab=BabConfig(search_float64=True)))
+    res = verify_files(str(onnx_path), str(source_dir / "queries" / "band_lyapunov_1.vnnlib"), 120.0, verifier=v)
+    assert res.verdict == "unsat"
+
+
 def test_reuse_certifies_long_chains_within_limits(source_dir):
     src = load_band_source(source_dir)
     for n in (1, 6, 300, 100_000):

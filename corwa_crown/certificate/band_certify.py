@@ -126,13 +126,19 @@ def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, thread
 
 
 def _export(queries: List[BandQuery], out: Path) -> None:
-    from ..spec.benchmark import export_condition
+    """float64 ONNX: the Lyapunov margins (T delta = 1e-8) are below float32
+    resolution, and a float32 copy of the graph violates them by rounding (its
+    outputs at e = 0 on the band's edge come out about -6e-8).  Verify the files
+    with ``corwa verify --float64-search``."""
+    import torch
+
+    from ..spec.onnx_export import export_onnx
     from ..spec.vnnlib import write_vnnlib
 
     d = out / "queries"
     d.mkdir(parents=True, exist_ok=True)
     for q in queries:
-        export_condition(q.module, q.n_in, d / f"{q.name}.onnx", q.boxes)
+        export_onnx(q.module, q.n_in, d / f"{q.name}.onnx", dtype=torch.float64, tol=1e-12)
         write_vnnlib(q.spec(), d / f"{q.name}.vnnlib",
                      comment=f"{q.name}: violation of the band-chain query (inputs {', '.join(q.labels)})")
 

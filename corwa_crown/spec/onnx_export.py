@@ -39,8 +39,10 @@ class _Flat(torch.nn.Module):
 
 def export_onnx(module: torch.nn.Module, n_in: int, path: Union[str, os.PathLike],
                 opset: int = 17, check: bool = True, n_check: int = 64, seed: int = 0,
-                tol: float = 1e-5) -> None:
-    """Write ``module`` (x: (N, n_in) -> (N, n_out)) to ``path`` as float32 ONNX.
+                tol: float = 1e-5, dtype: torch.dtype = torch.float32) -> None:
+    """Write ``module`` (x: (N, n_in) -> (N, n_out)) to ``path`` as float32 ONNX
+    (``dtype=torch.float64``: a float64 graph, for queries whose margins are below
+    float32 resolution; then compare with a tolerance such as 1e-12).
 
     The graph has one input "X" of shape (N, n_in) and one output "Y" of shape
     (N, n_out), N dynamic.  The module is exported from a float32 copy in eval mode
@@ -54,11 +56,11 @@ def export_onnx(module: torch.nn.Module, n_in: int, path: Union[str, os.PathLike
     if not isinstance(n_in, int) or n_in < 1:
         raise OnnxError(f"{path}: n_in must be a positive int, got {n_in!r}")
     try:
-        m = copy.deepcopy(module).float().eval()
+        m = copy.deepcopy(module).to(dtype).eval()
     except Exception as exc:  # e.g. modules holding locks or generators
         raise OnnxError(f"{path}: cannot copy the module for export "
                         f"({type(exc).__name__}: {exc})") from None
-    x0 = torch.zeros(2, n_in)
+    x0 = torch.zeros(2, n_in, dtype=dtype)
     try:
         with torch.no_grad():
             y0 = m(x0)
@@ -74,7 +76,7 @@ def export_onnx(module: torch.nn.Module, n_in: int, path: Union[str, os.PathLike
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # tracer warnings about Python ints in shapes
         try:
-            example = torch.rand(2, n_in, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+            example = (torch.rand(2, n_in, generator=torch.Generator().manual_seed(seed)) * 2 - 1).to(dtype)
             torch.onnx.export(m, (example,), path, dynamo=False,
                               input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
                               dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
@@ -90,7 +92,7 @@ def export_onnx(module: torch.nn.Module, n_in: int, path: Union[str, os.PathLike
         rng = np.random.default_rng(seed)
         x = np.concatenate([np.zeros((1, n_in)), rng.uniform(-1, 1, size=(n_check, n_in))])
         with torch.no_grad():
-            ref = m(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+            ref = m(torch.as_tensor(x, dtype=dtype)).double().numpy()
         got = run_onnx(path, x)
         if got.shape != ref.shape:
             raise OnnxError(f"{path}: onnxruntime gives shape {got.shape}, torch {ref.shape}")
