@@ -228,3 +228,23 @@ def test_cli_band_certify_and_reuse(source_dir, tmp_path):
 def test_every_source_query_is_named_per_follower(consts):
     names = [q.name for q in build_band_queries(consts, 3)]
     assert len(names) == len(set(names)) == 15
+
+
+def test_every_query_holds_on_dense_samples(consts):
+    rng = np.random.default_rng(3)
+    for q in build_band_queries(consts, 2):
+        z = np.concatenate([lo + (hi - lo) * rng.random((2000, lo.shape[0])) for lo, hi in q.boxes])
+        z = np.concatenate([z] + [np.stack([lo, hi]) for lo, hi in q.boxes])  # and every box's corners lo, hi
+        with torch.no_grad():
+            y = q.module(torch.as_tensor(z)).numpy()
+        assert y.min() > 0, q.name
+
+
+def test_compatible_targets_are_certified(source_dir):
+    src = load_band_source(source_dir)
+    cfg = dataclasses.replace(src.platoon, n_followers=40)
+    ov = {3: {"initial": {"s": [19.0, 21.0], "v": [14.5, 15.5]}},     # a smaller initial set
+          7: {"operating": {"s": [-1.0, 41.0], "v": [8.0, 22.0]}},    # a larger operating box
+          9: {"s_min": 4.0}}                                          # a weaker safety requirement
+    rep = reuse_band(src, PlatoonTarget(cfg, overrides=ov))
+    assert rep.certified, rep.reasons
