@@ -125,7 +125,7 @@ def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, thread
     return out
 
 
-def _export(queries: List[BandQuery], out: Path) -> None:
+def _export(queries: List[BandQuery], out: Path, timeout: float) -> None:
     """float64 ONNX: the Lyapunov margins (T delta = 1e-8) are below float32
     resolution, and a float32 copy of the graph violates them by rounding (its
     outputs at e = 0 on the band's edge come out about -6e-8).  Verify the files
@@ -137,10 +137,14 @@ def _export(queries: List[BandQuery], out: Path) -> None:
 
     d = out / "queries"
     d.mkdir(parents=True, exist_ok=True)
+    rows = []
     for q in queries:
         export_onnx(q.module, q.n_in, d / f"{q.name}.onnx", dtype=torch.float64, tol=1e-12)
+        rows.append(f"{q.name}.onnx,{q.name}.vnnlib,{timeout:g}")
         write_vnnlib(q.spec(), d / f"{q.name}.vnnlib",
                      comment=f"{q.name}: violation of the band-chain query (inputs {', '.join(q.labels)})")
+    # VNN-COMP layout: corwa batch queries/instances.csv --float64-search
+    (d / "instances.csv").write_text("\n".join(rows) + "\n")
 
 
 def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Path) -> None:
@@ -166,7 +170,7 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
     queries = build_band_queries(k, p.n_followers)
     recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log)
     if out is not None and export:
-        _export(queries, Path(out))
+        _export(queries, Path(out), timeout)
         _confirm_onnx(queries, recs, Path(out))
     total = time.perf_counter() - t0
     src = BandSource(k, p, p.n_followers, {r["name"]: r["verdict"] for r in recs},
