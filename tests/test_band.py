@@ -13,7 +13,7 @@ import torch
 
 from corwa_crown.certificate.band import (BandConstants, BandLyapunov, agent_queries, band_controller, band_values,
                                           build_band_queries)
-from corwa_crown.certificate.band_certify import certify_band, load_band_config, load_band_source
+from corwa_crown.certificate.band_certify import band_verify_config, certify_band, load_band_config, load_band_source
 from corwa_crown.reuse.band import assemble_band, band_chain_target, reuse_band, trajectory_bound
 from corwa_crown.reuse.checks import check_levels
 from corwa_crown.reuse.targets import PlatoonTarget
@@ -84,7 +84,7 @@ def test_known_violation_is_sat_with_an_onnx_confirmed_counterexample(consts, tm
     # a decay rate above the exact one (1.05 h k_s) is false: |e+| = 0.9 |e| > (1 - 0.105) |e|
     bad = dataclasses.replace(consts, lam_a=1.05 * consts.headway * consts.k_s)
     q = agent_queries(bad, 1, "lead")[0]
-    r = verify(q.module, q.spec(), timeout=60, config=VerifyConfig(threads=1, bab=BabConfig(search_float64=True)))
+    r = verify(q.module, q.spec(), timeout=60, config=band_verify_config())
     assert r.verdict == "sat"
     x = np.asarray(r.counterexample.x, dtype=np.float64).reshape(1, -1)
     from corwa_crown.spec.benchmark import export_condition
@@ -113,7 +113,7 @@ def test_exported_lyapunov_query_is_float64_and_proven_from_the_files(source_dir
 
     onnx_path = source_dir / "queries" / "band_lyapunov_1.onnx"
     assert onnx.load(str(onnx_path)).graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.DOUBLE
-    v = Verifier(VerifyConfig(threads=1, bab=BabConfig(search_float64=True)))
+    v = Verifier(band_verify_config())
     res = verify_files(str(onnx_path), str(source_dir / "queries" / "band_lyapunov_1.vnnlib"), 120.0, verifier=v)
     assert res.verdict == "unsat"
 

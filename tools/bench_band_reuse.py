@@ -36,10 +36,10 @@ import torch  # noqa: E402
 
 def full_verification(k, n: int, cap: float) -> dict:
     from corwa_crown.certificate.band import build_band_queries
-    from corwa_crown.verify.api import VerifyConfig, verify
-    from corwa_crown.verify.bab import BabConfig
+    from corwa_crown.certificate.band_certify import band_verify_config
+    from corwa_crown.verify.api import verify
 
-    cfg = VerifyConfig(threads=1, bab=BabConfig(search_float64=True))
+    cfg = band_verify_config(1)
     qs = build_band_queries(k, n)
     t0, done, unsat = time.perf_counter(), 0, 0
     for q in qs:

@@ -89,6 +89,18 @@ def _fingerprint(q: BandQuery) -> str:
     return h.hexdigest()
 
 
+def band_verify_config(threads: int = 1):
+    """Verifier settings for the band queries: float64 search (margins of 1e-8),
+    up to 4 extra split levels per bound call and sampling attacks every 8 batches.
+    Measured on band_lyapunov_2: 23 s with the defaults, 5.5 s with these (the
+    searches are mostly small boxes near isolated tight points, so fewer, larger
+    bound calls pay)."""
+    from ..verify.api import VerifyConfig
+    from ..verify.bab import BabConfig
+
+    return VerifyConfig(threads=threads, bab=BabConfig(search_float64=True, max_multi_split=4, attack_every=8))
+
+
 def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, threads: int = 1,
                         progress: bool = True, log: Optional[Callable[[str], None]] = None) -> List[dict]:
     """Verify every query (float64 search, see BabConfig.search_float64); a query
@@ -96,10 +108,9 @@ def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, thread
     marked ``reused_from``.  Returns one record per query."""
     from tqdm import tqdm
 
-    from ..verify.api import VerifyConfig, verify
-    from ..verify.bab import BabConfig
+    from ..verify.api import verify
 
-    cfg = VerifyConfig(threads=threads, bab=BabConfig(search_float64=True))
+    cfg = band_verify_config(threads)
     done: Dict[str, dict] = {}
     out = []
     for q in tqdm(queries, desc="band queries", disable=not progress):
