@@ -1,6 +1,9 @@
 """``corwa reuse CERT_DIR --agents N --out DIR``: certify an N-follower platoon by
 reusing a verified certificate directory (corwa_crown.reuse, the paper's RedVer).
 
+CERT_DIR is either a ``corwa certify`` directory (the generic local-structure map,
+corwa_crown.reuse.transfer) or a ``corwa band-certify`` directory (report kind
+band_chain: role map and trajectory bound, corwa_crown.reuse.band; docs/theory.md 6.2).
 Writes DIR/report.json (mapping summary, checks, verdict 'certified' or
 'refused' with reasons, seconds, peak memory) and DIR/mapping.npy.  Exit code 0
 if certified, 1 if refused, 2 for unusable input (message names the file).
