@@ -73,8 +73,11 @@ def plot_band_chain(k: BandConstants, result: Dict[str, object], png) -> str:
     err = np.abs(x[..., 1] - result["_v0"][0][:, None])
     T = x.shape[0] - 1
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for ax, data, title in ((axes[0], a, "headway error |e| [m]"), (axes[1], err, "|v_i - v_0| [m/s]")):
-        im = ax.imshow(data.T, aspect="auto", origin="lower", cmap="viridis", extent=[0, T * k.dt, 1, x.shape[1]])
+    # |e| decays by (1 - T h k_s) per step whatever the predecessor does: show its first 20 s
+    Te = min(T, int(round(20.0 / k.dt)))
+    for ax, data, title, n_t in ((axes[0], a[:Te + 1], "headway error |e| [m], first 20 s", Te),
+                                 (axes[1], err, "|v_i - v_0| [m/s]", T)):
+        im = ax.imshow(data.T, aspect="auto", origin="lower", cmap="viridis", extent=[0, n_t * k.dt, 1, x.shape[1]])
         ax.set_xlabel("time [s]")
         ax.set_ylabel("vehicle index")
         ax.set_title(f"{title}, leader {result['leader']}, run 0")
