@@ -248,3 +248,16 @@ def test_compatible_targets_are_certified(source_dir):
           9: {"s_min": 4.0}}                                          # a weaker safety requirement
     rep = reuse_band(src, PlatoonTarget(cfg, overrides=ov))
     assert rep.certified, rep.reasons
+
+
+def test_a_false_config_gives_confirmed_counterexamples_and_no_reuse(tmp_path):
+    # goal_g = 1.5 puts speeds 12.0 .. 18.0 in the goal level set: outside the goal box's 12.5 .. 17.5
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(CONFIG.read_text().replace("goal_g: 0.9", "goal_g: 1.5").replace("n_followers: 3", "n_followers: 1"))
+    src = certify_band(bad, out=tmp_path / "src", export=True, progress=False)
+    assert not src.all_unsat and src.verdicts["band_goal_1"] == "sat"
+    rec = {r["name"]: r for r in json.loads((tmp_path / "src" / "report.json").read_text())["queries"]}
+    cex = rec["band_goal_1"]["counterexample"]
+    assert cex["confirmed_by_onnxruntime"] and min(cex["onnxruntime_y"]) <= 0
+    rep = reuse_band(load_band_source(tmp_path / "src"), band_chain_target(src, 1))
+    assert not rep.certified and "band_goal_1: 'sat'" in " ".join(rep.reasons)

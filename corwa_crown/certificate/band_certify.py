@@ -121,6 +121,8 @@ def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, thread
             prev = done[fp]
             rec.update(verdict=prev["verdict"], time_s=0.0, bab_boxes=0, min_lower_bound=prev["min_lower_bound"],
                        reused_from=prev["name"])
+            if "counterexample" in prev:  # the same module and boxes: the same violation
+                rec["counterexample"] = {k: prev["counterexample"][k] for k in ("x", "y")}
         else:
             r = verify(q.module, q.spec(), timeout=timeout, config=cfg)
             rec.update(verdict=r.verdict, time_s=round(r.time_s, 3), bab_boxes=r.boxes,
