@@ -79,6 +79,14 @@ def test_float64_search_proves_a_margin_below_float32_resolution():
     r32 = verify(Tiny().double(), spec, timeout=3, config=VerifyConfig(threads=1))
     assert r32.verdict != "sat"  # never a false counterexample, whatever float32 manages
 
+    class TinyBad(torch.nn.Module):
+        def forward(self, x):  # exactly -1e-7 in the reals: violated everywhere, never certified
+            return torch.relu(x[:, 0:1] + 20.0) - 20.0 - x[:, 0:1] - 1e-7
+
+    bad = verify(TinyBad().double(), spec, timeout=20,
+                 config=VerifyConfig(threads=1, bab=BabConfig(search_float64=True)))
+    assert bad.verdict == "sat" and float(np.min(bad.counterexample.y)) <= 0.0
+
 
 def test_known_violation_is_sat_with_an_onnx_confirmed_counterexample(consts, tmp_path):
     # a decay rate above the exact one (1.05 h k_s) is false: |e+| = 0.9 |e| > (1 - 0.105) |e|
