@@ -269,3 +269,7 @@ def test_a_false_config_gives_confirmed_counterexamples_and_no_reuse(tmp_path):
     assert cex["confirmed_by_onnxruntime"] and min(cex["onnxruntime_y"]) <= 0
     rep = reuse_band(load_band_source(tmp_path / "src"), band_chain_target(src, 1))
     assert not rep.certified and "band_goal_1: 'sat'" in " ".join(rep.reasons)
+    # without --export the counterexample is still re-evaluated by onnxruntime (temporary file)
+    mem = certify_band(bad, progress=False)
+    r = {x["name"]: x for x in mem.records}["band_goal_1"]
+    assert r["verdict"] == "sat" and r["counterexample"]["confirmed_by_onnxruntime"]

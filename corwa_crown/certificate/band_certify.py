@@ -92,9 +92,9 @@ def _fingerprint(q: BandQuery) -> str:
 def band_verify_config(threads: int = 1):
     """Verifier settings for the band queries: float64 search (margins of 1e-8),
     up to 4 extra split levels per bound call and sampling attacks every 8 batches.
-    Measured on band_lyapunov_2: 23 s with the defaults, 5.5 s with these (the
-    searches are mostly small boxes near isolated tight points, so fewer, larger
-    bound calls pay)."""
+    Measured on band_lyapunov_2: 22.9 s with the plain float64 search, 5.5 s with
+    max_multi_split 4 alone, 4.9 s with both settings in a source run (the searches
+    are mostly small boxes near isolated tight points, so fewer, larger bound calls pay)."""
     from ..verify.api import VerifyConfig
     from ..verify.bab import BabConfig
 
@@ -160,23 +160,39 @@ def _export(queries: List[BandQuery], out: Path, timeout: float) -> None:
     (d / "instances.csv").write_text("\n".join(rows) + "\n")
 
 
-def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Path) -> None:
-    """Re-evaluate every counterexample on the exported ONNX file with onnxruntime."""
+def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Optional[Path]) -> None:
+    """Re-evaluate every counterexample with onnxruntime: on the exported file
+    under ``out``/queries, or on a float64 export in a temporary directory.  A
+    ``sat`` that onnxruntime does not reproduce becomes ``unknown``."""
+    import tempfile
+
+    import torch
+
+    from ..spec.onnx_export import export_onnx
     from ..spec.ort import run_onnx
 
-    for q, r in zip(queries, recs):
-        cex = r.get("counterexample")
-        if cex is None:
-            continue
-        y = run_onnx(str(out / "queries" / f"{q.name}.onnx"), np.asarray(cex["x"], dtype=np.float64).reshape(1, -1))
-        cex["onnxruntime_y"] = y[0].tolist()
-        cex["confirmed_by_onnxruntime"] = bool(y.min() <= 0.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        for q, r in zip(queries, recs):
+            cex = r.get("counterexample")
+            if cex is None:
+                continue
+            path = out / "queries" / f"{q.name}.onnx" if out is not None else Path(tmp) / f"{q.name}.onnx"
+            if not path.is_file():
+                export_onnx(q.module, q.n_in, path, dtype=torch.float64, tol=1e-12)
+            y = run_onnx(str(path), np.asarray(cex["x"], dtype=np.float64).reshape(1, -1))
+            cex["onnxruntime_y"] = y[0].tolist()
+            cex["confirmed_by_onnxruntime"] = bool(y.min() <= 0.0)
+            if r["verdict"] == "sat" and not cex["confirmed_by_onnxruntime"]:
+                r["verdict"] = "unknown"
+                r["message"] = "counterexample not reproduced by onnxruntime"
 
 
 def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = None, timeout: float = 120.0,
                  export: bool = False, progress: bool = True,
                  log: Optional[Callable[[str], None]] = None) -> BandSource:
     """Verify every query of the config's q-follower source; write ``out`` if given."""
+    if not (isinstance(timeout, (int, float)) and timeout > 0):
+        raise ValueError(f"timeout must be a number of seconds > 0, got {timeout!r}")
     t0 = time.perf_counter()
     p, b, raw = load_band_config(config)
     k = BandConstants.make(p, b)
@@ -184,7 +200,7 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
     recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log)
     if out is not None and export:
         _export(queries, Path(out), timeout)
-        _confirm_onnx(queries, recs, Path(out))
+    _confirm_onnx(queries, recs, Path(out) if out is not None and export else None)
     total = time.perf_counter() - t0
     src = BandSource(k, p, p.n_followers, {r["name"]: r["verdict"] for r in recs},
                      {r["name"]: r["fingerprint"] for r in recs}, origin=str(out) if out else "in-memory",

@@ -25,7 +25,7 @@ def simulate_band_chain(k: BandConstants, platoon: PlatoonConfig, n: int, leader
 
     TTC = s_i / (v_i - v_{i-1}) over the steps where follower i closes in on its
     predecessor (v_i > v_{i-1}); reported as min and percentiles [s]."""
-    from ..sim.rollout import rollout, sample_initial_states
+    from .rollout import rollout, sample_initial_states
     from ..systems import make
     from ..systems.leader import make_leader
 
