@@ -1,6 +1,6 @@
 # Certified 3-follower vehicle platoon (discrete time, T = 0.1 s).
 # Units: m, m/s, m/s^2, s.  Sections map onto dataclasses:
-#   system      -> corwa_crown.systems.PlatoonConfig (the "name" key picks the registry entry)
+#   system      -> corwa_crown.scenarios.platoon.system.PlatoonConfig (the "name" key picks the registry entry)
 #   nets        -> corwa_crown.nets.NetsConfig
 #   certificate -> corwa_crown.certificate.CertificateConfig
 # Load with corwa_crown.certificate.load_platoon_setup("configs/platoon.yaml").

@@ -1,7 +1,7 @@
 # The speed-band chain certificate (docs/theory.md section 6.2): a 3-follower platoon
 # source whose verified queries transfer to a chain of any length up to the limit
 # that reuse computes (corwa reuse; about 2.5 million followers with these constants).
-# Sections: system -> corwa_crown.systems.PlatoonConfig, band -> corwa_crown.certificate.band.BandConfig.
+# Sections: system -> corwa_crown.scenarios.platoon.system.PlatoonConfig, band -> corwa_crown.scenarios.band.queries.BandConfig.
 # Units: m, m/s, m/s^2, s.
 system:
   name: platoon

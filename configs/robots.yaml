@@ -2,8 +2,8 @@
 # three followers holding a triangle around it, past three disc obstacles.
 # Paper: "System Dynamics" and "Simulation Settings" (multi-robot setup).
 # Units: m, rad, s, rad/s.  Sections map onto dataclasses:
-#   system -> corwa_crown.systems.robots.RobotTeamConfig (the "name" key picks the registry entry)
-# Load with corwa_crown.systems.robots.load_robots_config("configs/robots.yaml").
+#   system -> corwa_crown.scenarios.robots.system.RobotTeamConfig (the "name" key picks the registry entry)
+# Load with corwa_crown.scenarios.robots.system.load_robots_config("configs/robots.yaml").
 system:
   name: robots
   n_robots: 4               # leader + 3 followers

@@ -8,7 +8,8 @@ on first use):
     load_onnx, export_onnx, OnnxError    ONNX <-> torch modules the verifier bounds
     verify, Verifier, VerifyConfig, BabConfig, VerifyResult, Counterexample
     make, register                       the system registry (systems.registry)
-    certify, CertifyConfig, Certificate, load_certificate, load_certify_config
+    Scenario, register_scenario          scenario plug-ins (scenarios.registry)
+    certify, CertifyConfig, Certificate, load_certificate, load_certify_config, load_source
     reuse_certificate                    certificate transfer to larger systems
     certify_band, load_band_source, reuse_band, BandConfig
                                          the speed-band chain certificate and its reuse
@@ -23,11 +24,13 @@ from .verify.api import Verifier, VerifyConfig, verify
 from .verify.bab import BabConfig
 from .verify.result import Counterexample, VerifyResult
 from .systems.registry import make, register
-from .certify import Certificate, CertifyConfig, certify, load_certificate, load_certify_config
+from . import scenarios  # registers the built-in scenarios and their systems (platoon, band, robots)
+from .scenarios import Scenario, register_scenario
+from .certify import Certificate, CertifyConfig, certify, load_certificate, load_certify_config, load_source
 from .reuse import reuse_certificate
-from .certificate.band import BandConfig
-from .certificate.band_certify import certify_band, load_band_source
-from .reuse.band import reuse_band
+from .scenarios.band.queries import BandConfig
+from .scenarios.band.certify import certify_band, load_band_source
+from .scenarios.band.reuse import reuse_band
 
 __version__ = "0.1.0"
 
@@ -36,6 +39,6 @@ __all__ = [
     "VnnlibError", "parse_vnnlib", "read_vnnlib", "write_vnnlib",
     "OnnxError", "load_onnx", "export_onnx",
     "Verifier", "VerifyConfig", "verify", "BabConfig", "Counterexample", "VerifyResult",
-    "make", "register", "Certificate", "CertifyConfig", "certify", "load_certificate",
+    "make", "register", "Scenario", "register_scenario", "load_source", "Certificate", "CertifyConfig", "certify", "load_certificate",
     "load_certify_config", "reuse_certificate", "BandConfig", "certify_band", "load_band_source", "reuse_band",
 ]

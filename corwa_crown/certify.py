@@ -19,7 +19,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Union
+from typing import Any, Callable, Dict, List, Optional, Union
 
 import numpy as np
 import torch
@@ -27,16 +27,14 @@ import yaml
 
 from .certificate.checks import check_all, check_domains, steps_to_goal
 from .certificate.conditions import CertificateConfig, Condition, build_conditions, condition_spec
-from .certificate.setup import PlatoonSetup
 from .nets.coupling import CouplingMatrix
-from .nets.factory import (CertificateNets, NetsConfig, build_nets, build_platoon_nets, component_edges,
-                           coupling_edges)
+from .nets.factory import CertificateNets, NetsConfig, build_nets, component_edges, coupling_edges
+from .report import jsonable as _jsonable, write_report
 from .systems.configio import ConfigError, from_mapping, load_yaml
-from .systems.platoon import PlatoonConfig
-from .systems.registry import make
+from .systems.registry import config_class, factory_path, load_entry_point, name_for_config, resolve
 from .train.cegis import Cegis, QueryRecord
 from .train.config import TrainConfig
-from .train.priors import apply_lyapunov_prior, apply_modal_prior
+from .train.priors import apply_lyapunov_prior, apply_modal_prior, modal_design
 
 REPORT_VERSION = 1
 SETUP_SECTIONS = ("system", "nets", "certificate")
@@ -80,52 +78,116 @@ class ExportConfig:
 
 @dataclass
 class CertifyConfig:
-    system: PlatoonConfig = field(default_factory=PlatoonConfig)
+    """One run: the system (by registered name or "module:factory" entry point, and its
+    config: the factory's ``config_class`` instance, or a mapping of keyword fields when
+    the factory declares none), nets, certificate, training, prior and export settings."""
+
+    system: Any = None
     nets: NetsConfig = field(default_factory=NetsConfig)
     certificate: CertificateConfig = field(default_factory=CertificateConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
-    system_name: str = "platoon"
+    system_name: Optional[str] = None
+    system_factory: Optional[str] = None
 
-    @property
-    def setup(self) -> PlatoonSetup:
-        return PlatoonSetup(self.system, self.nets, self.certificate, self.system_name)
+    def __post_init__(self) -> None:
+        if self.system_name is None and self.system_factory is None and dataclasses.is_dataclass(self.system):
+            self.system_name = name_for_config(self.system)
+        if self.system is None and (self.system_name or self.system_factory):
+            cls = config_class(self.factory())
+            self.system = cls() if cls is not None else {}
+        cls = getattr(self.factory(), "nets_config_class", None) if (self.system_name or self.system_factory) else None
+        if cls is not None and not isinstance(self.nets, cls):
+            self.nets = cls(**dataclasses.asdict(self.nets))
+
+    def factory(self) -> Callable:
+        """The system factory: the entry point if given, else the registered name."""
+        if self.system_factory:
+            f = load_entry_point(self.system_factory)
+            if not callable(f):
+                raise ConfigError(f"system.factory {self.system_factory!r} is not callable")
+            return f
+        if not self.system_name:
+            raise ConfigError("system: give 'name' (a registered system) or 'factory' ('package.module:factory')")
+        try:
+            return resolve(self.system_name)
+        except KeyError as e:
+            raise ConfigError(f"system.name: {e.args[0]}") from None
+
+    def build_system(self):
+        """The system this config describes (factory(config=...) or factory(**fields))."""
+        f = self.factory()
+        if config_class(f) is not None:
+            return f(config=self.system)
+        return f(**dict(self.system or {}))
 
 
-_SECTIONS = {"system": PlatoonConfig, "nets": NetsConfig, "certificate": CertificateConfig,
+_SECTIONS = {"nets": NetsConfig, "certificate": CertificateConfig,
              "train": TrainConfig, "prior": PriorConfig, "export": ExportConfig}
 
 
-def certify_config_from_mapping(data: dict, where: str = "config") -> CertifyConfig:
+def certify_config_from_mapping(data: dict, where: str = "config", system_factory: Optional[str] = None,
+                                validate: bool = True) -> CertifyConfig:
     """CertifyConfig from a mapping with sections system, nets, certificate, train,
-    prior, export (all optional).  Errors name ``where`` and the field."""
-    unknown = sorted(set(data) - set(_SECTIONS))
+    prior, export (all optional but ``system.name`` or ``system.factory``, or the
+    ``system_factory`` argument, which wins).  The system section maps onto the
+    factory's config class.  With ``validate`` the system is built once and the prior
+    checked against it, so a prior that cannot apply fails here.  Errors name
+    ``where`` and the field."""
+    unknown = sorted(set(data) - set(_SECTIONS) - {"system"})
     if unknown:
-        raise ConfigError(f"{where}: unknown top-level section(s) {unknown}; allowed {sorted(_SECTIONS)}")
+        raise ConfigError(f"{where}: unknown top-level section(s) {unknown}; allowed {sorted(set(_SECTIONS) | {'system'})}")
     sysd = dict(data.get("system") or {})
-    name = sysd.pop("name", "platoon")
-    if not isinstance(name, str):
-        raise ConfigError(f"{where}: system.name must be a string")
-    kw = {k: from_mapping(cls, (sysd if k == "system" else data.get(k)) or {}, f"{where}: {k}")
-          for k, cls in _SECTIONS.items()}
-    gf, q = kw["certificate"].goal_factor, getattr(kw["system"], "n_followers", None)
-    if isinstance(gf, list) and q is not None and len(gf) != q:
-        raise ConfigError(f"{where}: certificate.goal_factor has {len(gf)} entries, "
-                          f"system.n_followers is {q} (one factor per follower, or one number)")
-    _check_modal(kw["nets"], kw["certificate"], kw["prior"], where)
-    return CertifyConfig(system_name=name, **kw)
+    name = sysd.pop("name", None)
+    fac = system_factory or sysd.pop("factory", None)
+    sysd.pop("factory", None)
+    for key, v in (("name", name), ("factory", fac)):
+        if v is not None and not isinstance(v, str):
+            raise ConfigError(f"{where}: system.{key} must be a string")
+    probe = CertifyConfig(system={}, system_name=name, system_factory=fac)
+    try:
+        factory = probe.factory()
+    except (ConfigError, ValueError, TypeError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+    cls = config_class(factory)
+    system_cfg = from_mapping(cls, sysd, f"{where}: system") if cls is not None else sysd
+    sections = dict(_SECTIONS)
+    sections["nets"] = getattr(factory, "nets_config_class", None) or NetsConfig
+    kw = {k: from_mapping(c, data.get(k) or {}, f"{where}: {k}") for k, c in sections.items()}
+    cfg = CertifyConfig(system=system_cfg, system_name=name, system_factory=fac, **kw)
+    if validate:
+        validate_config(cfg, where)
+    return cfg
 
 
-def _check_modal(nets: NetsConfig, cert: CertificateConfig, prior: "PriorConfig", where: str) -> None:
+def validate_config(cfg: CertifyConfig, where: str = "config", system=None) -> None:
+    """Checks that need the system: one goal factor per agent, and a prior / coordinate
+    choice that can apply (the modal design needs real, distinct, contracting modes and
+    one V component per state dimension).  Raises ConfigError naming the field."""
+    if system is None:
+        try:
+            system = cfg.build_system()
+        except ConfigError:
+            raise
+        except (TypeError, ValueError, KeyError) as e:
+            raise ConfigError(f"{where}: system: cannot build the system ({type(e).__name__}: {e})") from None
+    gf = cfg.certificate.goal_factor
+    if isinstance(gf, list) and len(gf) != system.q:
+        raise ConfigError(f"{where}: certificate.goal_factor has {len(gf)} entries, the system has "
+                          f"{system.q} agents (one factor per agent, or one number)")
+    _check_modal(cfg.nets, cfg.certificate, cfg.prior, where, system)
+
+
+def _check_modal(nets: NetsConfig, cert: CertificateConfig, prior: "PriorConfig", where: str, system) -> None:
     """The modal prior and modal coordinates need one V component per state
-    dimension with one abs R row each (platoon: 2), on the state (not the
-    neighbourhood); say so at load time, naming the fields."""
+    dimension with one abs R row each, on the state (not the neighbourhood), and a
+    closed loop with real, distinct modes in (0, 1); say so at load time, naming the fields."""
     users = [f for f, on in (("prior.kind: modal", prior.lyapunov and prior.kind == "modal"),
                              ("certificate.coordinates: modal", cert.coordinates == "modal")) if on]
     if not users:
         return
-    n = 2  # the platoon state (s, v); the robot team has its own certificate code
+    n = int(system.state_dim)
     bad = []
     if nets.V_components != n:
         bad.append(f"nets.V_components is {nets.V_components}, needs {n}")
@@ -137,16 +199,46 @@ def _check_modal(nets: NetsConfig, cert: CertificateConfig, prior: "PriorConfig"
         bad.append(f"nets.V_input is {nets.V_input!r}, needs 'state'")
     if bad:
         raise ConfigError(f"{where}: {' and '.join(users)} need a modal vector V: " + "; ".join(bad))
+    if prior.lyapunov and prior.kind == "modal":
+        try:
+            modal_design(system, prior.modal_slack, prior.modal_delta_floor)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            raise ConfigError(f"{where}: prior.kind: modal cannot apply to this closed loop: {e}") from None
 
 
-def load_certify_config(path: Union[str, Path]) -> CertifyConfig:
-    return certify_config_from_mapping(load_yaml(path), Path(path).name)
+def load_certify_config(path: Union[str, Path], system_factory: Optional[str] = None) -> CertifyConfig:
+    """CertifyConfig from a YAML file (see certify_config_from_mapping); ``system_factory``
+    ("package.module:factory") overrides the file's system.name / system.factory."""
+    return certify_config_from_mapping(load_yaml(path), Path(path).name, system_factory=system_factory)
 
 
-def certify_config_to_mapping(cfg: CertifyConfig) -> dict:
+def system_fields(cfg: CertifyConfig, system=None) -> dict:
+    """The system's parameters as plain data: its config dataclass, a mapping of
+    factory fields, or (neither given) the built system's ``cfg`` dataclass."""
+    sc = cfg.system
+    if dataclasses.is_dataclass(sc):
+        return dataclasses.asdict(sc)
+    if sc:
+        return dict(sc)
+    own = getattr(system, "cfg", None)
+    return dataclasses.asdict(own) if dataclasses.is_dataclass(own) else {}
+
+
+def certify_config_to_mapping(cfg: CertifyConfig, system=None) -> dict:
+    """Plain data for config.yaml: the system section records its name, the factory
+    that rebuilds it ("module:attribute", where one can be found) and every field."""
     out = {k: dataclasses.asdict(getattr(cfg, k)) for k in _SECTIONS}
-    out["system"] = {"name": cfg.system_name, **out["system"]}
-    return out
+    fac = cfg.system_factory
+    if fac is None:
+        try:
+            fac = factory_path(cfg.factory()) if (cfg.system_name or cfg.system_factory) else None
+        except (ConfigError, ValueError):
+            fac = None
+    head = {"name": cfg.system_name} if cfg.system_name else {}
+    if fac:
+        head["factory"] = fac
+    out["system"] = {**head, **system_fields(cfg, system)}
+    return {"system": out["system"], **{k: out[k] for k in _SECTIONS}}
 
 
 def config_fingerprint(cfg: CertifyConfig) -> str:
@@ -167,9 +259,11 @@ def config_fingerprint(cfg: CertifyConfig) -> str:
 
 # -- nets -----------------------------------------------------------------------------
 def build_certificate_nets(system, cfg: CertifyConfig) -> CertificateNets:
-    """Nets for ``system``; non-cooperative (train.cooperative = false): Lambda and
+    """Nets for ``system`` (``system.build_nets(cfg.nets)`` if the system defines it,
+    else the generic builder without priors); non-cooperative (train.cooperative = false): Lambda and
     Upsilon diagonal (no edges, so off-diagonals are exactly 0 and not trained)."""
-    nets = build_platoon_nets(system, cfg.nets) if cfg.system_name == "platoon" else build_nets(system, cfg.nets)
+    own = getattr(system, "build_nets", None)  # a system may supply its priors (barrier, policy)
+    nets = own(cfg.nets) if callable(own) else build_nets(system, cfg.nets)
     if not cfg.train.cooperative:
         n = cfg.nets
         nets.Lambda = CouplingMatrix(system.q * nets.m, [], system.dt, diag_hi=n.lambda_diag_hi,
@@ -198,24 +292,6 @@ class Certificate:
 
     def conditions(self, live: bool = False) -> List[Condition]:
         return build_conditions(self.system, self.nets, self.config.certificate, live=live)
-
-
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.floating,)):
-        return float(v)
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.bool_,)):
-        return bool(v)
-    if isinstance(v, float) and not np.isfinite(v):
-        return None if np.isnan(v) else (1e308 if v > 0 else -1e308)
-    return v
 
 
 def side_checks(system, nets, cert: CertificateConfig) -> dict:
@@ -305,7 +381,7 @@ def write_certificate(cert: Certificate, out: Union[str, Path], log: Optional[Ca
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    full = _jsonable(certify_config_to_mapping(cert.config))
+    full = _jsonable(certify_config_to_mapping(cert.config, cert.system))
     for fname, keys in (("config.yaml", SETUP_SECTIONS), ("train.yaml", RUN_SECTIONS)):
         with open(out / fname, "w", encoding="utf-8") as fh:
             yaml.safe_dump({k: full[k] for k in keys}, fh, sort_keys=False)
@@ -351,9 +427,7 @@ def reverify_from_files(out: Path, timeout: float) -> dict:
 
 
 def _write_report(cert: Certificate, out: Path) -> None:
-    with open(out / "report.json", "w", encoding="utf-8") as fh:
-        json.dump(_jsonable(cert.report), fh, indent=2)
-    (out / "summary.md").write_text(summary_markdown(cert.report))
+    write_report(out, cert.report, summary_markdown(cert.report))
 
 
 def summary_markdown(report: dict) -> str:
@@ -388,16 +462,27 @@ def summary_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def load_certificate(path: Union[str, Path]) -> Certificate:
-    """Read a certificate directory back (config, weights, report)."""
+def load_certificate(path: Union[str, Path], system_factory: Optional[str] = None) -> Certificate:
+    """Read a certificate directory back (config, weights, report).  The system is
+    rebuilt from config.yaml's system section: its ``factory`` entry point if recorded
+    (or ``system_factory``, which wins), else its registered ``name``."""
     path = Path(path)
     for need in ("config.yaml", "train.yaml", "nets.pt", "report.json"):
         if not (path / need).is_file():
             raise FileNotFoundError(f"{path}: not a certificate directory (missing {need})")
     data = {**load_yaml(path / "config.yaml"), **load_yaml(path / "train.yaml")}
-    cfg = certify_config_from_mapping(data, str(path))
-    system = make(cfg.system_name, config=cfg.system)
+    cfg = certify_config_from_mapping(data, str(path / "config.yaml"), system_factory=system_factory, validate=False)
+    system = cfg.build_system()
     nets = build_certificate_nets(system, cfg)
     nets.load_state_dict(torch.load(path / "nets.pt", weights_only=True))
     report = json.loads((path / "report.json").read_text())
     return Certificate(system, nets, cfg, report, path)
+
+
+def load_source(cert_dir: Union[str, Path], system_factory: Optional[str] = None):
+    """A reuse source (:class:`corwa_crown.reuse.SourceCertificate`) from a certificate
+    directory; errors name the file and the field."""
+    from .reuse.source import source_from_certificate
+
+    d = Path(cert_dir)
+    return source_from_certificate(load_certificate(d, system_factory), d / "report.json")

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from corwa_crown.certificate.band import (BandConstants, BandLyapunov, agent_queries, band_controller, band_values,
-                                          build_band_queries)
-from corwa_crown.certificate.band_certify import band_verify_config, certify_band, load_band_config, load_band_source
-from corwa_crown.reuse.band import assemble_band, band_chain_target, reuse_band, trajectory_bound
+from corwa_crown.scenarios.band.queries import (BandConstants, BandLyapunov, agent_queries, band_controller,
+                                                band_values, build_band_queries)
+from corwa_crown.scenarios.band.certify import band_verify_config, certify_band, load_band_config, load_band_source
+from corwa_crown.scenarios.band.reuse import assemble_band, band_chain_target, reuse_band, trajectory_bound
 from corwa_crown.reuse.checks import check_levels
-from corwa_crown.reuse.targets import PlatoonTarget
+from corwa_crown.scenarios.platoon.targets import PlatoonTarget
 from corwa_crown.spec.spec import Spec
 from corwa_crown.verify.api import VerifyConfig, verify
 from corwa_crown.verify.bab import BabConfig
@@ -95,7 +95,7 @@ def test_known_violation_is_sat_with_an_onnx_confirmed_counterexample(consts, tm
     r = verify(q.module, q.spec(), timeout=60, config=band_verify_config())
     assert r.verdict == "sat"
     x = np.asarray(r.counterexample.x, dtype=np.float64).reshape(1, -1)
-    from corwa_crown.spec.benchmark import export_condition
+    from corwa_crown.scenarios.platoon.benchmark import export_condition
     from corwa_crown.spec.ort import run_onnx
     path = tmp_path / "bad.onnx"
     export_condition(q.module, q.n_in, path, q.boxes)

@@ -14,8 +14,8 @@ import pytest
 import torch
 import yaml
 
-from corwa_crown.spec.benchmark import (BenchmarkConfig, export_condition, generate, memory_sources,
-                                        read_expected_csv)
+from corwa_crown.scenarios.platoon.benchmark import (BenchmarkConfig, export_condition, generate, memory_sources,
+                                                     read_expected_csv)
 from corwa_crown.spec.onnx_export import export_onnx
 from corwa_crown.spec.onnx_standard import (RELU_OPS, STANDARD_OPS, is_piecewise_linear, op_types,
                                             standardize_file)
@@ -48,7 +48,7 @@ def _csv_dicts(path):
 
 def _marabou_importable() -> bool:
     try:
-        from corwa_crown.crosscheck import import_marabou
+        from corwa_crown.verify.crosscheck import import_marabou
         import_marabou()
         return True
     except Exception:
@@ -218,7 +218,7 @@ def _fake_certificate(d: Path, act: str = "relu") -> None:
     from corwa_crown.certify import CertifyConfig, build_certificate_nets, certify_config_to_mapping
     from corwa_crown.systems.registry import make
 
-    cfg = CertifyConfig()
+    cfg = CertifyConfig(system_name="platoon")
     cfg.nets.act = act
     mapping = certify_config_to_mapping(cfg)
     d.mkdir(parents=True)
@@ -259,7 +259,7 @@ def test_export_command_errors(tmp_path):
 
 def test_crosscheck_without_expected_or_marabou(tmp_path, monkeypatch):
     from corwa_crown.commands import REGISTRY
-    from corwa_crown import crosscheck as cc
+    from corwa_crown.verify import crosscheck as cc
 
     generate(tmp_path, memory_sources(0, flavours=["relu"]), BenchmarkConfig(kinds=["init_level"], agents=[0],
                                                                             verify=False))
@@ -295,12 +295,12 @@ def test_crosscheck_reports_a_disagreement(tmp_path):
 # -- the shipped benchmark ---------------------------------------------------------------------
 def test_shipped_readme_states_seed():
     text = (SHIPPED / "README.md").read_text()
-    assert f"python -m corwa_crown.spec.benchmark {SHIPPED_SEED} OUT {' '.join(SHIPPED_ARGS)}" in text
+    assert f"python -m corwa_crown.scenarios.platoon.benchmark {SHIPPED_SEED} OUT {' '.join(SHIPPED_ARGS)}" in text
 
 
 def test_shipped_benchmark_regenerates_byte_identically(tmp_path):
     out = tmp_path / "regen"
-    r = subprocess.run([sys.executable, "-m", "corwa_crown.spec.benchmark", str(SHIPPED_SEED), str(out),
+    r = subprocess.run([sys.executable, "-m", "corwa_crown.scenarios.platoon.benchmark", str(SHIPPED_SEED), str(out),
                         *SHIPPED_ARGS, "--no-verify"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     for rel in ("instances.csv",):
@@ -350,7 +350,7 @@ def test_shipped_benchmark_verdicts_reproduce():
 @pytest.mark.slow
 @pytest.mark.skipif(not _marabou_importable(), reason="maraboupy is not importable (pip install maraboupy==2.0.0)")
 def test_shipped_benchmark_agrees_with_marabou():
-    from corwa_crown.crosscheck import crosscheck, summary
+    from corwa_crown.verify.crosscheck import crosscheck, summary
 
     s = summary(crosscheck(SHIPPED, timeout=30))
     assert s["disagree"] == 0, s["disagreements"]

@@ -12,7 +12,7 @@ from corwa_crown.certificate import CertificateConfig
 from corwa_crown.certify import (CertifyConfig, ExportConfig, build_certificate_nets, certify, load_certificate,
                                  load_certify_config)
 from corwa_crown.systems import make
-from corwa_crown.systems.platoon import PlatoonConfig
+from corwa_crown.scenarios.platoon.system import PlatoonConfig
 from corwa_crown.train import TrainConfig
 
 KINDS = ["lyapunov", "barrier_init", "init_level", "goal"]
@@ -111,7 +111,7 @@ def test_load_certificate_round_trip(cert_dir):
     assert back.config.train == cert.config.train and back.config.certificate == cert.config.certificate
     assert back.report["queries"] == json.loads((out / "report.json").read_text())["queries"]
     # config.yaml alone is a platoon setup (corwa simulate --cert-dir reads it)
-    from corwa_crown.certificate import load_platoon_setup
+    from corwa_crown.scenarios.platoon.setup import load_platoon_setup
     assert load_platoon_setup(out / "config.yaml").system == cert.config.system
 
 
@@ -140,7 +140,7 @@ def test_shipped_configs_load():
         cfg = load_certify_config(name)
         assert cfg.train.cooperative and cfg.system.n_followers == 3
     full = load_certify_config("configs/train_platoon.yaml")
-    from corwa_crown.certificate import load_platoon_setup
+    from corwa_crown.scenarios.platoon.setup import load_platoon_setup
     base = load_platoon_setup("configs/platoon.yaml")
     assert full.system == base.system     # the demo certifies the default platoon
 
@@ -148,8 +148,14 @@ def test_shipped_configs_load():
 def test_bad_config_names_the_field(tmp_path):
     from corwa_crown.systems.configio import ConfigError
     p = tmp_path / "bad.yaml"
-    p.write_text("train:\n  epochs: -3\n")
+    p.write_text("system:\n  name: platoon\ntrain:\n  epochs: -3\n")
     with pytest.raises(ConfigError, match="bad.yaml: train"):
+        load_certify_config(p)
+    p.write_text("train:\n  epochs: 3\n")   # no system: the config cannot say what it certifies
+    with pytest.raises(ConfigError, match="bad.yaml: system: give 'name'"):
+        load_certify_config(p)
+    p.write_text("system:\n  name: nosuch\n")
+    with pytest.raises(ConfigError, match="unknown system 'nosuch'"):
         load_certify_config(p)
     p.write_text("trian:\n  epochs: 3\n")
     with pytest.raises(ConfigError, match="trian"):
@@ -173,13 +179,13 @@ def test_goal_factor_list_length_and_cli_config_errors_exit_2(tmp_path, capsys):
     from corwa_crown.cli import main
     from corwa_crown.systems.configio import ConfigError
     p = tmp_path / "gf.yaml"
-    p.write_text("certificate:\n  goal_factor: [2.0, 1.0]\n")
-    with pytest.raises(ConfigError, match="gf.yaml: certificate.goal_factor has 2 entries, system.n_followers is 3"):
+    p.write_text("system:\n  name: platoon\ncertificate:\n  goal_factor: [2.0, 1.0]\n")
+    with pytest.raises(ConfigError, match="gf.yaml: certificate.goal_factor has 2 entries, the system has 3 agents"):
         load_certify_config(p)
-    p.write_text("certificate:\n  goal_factor: [2.0, 1.5, 1.0]\n")
+    p.write_text("system:\n  name: platoon\ncertificate:\n  goal_factor: [2.0, 1.5, 1.0]\n")
     assert load_certify_config(p).certificate.goal_factors(3).tolist() == [2.0, 1.5, 1.0]
     # the command line prints the message (no traceback), keeps nothing half-written, exits 2
-    p.write_text("train:\n  train_policy: maybe\n")
+    p.write_text("system:\n  name: platoon\ntrain:\n  train_policy: maybe\n")
     out = tmp_path / "out"
     assert main(["demo", "--config", str(p), "--no-sim", "--out", str(out)]) == 2
     err = capsys.readouterr().err

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from corwa_crown.certificate import CertificateConfig, build_conditions, condition_spec
-from corwa_crown.nets import build_platoon_nets
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
 from corwa_crown.systems import make
 
 torch.set_num_threads(1)

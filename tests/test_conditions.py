@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from corwa_crown.certificate import (KINDS, check_all, check_domains, CertificateConfig, Margins, build_conditions, check_levels,
-                                     condition_spec, goal_levels, load_platoon_setup, steps_to_goal)
-from corwa_crown.nets import build_platoon_nets
+from corwa_crown.certificate import (KINDS, check_all, check_domains, CertificateConfig, Margins,
+                                     build_conditions, check_levels, condition_spec, goal_levels, steps_to_goal)
+from corwa_crown.scenarios.platoon.setup import load_platoon_setup
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
 from corwa_crown.systems import Box, make
 
 torch.set_num_threads(1)

@@ -12,7 +12,8 @@ import torch
 
 from corwa_crown.certificate import CertificateConfig, Margins, build_conditions
 from corwa_crown.certificate.levels import init_set_maxima
-from corwa_crown.nets import NetsConfig, build_platoon_nets
+from corwa_crown.nets import NetsConfig
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
 from corwa_crown.systems import make
 from corwa_crown.train.priors import apply_lyapunov_prior
 

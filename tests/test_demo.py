@@ -7,7 +7,7 @@ import os
 import pytest
 import torch
 
-from corwa_crown.demo import run_demo
+from corwa_crown.scenarios.platoon.demo import run_demo
 
 
 def test_demo_cli_options():

@@ -9,7 +9,7 @@ import torch
 
 from corwa_crown.certificate import CertificateConfig, build_conditions, check_levels
 from corwa_crown.certificate.levels import init_set_maxima, lattice, smallest_invariant_levels
-from corwa_crown.nets import build_platoon_nets
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
 from corwa_crown.nets.factory import NetsConfig
 from corwa_crown.nets.lyapunov import LyapunovNet
 from corwa_crown.systems import Box, make

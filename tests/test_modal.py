@@ -161,7 +161,7 @@ def test_designed_controller_1000_runs_safe_and_reach_goal(designed):
     1,000 random initial states in X_I, 2,000 steps, under every leader profile
     (constant, random, trace): never unsafe, and every run ends with all followers
     in the goal box."""
-    from corwa_crown.sim import leader_profiles, nets_controller, rollout, sample_initial_states
+    from corwa_crown.scenarios.platoon.sim import leader_profiles, nets_controller, rollout, sample_initial_states
 
     cfg, system, nets = designed
     ctrl = nets_controller(system, nets)

@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from corwa_crown.certificate.checks import check_coupling
-from corwa_crown.nets import (BoundedPolicy, fit_nominal_policy, CouplingMatrix, LyapunovNet, MLP, NonnegVector, build_platoon_nets,
+from corwa_crown.nets import (BoundedPolicy, fit_nominal_policy, CouplingMatrix, LyapunovNet, MLP, NonnegVector,
                               chain_edges, coupling_edges, imitate)
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
 from corwa_crown.systems import make
 
 torch.set_num_threads(1)
@@ -175,7 +176,8 @@ def test_fit_nominal_policy_tracks_platoon_in_closed_loop():
 def test_anchored_policy_is_exact_at_the_equilibrium():
     """pi_anchor: pi(y*) equals the clipped prior at y* for any weights (here random, large)."""
     import torch
-    from corwa_crown.nets.factory import NetsConfig, build_platoon_nets
+    from corwa_crown.nets.factory import NetsConfig
+    from corwa_crown.scenarios.platoon.nets import build_platoon_nets
     from corwa_crown.systems import make
     system = make("platoon")
     torch.manual_seed(3)

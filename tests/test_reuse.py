@@ -12,10 +12,12 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from corwa_crown.nets import build_platoon_nets
-from corwa_crown.reuse import (PlatoonTarget, affine_sign, check_hurwitz, fake_verdicts, find_map,
-                               reuse_certificate, set_couplings, source_from_nets, tie_agents)
-from corwa_crown.systems import LeaderConfig, PlatoonConfig, PlatoonSystem
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
+from corwa_crown.scenarios.platoon.targets import PlatoonTarget
+from corwa_crown.reuse import (affine_sign, check_hurwitz, fake_verdicts, find_map, reuse_certificate,
+                               set_couplings, source_from_nets, tie_agents)
+from corwa_crown.scenarios.platoon.leader import LeaderConfig
+from corwa_crown.scenarios.platoon.system import PlatoonConfig, PlatoonSystem
 
 torch.set_num_threads(1)
 
@@ -233,7 +235,7 @@ def test_cli_on_certificate_directory(tmp_path):
     from corwa_crown.certify import Certificate, CertifyConfig, build_certificate_nets, side_checks, write_certificate
     from corwa_crown.commands import REGISTRY
 
-    cfg = CertifyConfig()
+    cfg = CertifyConfig(system_name="platoon")
     cfg.export.onnx = False
     system = PlatoonSystem(cfg.system)
     torch.manual_seed(0)

@@ -14,9 +14,9 @@ from corwa_crown.systems import ConfigError, InterconnectedSystem, make, registe
 from corwa_crown.systems.base import Box
 from corwa_crown.systems.neighbourhood import (communicable_matrix, gather_slots, pairwise_distances,
                                                top_k_neighbours)
-from corwa_crown.systems.robots import (RobotTeamConfig, RobotTeamSystem, body_from_wheels, load_robots_config,
-                                        wheel_matrix, wheels_from_body)
-from corwa_crown.systems.robots_nominal import apf_local, wheel_speeds
+from corwa_crown.scenarios.robots.system import (RobotTeamConfig, RobotTeamSystem, body_from_wheels,
+                                                 load_robots_config, wheel_matrix, wheels_from_body)
+from corwa_crown.scenarios.robots.nominal import apf_local, wheel_speeds
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -262,7 +262,7 @@ def test_apf_wheel_mapping_is_exact_inside_limits_and_scaled_outside():
 
 
 def test_apf_team_reaches_the_target_without_collisions():
-    from corwa_crown.sim.robots_metrics import robot_metrics, simulate
+    from corwa_crown.scenarios.robots.metrics import robot_metrics, simulate
     sys = make("robots")
     r = simulate(sys, batch=3, seed=1)                       # 600 steps, nominal start + 2 random starts
     assert r.states.shape == (3, 601, 4, 3)
@@ -289,7 +289,7 @@ def test_formation_is_an_equilibrium_of_the_apf_loop():
 
 
 def test_metrics_and_plot_on_a_hand_made_rollout(tmp_path):
-    from corwa_crown.sim.robots_metrics import RobotRollout, plot_robots, robot_metrics
+    from corwa_crown.scenarios.robots.metrics import RobotRollout, plot_robots, robot_metrics
     sys = make("robots")
     eq = sys.equilibrium_state()
     st = np.repeat(eq[None, None], 3, axis=1)               # (1, 3, q, 3): parked at the formation
@@ -480,7 +480,7 @@ def test_surrogate_fitted_on_robot_transitions_beats_the_zero_model():
 
 
 def test_imitation_policy_is_bounded_and_learns_the_apf_law():
-    from corwa_crown.systems.robots_nominal import fit_apf_policy, visited_observations
+    from corwa_crown.scenarios.robots.nominal import fit_apf_policy, visited_observations
     sys = make("robots")
     data = visited_observations(sys, 2, n_runs=2, stride=6, seed=0)
     pol, mse = fit_apf_policy(sys, 2, hidden=(32, 32), steps=600, lr=1e-2, data=data, seed=0)
@@ -492,7 +492,7 @@ def test_imitation_policy_is_bounded_and_learns_the_apf_law():
 
 
 def test_dagger_team_fit_returns_bounded_policies_for_every_robot():
-    from corwa_crown.systems.robots_nominal import fit_apf_team, policies_controller, visited_states
+    from corwa_crown.scenarios.robots.nominal import fit_apf_team, policies_controller, visited_states
     sys = make("robots", n_steps=60)
     xs = visited_states(sys, None, n_runs=2, stride=10, seed=0)
     assert xs.shape == (12, sys.q, 3)

@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from corwa_crown import verify
-from corwa_crown.certificate.robots_certificate import RobotCertConfig, RobotCertificate, RobotGeometry
-from corwa_crown.certificate.robots_queries import build_queries, initial_positions_safe
-from corwa_crown.certificate.robots_reference import direct_formula, push_numpy
+from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate, RobotGeometry
+from corwa_crown.scenarios.robots.queries import build_queries, initial_positions_safe
+from corwa_crown.scenarios.robots.reference import direct_formula, push_numpy
 from corwa_crown.systems.base import Box
-from corwa_crown.systems.robots import RobotTeamSystem
-from corwa_crown.systems.robots_nominal import policies_controller
-from corwa_crown.train.robots_cegis import RobotCegisConfig, run_robots_cegis, verify_queries
+from corwa_crown.scenarios.robots.system import RobotTeamSystem
+from corwa_crown.scenarios.robots.nominal import policies_controller
+from corwa_crown.scenarios.robots.cegis import RobotCegisConfig, run_robots_cegis, verify_queries
 
 torch.set_num_threads(1)
 
@@ -54,7 +54,7 @@ def test_query_inventory(system):
         if q.kind in ("lyap_leader", "lyap_follower"):
             assert q.module.reduced and q.n_in == 4 and len(q.boxes) == 1, q.name
     # the followers' queries assume the leader in the push-free region: check that region
-    from corwa_crown.certificate.robots_queries import follower_regions
+    from corwa_crown.scenarios.robots.queries import follower_regions
     c = cert.cfg
     for i, P, v0 in follower_regions(cert):
         o = np.asarray(system.cfg.formation_offsets[i - 1])
@@ -70,7 +70,7 @@ def test_query_inventory(system):
 def test_reduced_lyapunov_queries_equal_the_full_twist(system):
     """On a reduced query's boxes, the full policy (encoder, gate, neighbour push, obstacle push,
     at random p in P and neighbours in the ring) gives the same output as the reduced module."""
-    from corwa_crown.certificate.robots_reference import full_lyapunov_inputs
+    from corwa_crown.scenarios.robots.reference import full_lyapunov_inputs
     for enc in ("mlp", "gnn"):
         cert = RobotCertificate(system, RobotCertConfig(), encoder=enc, seed=3)
         with torch.no_grad():   # make the encoder term large: it must still not matter
@@ -90,8 +90,8 @@ def test_reduced_lyapunov_queries_equal_the_full_twist(system):
 
 
 def test_agent_push_separates_and_vanishes(system):
-    from corwa_crown.certificate.robots_reference import agent_push_numpy
-    from corwa_crown.nets.robots_policy import AgentPush
+    from corwa_crown.scenarios.robots.reference import agent_push_numpy
+    from corwa_crown.scenarios.robots.policy import AgentPush
     c = RobotCertConfig()
     ap = AgentPush(c.agent_gain, c.agent_band, c.agent_slope)
     rng = np.random.default_rng(0)
@@ -192,7 +192,7 @@ def test_unsat_verdicts_survive_dense_sampling(system):
 
 
 def test_fingerprint_cache_shares_only_identical_queries(system):
-    from corwa_crown.train.robots_cegis import query_fingerprint
+    from corwa_crown.scenarios.robots.cegis import query_fingerprint
     a = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=0)
     b = RobotCertificate(system, RobotCertConfig(), encoder="gnn", seed=0)
     fa = {q.name: query_fingerprint(q) for q in build_queries(a, agnostic_barrier=True)}
@@ -256,8 +256,8 @@ def test_sixteen_robot_team_queries_are_the_four_robot_queries(system):
     """Every query of the 16-robot team (same K, obstacles, constants, trained nets) is,
     by fingerprint, one of the 4-robot team's: its certification is pure reuse, and
     certify_team takes every verdict from the cache."""
-    from corwa_crown.robots_demo import certify_team, sixteen_robot_config
-    from corwa_crown.train.robots_cegis import QueryResult, query_fingerprint
+    from corwa_crown.scenarios.robots.demo import certify_team, sixteen_robot_config
+    from corwa_crown.scenarios.robots.cegis import QueryResult, query_fingerprint
     c4 = RobotCertificate(system, RobotCertConfig(), seed=2)
     s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
     q4 = build_queries(c4, agnostic_barrier=True)
@@ -284,7 +284,7 @@ def test_fingerprint_ignores_layers_behind_a_zero_output_layer(system):
     """V's phi and h's residual net start with a zero last layer (so they are constant):
     certificates built with different seeds are then the same function, and share verdicts;
     once the last layer is non-zero the hidden weights count again."""
-    from corwa_crown.train.robots_cegis import query_fingerprint
+    from corwa_crown.scenarios.robots.cegis import query_fingerprint
     a = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=0)
     b = RobotCertificate(system, RobotCertConfig(), encoder="mlp", seed=7)
     assert not torch.equal(a.V.phi.body[0].weight, b.V.phi.body[0].weight)

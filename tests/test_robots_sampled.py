@@ -9,20 +9,20 @@ import numpy as np
 import pytest
 import torch
 
-from corwa_crown.certificate.robots_certificate import RobotCertConfig, RobotCertificate
-from corwa_crown.certificate.robots_margins import Constant, combine_theorem3, sampled_data_bound, theorem3_formula
-from corwa_crown.certificate.robots_queries import build_queries, prior_twist
-from corwa_crown.certificate.robots_theorem3 import (lyapunov_gradient_bound, mlp_lipschitz_bound,
-                                                     robot_theorem3_margins)
+from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
+from corwa_crown.scenarios.robots.margins import Constant, combine_theorem3, sampled_data_bound, theorem3_formula
+from corwa_crown.scenarios.robots.queries import build_queries, prior_twist
+from corwa_crown.scenarios.robots.theorem3 import (lyapunov_gradient_bound, mlp_lipschitz_bound,
+                                                   robot_theorem3_margins)
 from corwa_crown.nets.lyapunov import LyapunovNet
 from corwa_crown.nets.mlp import MLP
-from corwa_crown.nets.robots_policy import team_policies
-from corwa_crown.sim.robots_metrics import simulate
+from corwa_crown.scenarios.robots.policy import team_policies
+from corwa_crown.scenarios.robots.metrics import simulate
 from corwa_crown.systems.base import Box
-from corwa_crown.systems.robots import RobotTeamConfig, RobotTeamSystem
-from corwa_crown.systems.robots import wheels_for_twist
-from corwa_crown.systems.robots_continuous import SampledRobotTeam, period_mean_deviation
-from corwa_crown.systems.robots_nominal import policies_controller
+from corwa_crown.scenarios.robots.system import RobotTeamConfig, RobotTeamSystem
+from corwa_crown.scenarios.robots.system import wheels_for_twist
+from corwa_crown.scenarios.robots.continuous import SampledRobotTeam, period_mean_deviation
+from corwa_crown.scenarios.robots.nominal import policies_controller
 
 torch.set_num_threads(1)
 
@@ -207,8 +207,8 @@ def _slice(nbh, b):
 
 # -- assembled coupling matrices --------------------------------------------------------------
 def test_assembled_coupling_matrices_and_their_checks(system):
-    from corwa_crown.certificate.robots_certificate import coupling_matrices, coupling_report
-    from corwa_crown.robots_demo import sixteen_robot_config
+    from corwa_crown.scenarios.robots.certificate import coupling_matrices, coupling_report
+    from corwa_crown.scenarios.robots.demo import sixteen_robot_config
     cfg = RobotCertConfig()
     rep = coupling_report(system, cfg)
     assert rep["ok"] and rep["Lambda"]["hurwitz"] and rep["Upsilon"]["metzler"] and rep["Upsilon"]["order_preserving"]
@@ -229,7 +229,7 @@ def test_assembled_coupling_matrices_and_their_checks(system):
 
 # -- the leader's reach queries -----------------------------------------------------------------
 def test_leader_reach_queries_prove_and_refute_and_hold_in_simulation(system):
-    from corwa_crown.train.robots_cegis import verify_queries
+    from corwa_crown.scenarios.robots.cegis import verify_queries
     cert = RobotCertificate(system, RobotCertConfig())
     c = cert.cfg
     qs = {q.name: q for q in build_queries(cert, kinds=["lyap_reach", "lyap_reach_level"])}

@@ -1,4 +1,4 @@
-"""corwa_crown.sim: rollouts vs hand computation, metrics on synthetic trajectories
+"""corwa_crown.scenarios.platoon.sim: rollouts vs hand computation, metrics on synthetic trajectories
 with known answers, Monte Carlo safety of the nominal law, tables, plots, CLI."""
 from __future__ import annotations
 
@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from corwa_crown.sim import (RolloutResult, compute_metrics, leader_profiles, monte_carlo_check, nets_controller,
-                             nominal_controller, plot_contours, plot_rollout, policies_controller, rollout,
-                             rollout_values, simulate_table)
-from corwa_crown.systems import ConstantSpeed, make
+from corwa_crown.scenarios.platoon.sim import (RolloutResult, compute_metrics, leader_profiles, monte_carlo_check,
+                                               nets_controller, nominal_controller, plot_contours, plot_rollout,
+                                               policies_controller, rollout, rollout_values, simulate_table)
+from corwa_crown.scenarios.platoon.leader import ConstantSpeed
+from corwa_crown.systems import make
 
 torch.set_num_threads(1)
 PNG_SIG = b"\x89PNG\r\n\x1a\n"
@@ -69,7 +70,7 @@ def test_rollout_rejects_bad_shapes():
 
 
 def test_nets_controller_batched_matches_nominal_at_init():
-    from corwa_crown.nets import build_platoon_nets
+    from corwa_crown.scenarios.platoon.nets import build_platoon_nets
     s = make("platoon")
     nets = build_platoon_nets(s)  # pi_net_scale 0: policy = clipped nominal law (float32)
     x0 = np.array([[[12.0, 17.0], [25.0, 13.0], [20.0, 15.0]]] * 2)
@@ -203,7 +204,7 @@ def _is_png(p):
 
 
 def test_plots_are_png(tmp_path):
-    from corwa_crown.nets import build_platoon_nets
+    from corwa_crown.scenarios.platoon.nets import build_platoon_nets
     s = make("platoon")
     nets = build_platoon_nets(s)
     r = rollout(s, nets_controller(s, nets), leader_profiles(s)["random"],
@@ -219,7 +220,7 @@ def test_plots_are_png(tmp_path):
 
 def test_cli_simulate_with_cert_dir(tmp_path, capsys):
     from corwa_crown.cli import main
-    from corwa_crown.nets import build_platoon_nets
+    from corwa_crown.scenarios.platoon.nets import build_platoon_nets
     s = make("platoon")
     cert = tmp_path / "cert"
     cert.mkdir()
@@ -243,7 +244,7 @@ def test_cli_simulate_with_cert_dir(tmp_path, capsys):
 
 def test_cli_reads_cegis_checkpoint_and_rejects_bad_args(tmp_path, capsys):
     from corwa_crown.cli import main
-    from corwa_crown.nets import build_platoon_nets
+    from corwa_crown.scenarios.platoon.nets import build_platoon_nets
     s = make("platoon")
     nets = build_platoon_nets(s)
     with torch.no_grad():  # make the certified policy differ from the nominal law

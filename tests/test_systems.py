@@ -7,10 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from corwa_crown.systems import (Box, ConfigError, InterconnectedSystem, LeaderConfig, PlatoonConfig,
-                                 PlatoonSystem, RandomAcceleration, RecordedTrace, generate_trace,
-                                 load_platoon_config, make, read_trace_csv, register, registered)
-from corwa_crown.systems.leader import DEFAULT_TRACE, make_leader
+from corwa_crown.scenarios.platoon.system import load_platoon_config
+from corwa_crown.systems import (Box, ConfigError, InterconnectedSystem, make, register,
+                                 registered)
+from corwa_crown.scenarios.platoon.leader import (LeaderConfig, RandomAcceleration, RecordedTrace, generate_trace,
+                                                  read_trace_csv)
+from corwa_crown.scenarios.platoon.system import PlatoonConfig, PlatoonSystem
+from corwa_crown.scenarios.platoon.leader import DEFAULT_TRACE, make_leader
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)

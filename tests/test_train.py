@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from corwa_crown.certificate import CertificateConfig, build_conditions
-from corwa_crown.nets import build_platoon_nets
+from corwa_crown.scenarios.platoon.nets import build_platoon_nets
 from corwa_crown.systems import make
 from corwa_crown.train import (AgentFreezer, Cegis, ConditionData, CounterexampleBuffer, LossConfig, TrainConfig,
                                condition_fingerprint, gaussian_variants, hinge, total_loss)
@@ -262,7 +262,7 @@ def test_cegis_refuses_checkpoint_of_another_run(tmp_path):
 def test_config_fingerprint_ignores_budgets_only():
     import dataclasses as dc
     from corwa_crown.certify import CertifyConfig, config_fingerprint
-    a = CertifyConfig()
+    a = CertifyConfig(system_name="platoon")
     assert config_fingerprint(a) == config_fingerprint(dc.replace(a, train=dc.replace(a.train, time_budget=999.0)))
     b = dc.replace(a, nets=dc.replace(a.nets, V_phi="square"))
     assert config_fingerprint(a) != config_fingerprint(b)

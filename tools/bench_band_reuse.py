@@ -35,8 +35,8 @@ import torch  # noqa: E402
 
 
 def full_verification(k, n: int, cap: float) -> dict:
-    from corwa_crown.certificate.band import build_band_queries
-    from corwa_crown.certificate.band_certify import band_verify_config
+    from corwa_crown.scenarios.band.queries import build_band_queries
+    from corwa_crown.scenarios.band.certify import band_verify_config
     from corwa_crown.verify.api import verify
 
     cfg = band_verify_config(1)
@@ -86,9 +86,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    from corwa_crown.certificate.band_certify import certify_band, load_band_source
-    from corwa_crown.reuse.band import band_chain_target, reuse_band
-    from corwa_crown.sim.band_chain import plot_band_chain, simulate_band_chain
+    from corwa_crown.scenarios.band.certify import certify_band, load_band_source
+    from corwa_crown.scenarios.band.reuse import band_chain_target, reuse_band
+    from corwa_crown.scenarios.band.sim import plot_band_chain, simulate_band_chain
 
     out = Path(a.out) if a.out else None
     if out:

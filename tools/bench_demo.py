@@ -26,7 +26,7 @@ def main() -> int:
     ap.add_argument("--no-sim", action="store_true")
     a = ap.parse_args()
     t0 = time.monotonic()
-    from corwa_crown.demo import run_demo  # import time counts: a fresh run pays it too
+    from corwa_crown.scenarios.platoon.demo import run_demo  # import time counts: a fresh run pays it too
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="corwa_bench_"))
     res = run_demo(out, config_path=Path(a.config) if a.config else None, quick=a.quick, simulate=not a.no_sim)
     wall = time.monotonic() - t0

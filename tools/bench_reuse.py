@@ -23,7 +23,7 @@ time budget becomes cap - final_budget - 30 s); a run still going at the cap is
 killed and reported as ``timeout``.  --full-cap 0 (default) skips it.
 
 --sim: 300-vehicle closed-loop simulation with the transferred controllers
-(corwa_crown.sim.rollout), reporting collisions (s < s_min) and spacing-error
+(corwa_crown.scenarios.platoon.sim.rollout), reporting collisions (s < s_min) and spacing-error
 statistics, plus a PNG of |s - s*| over vehicle index and time.
 
 Prints a JSON document and a markdown table; --out writes bench.json, table.md
@@ -51,9 +51,9 @@ def synthetic_source(headway: float = 1.0):
     """3 followers, freshly built nets (policies = the clipped nominal law with
     the given time headway [s]), followers 2-3 tied, couplings as initialised
     (all rows equal), explicit uniform levels b = c_hat = 1; FAKE all-unsat verdicts."""
-    from corwa_crown.nets import build_platoon_nets
+    from corwa_crown.scenarios.platoon.nets import build_platoon_nets
     from corwa_crown.reuse import fake_verdicts, source_from_nets, tie_agents
-    from corwa_crown.systems import NominalGains, PlatoonConfig, PlatoonSystem
+    from corwa_crown.scenarios.platoon.system import NominalGains, PlatoonConfig, PlatoonSystem
 
     torch.manual_seed(0)
     system = PlatoonSystem(PlatoonConfig(n_followers=3, nominal=NominalGains(headway=float(headway))))
@@ -114,7 +114,7 @@ def _full_child(n: int, cap: float, out: str, config: str) -> None:
     from corwa_crown.systems import make
 
     torch.set_num_threads(1)
-    cfg = load_certify_config(config) if config else CertifyConfig()
+    cfg = load_certify_config(config) if config else CertifyConfig(system_name="platoon")
     cfg.system = dataclasses.replace(cfg.system, n_followers=n)
     # CEGIS may use the cap minus the final verification pass and writing (the
     # subprocess is killed at the cap regardless)
@@ -153,9 +153,10 @@ def bench_full(sizes, caps, workdir: Path, config: str) -> list:
 
 
 def simulate(src, n: int, steps: int, runs: int, png) -> dict:
-    from corwa_crown.reuse import reuse_certificate, transferred_controller
-    from corwa_crown.sim import rollout, sample_initial_states
-    from corwa_crown.systems.leader import make_leader
+    from corwa_crown.reuse import reuse_certificate
+    from corwa_crown.scenarios.platoon.targets import transferred_controller
+    from corwa_crown.scenarios.platoon.sim import rollout, sample_initial_states
+    from corwa_crown.scenarios.platoon.leader import make_leader
 
     rep = reuse_certificate(src, n_agents=n)
     if not rep.certified:
@@ -251,7 +252,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    from corwa_crown.reuse import load_source
+    from corwa_crown.certify import load_source
 
     src = load_source(a.cert_dir) if a.cert_dir else synthetic_source(a.headway)
     sizes = [int(s) for s in a.sizes.split(",") if s]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from corwa_crown.robots_demo import run_ablation  # noqa: E402
+from corwa_crown.scenarios.robots.demo import run_ablation  # noqa: E402
 
 
 def main(argv=None) -> int:

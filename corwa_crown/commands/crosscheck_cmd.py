@@ -27,7 +27,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 def _run(args) -> int:
     from dataclasses import asdict
 
-    from ..crosscheck import MarabouUnavailable, crosscheck, summary
+    from ..verify.crosscheck import MarabouUnavailable, crosscheck, summary
     from ..verify.batch import InstancesError
 
     try:

@@ -2,7 +2,7 @@
 
 Writes DIR/onnx/, DIR/vnnlib/, DIR/instances.csv, DIR/README.md and (unless
 --no-verify) DIR/expected.csv with our verifier's verdicts and times; see
-corwa_crown.spec.benchmark.  ``--memory`` uses untrained nets built in memory from
+corwa_crown.scenarios.platoon.benchmark.  ``--memory`` uses untrained nets built in memory from
 the seed instead of a certificate directory (both ReLU and tanh flavours).
 Exit code 0 on success, 2 for unusable input (the message names the file).
 """
@@ -16,7 +16,7 @@ from . import register
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    from ..spec.benchmark import add_generation_args
+    from ..scenarios.platoon.benchmark import add_generation_args
 
     p.add_argument("cert_dir", nargs="?", default=None,
                    help="certificate directory (config.yaml, train.yaml, nets.pt, report.json)")
@@ -30,7 +30,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 def _run(args) -> int:
     import torch
 
-    from ..spec.benchmark import certificate_sources, config_from_args, generate, memory_sources
+    from ..scenarios.platoon.benchmark import certificate_sources, config_from_args, generate, memory_sources
     from ..spec.onnx_error import OnnxError
 
     if (args.cert_dir is None) == (not args.memory):

@@ -1,9 +1,11 @@
-"""``corwa reuse CERT_DIR --agents N --out DIR``: certify an N-follower platoon by
+"""``corwa reuse CERT_DIR --agents N --out DIR``: certify an N-agent system by
 reusing a verified certificate directory (corwa_crown.reuse, the paper's RedVer).
 
-CERT_DIR is either a ``corwa certify`` directory (the generic local-structure map,
-corwa_crown.reuse.transfer) or a ``corwa band-certify`` directory (report kind
-band_chain: role map and trajectory bound, corwa_crown.reuse.band; docs/theory.md 6.2).
+CERT_DIR is a ``corwa certify`` / ``corwa demo`` directory (the generic local-structure
+map, corwa_crown.reuse.transfer; the target is ``system.with_agents(N)`` of the
+certified system), or a directory whose report.json ``kind`` belongs to a scenario
+plug-in with its own reuse (e.g. ``corwa band-certify``: kind band_chain, role map
+and trajectory bound, docs/theory.md 6.2).
 Writes DIR/report.json (mapping summary, checks, verdict 'certified' or
 'refused' with reasons, seconds, peak memory) and DIR/mapping.npy.  Exit code 0
 if certified, 1 if refused, 2 for unusable input (message names the file).
@@ -11,7 +13,7 @@ if certified, 1 if refused, 2 for unusable input (message names the file).
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import inspect
 import json
 import sys
 import time
@@ -21,19 +23,28 @@ from . import register
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("cert_dir", help="certificate directory written by corwa certify (config.yaml, nets.pt, "
-                   "report.json) or by corwa band-certify (report.json kind band_chain)")
-    p.add_argument("--agents", type=int, required=True, help="number of followers N of the target platoon")
+    p.add_argument("cert_dir", help="certificate directory written by corwa certify / corwa demo (config.yaml, "
+                   "nets.pt, report.json) or by a scenario's own certification (e.g. corwa band-certify)")
+    p.add_argument("--agents", type=int, required=True, help="number of agents N of the target system")
     p.add_argument("--out", required=True, help="output directory for report.json")
     p.add_argument("--topology", choices=("chain", "ring"), default="chain",
-                   help="target graph: predecessor chain behind the leader (default) or a ring road")
+                   help="target graph, for systems that offer one (the platoon: predecessor chain behind the "
+                        "leader, default, or a ring road)")
+    p.add_argument("--system", default=None, metavar="MODULE:FACTORY",
+                   help="factory that rebuilds the certified system (default: the one config.yaml records)")
     p.add_argument("--trace-memory", action="store_true",
                    help="also report the tracemalloc peak of the reuse step (slower)")
 
 
+def _report_kind(d: Path):
+    try:
+        return json.loads((d / "report.json").read_text()).get("kind")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def _run(args) -> int:
-    from ..reuse import PlatoonTarget, load_source, reuse_certificate
-    from ..systems.platoon import PlatoonSystem
+    from ..scenarios import for_report_kind
 
     d = Path(args.cert_dir)
     if not d.is_dir():
@@ -42,43 +53,46 @@ def _run(args) -> int:
     if args.agents < 1:
         print(f"corwa reuse: error: --agents must be >= 1, got {args.agents}", file=sys.stderr)
         return 2
-    from ..certificate.band_certify import is_band_dir
-    if is_band_dir(d):
-        return _run_band(args, d)
-    src, load_s = _load(load_source, d)
+    sc = for_report_kind(_report_kind(d))
+    if sc is not None and sc.reuse:
+        rep = sc.hook("reuse")(args, d, _load)
+        return rep if isinstance(rep, int) else _finish(rep, args)
+    return _run_generic(args, d)
+
+
+def _run_generic(args, d: Path) -> int:
+    from ..certify import load_source
+    from ..reuse import reuse_certificate
+
+    src, load_s = _load(lambda p: load_source(p, args.system), d)
     if src is None:
         return 2
-    if args.topology == "ring":
-        if not isinstance(src.system, PlatoonSystem):
-            print("corwa reuse: error: --topology ring needs a platoon certificate", file=sys.stderr)
+    grow = getattr(src.system, "with_agents", None)
+    if not callable(grow):
+        print(f"corwa reuse: error: {type(src.system).__name__} has no with_agents(n): it cannot say what its "
+              f"{args.agents}-agent version is (see docs/adding_a_scenario.md)", file=sys.stderr)
+        return 2
+    if args.topology != "chain":
+        if "topology" not in inspect.signature(grow).parameters:
+            print(f"corwa reuse: error: --topology {args.topology}: {type(src.system).__name__}.with_agents "
+                  f"offers no topologies", file=sys.stderr)
             return 2
-        target = PlatoonTarget(dataclasses.replace(src.system.cfg, n_followers=args.agents), topology="ring")
-        rep = reuse_certificate(src, target=target, trace_memory=args.trace_memory)
+        target = grow(args.agents, topology=args.topology)
     else:
-        rep = reuse_certificate(src, n_agents=args.agents, trace_memory=args.trace_memory)
+        target = grow(args.agents)
+    rep = reuse_certificate(src, target=target, trace_memory=args.trace_memory)
     rep.seconds["load_source"] = load_s  # reading the directory, not part of the reuse step
-    return _finish(rep, args)
-
-
-def _run_band(args, d: Path) -> int:
-    """A band-chain source (corwa band-certify; docs/theory.md 6.2)."""
-    from ..certificate.band_certify import load_band_source
-    from ..reuse.band import band_chain_target, reuse_band
-
-    src, load_s = _load(load_band_source, d)
-    if src is None:
-        return 2
-    rep = reuse_band(src, band_chain_target(src, args.agents, args.topology), trace_memory=args.trace_memory)
-    rep.seconds["load_source"] = load_s
     return _finish(rep, args)
 
 
 def _load(loader, d: Path):
     """(source, seconds) or (None, 0) after printing the error (names the file)."""
+    from ..systems.configio import ConfigError
+
     t0 = time.perf_counter()
     try:
         return loader(d), time.perf_counter() - t0
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, TypeError, ConfigError) as e:
         print(f"corwa reuse: error: {e}", file=sys.stderr)
         return None, 0.0
 
@@ -92,4 +106,4 @@ def _finish(rep, args) -> int:
     return 0 if rep.certified else 1
 
 
-register("reuse", "certify an N-agent platoon by reusing a verified certificate (RedVer)", _add_args, _run)
+register("reuse", "certify an N-agent system by reusing a verified certificate (RedVer)", _add_args, _run)

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from ..systems.base import Box, InterconnectedSystem
-from .barrier import BarrierNet, HeadwayPrior
+from .barrier import BarrierNet
 from .coupling import CouplingMatrix, NonnegVector
 from .lyapunov import LyapunovNet
 from .policy import BoundedPolicy
@@ -64,10 +64,6 @@ class NetsConfig:
     upsilon_diag_hi: float = 0.0
     upsilon_offdiag_init: float = 0.1
     delta_init: float = 0.05
-    # platoon barrier prior (HeadwayPrior)
-    headway_tau: float = 1.0
-    headway_margin: float = 0.5
-    headway_unit: float = 10.0
 
 
 def coupling_edges(system: InterconnectedSystem) -> list:
@@ -171,14 +167,3 @@ def build_nets(system: InterconnectedSystem, cfg: NetsConfig,
     Ups = CouplingMatrix(system.q, edges, system.dt, diag_hi=cfg.upsilon_diag_hi,
                          diag_init=cfg.upsilon_diag_init, offdiag_init=cfg.upsilon_offdiag_init)
     return CertificateNets(V, h, pi, Lam, Ups, NonnegVector(system.q * m, cfg.delta_init), cfg.V_input)
-
-
-def build_platoon_nets(system, cfg: Optional[NetsConfig] = None) -> CertificateNets:
-    """Platoon nets: headway barrier prior and the linear follower law as policy prior."""
-    cfg = cfg or NetsConfig()
-    c = system.cfg
-    return build_nets(system, cfg,
-                      barrier_prior=lambda i: HeadwayPrior(c.s_min, cfg.headway_tau, cfg.headway_margin,
-                                                           cfg.headway_unit),
-                      policy_prior=lambda i: type(system.nominal_law)(c.nominal.k_s, c.nominal.k_v, c.s_star,
-                                                                       c.nominal.headway, c.v_star))

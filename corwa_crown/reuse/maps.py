@@ -38,7 +38,6 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..systems.base import Box, InterconnectedSystem
-from ..systems.platoon import PlatoonSystem
 from .source import SourceCertificate
 
 BoxT = Tuple[Tuple[float, ...], Tuple[float, ...]]
@@ -61,13 +60,11 @@ def _fmt_box(b: BoxT) -> str:
 
 def dynamics_id(system: InterconnectedSystem, i: int) -> str:
     """What identifies agent i's local dynamics besides dt: a system may say
-    (``dynamics_id(i)``); every PlatoonSystem (and subclass) uses the same
-    forward-Euler follower model; otherwise the class name."""
+    (``dynamics_id(i)``, e.g. every platoon class uses the same forward-Euler
+    follower model); otherwise the class name."""
     fn = getattr(system, "dynamics_id", None)
     if callable(fn):
         return str(fn(i))
-    if isinstance(system, PlatoonSystem):
-        return "platoon.forward_euler"
     return f"{type(system).__module__}.{type(system).__qualname__}"
 
 

@@ -190,21 +190,13 @@ def set_couplings(source: SourceCertificate, lam_diag: float, lam_off: float, mu
                              source_seconds=source.source_seconds, info=dict(source.info))
 
 
-def load_source(cert_dir) -> SourceCertificate:
-    """A :class:`SourceCertificate` from a certificate directory written by
-    ``corwa_crown.certify`` (config.yaml, train.yaml, nets.pt, report.json).
-
-    Coefficients are re-frozen from the weights exactly as the verified modules
-    were (``freeze_coefficients``) and compared with report.json's
-    checks.coefficients; verdicts come from report.json's queries.  Errors name
-    the file and the field."""
-    from pathlib import Path
-
-    from ..certify import load_certificate
-
-    d = Path(cert_dir)
-    cert = load_certificate(d)
-    rep, where = cert.report, d / "report.json"
+def source_from_certificate(cert, where) -> SourceCertificate:
+    """A :class:`SourceCertificate` from a loaded certificate (``corwa_crown.certify.
+    load_certificate``): coefficients are re-frozen from the weights exactly as the
+    verified modules were (``freeze_coefficients``) and compared with the report's
+    checks.coefficients; verdicts come from the report's queries.  ``where`` names
+    the report in errors."""
+    rep = cert.report
     queries = rep.get("queries")
     if not isinstance(queries, list):
         raise ValueError(f"{where}: field 'queries' must be a list of per-query records")
@@ -213,7 +205,7 @@ def load_source(cert_dir) -> SourceCertificate:
         if not isinstance(qr, dict) or "name" not in qr or "verdict" not in qr:
             raise ValueError(f"{where}: queries[{n}] needs 'name' and 'verdict'")
         verdicts[str(qr["name"])] = str(qr["verdict"])
-    src = source_from_nets(cert.system, cert.nets, verdicts, cert.config.certificate, origin=str(d),
+    src = source_from_nets(cert.system, cert.nets, verdicts, cert.config.certificate, origin=str(cert.path or where),
                            source_seconds=(rep.get("times") or {}).get("total_s"))
     co = ((rep.get("checks") or {}).get("coefficients")) or {}
     for key, mine in (("Lambda", src.Lambda), ("Upsilon", src.Upsilon), ("delta", src.delta), ("b", src.b),

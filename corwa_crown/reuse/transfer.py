@@ -28,12 +28,10 @@ import numpy as np
 import torch
 
 from ..systems.base import InterconnectedSystem
-from ..systems.platoon import PlatoonSystem
 from .assemble import Assembled, assemble, edge_arrays
 from .checks import check_goal_level, check_hurwitz, check_levels, check_metzler, check_order_preserving
 from .maps import agent_structures, find_map
 from .source import SourceCertificate
-from .targets import PlatoonTarget
 
 
 @dataclass
@@ -87,15 +85,16 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def chain_target(source: SourceCertificate, n_agents: int) -> PlatoonSystem:
-    """The N-follower platoon with the source's configuration (a PlatoonSystem source)."""
-    if not isinstance(source.system, PlatoonSystem):
-        raise TypeError(f"n_agents alone needs a PlatoonSystem source, got {type(source.system).__name__}; "
-                        "pass target= instead")
+def chain_target(source: SourceCertificate, n_agents: int) -> InterconnectedSystem:
+    """The source's system grown to ``n_agents`` agents with the same configuration
+    (``system.with_agents(n)``; a system that cannot say how needs ``target=``)."""
     if int(n_agents) < 1:
         raise ValueError(f"n_agents must be >= 1, got {n_agents}")
-    cfg = dataclasses.replace(source.system.cfg, n_followers=int(n_agents))
-    return PlatoonTarget(cfg)  # a PlatoonSystem with memoised boxes (no overrides: the same sets)
+    grow = getattr(source.system, "with_agents", None)
+    if not callable(grow):
+        raise TypeError(f"n_agents alone needs a source system with with_agents(n), got "
+                        f"{type(source.system).__name__}; pass target= instead")
+    return grow(int(n_agents))
 
 
 def _rss_mib() -> float:
@@ -193,32 +192,3 @@ def check_reasons(checks: Dict[str, object]) -> List[str]:
         out.append("goal level c_hat >= (-Lambda)^{-1} delta not shown (" + g["method"] + ")"
                    + (f": {g['message']}" if "message" in g else ""))
     return out
-
-
-def transferred_controller(source: SourceCertificate, target: PlatoonSystem, phi: np.ndarray):
-    """Controller (x (B, N, 2), v0 (B,)) -> u (B, N) for corwa_crown.sim.rollout:
-    target follower k applies source policy pi_{phi(k)} to (s_k, v_k, v_pred).
-    Agents sharing a source policy are evaluated in one batch.  Needs
-    ``source.nets``; chain or ring PlatoonSystem targets without extra readings."""
-    if source.nets is None:
-        raise ValueError("the source certificate carries no nets; cannot run transferred controllers")
-    if getattr(target, "extra", None):
-        raise ValueError("transferred_controller supports chain/ring targets without extra readings")
-    ring = getattr(target, "topology", "chain") == "ring"
-    pis = source.nets.pi
-    dtype = next(source.nets.parameters()).dtype
-    groups = [(int(m), torch.as_tensor(np.flatnonzero(phi == m))) for m in np.unique(phi)]
-
-    def ctrl(x: torch.Tensor, v0: torch.Tensor) -> torch.Tensor:
-        x = x.to(dtype)
-        v = x[:, :, 1]
-        vp = torch.roll(v, 1, dims=1) if ring else torch.cat([v0.to(dtype).reshape(-1, 1), v[:, :-1]], dim=1)
-        y = torch.stack([x[:, :, 0], v, vp], dim=2)  # (B, N, 3)
-        u = torch.empty(v.shape, dtype=dtype)
-        with torch.no_grad():
-            for m, idx in groups:
-                yy = y[:, idx, :].reshape(-1, 3)
-                u[:, idx] = pis[m](yy).reshape(x.shape[0], idx.numel())
-        return u.to(torch.float64)
-
-    return ctrl

@@ -120,9 +120,11 @@ def load_section(cls: Type[T], path: str | Path, section: Optional[str] = None) 
     return from_mapping(cls, data, where)
 
 
-def system_factory(system_cls, config_cls, name: str):
+def system_factory(system_cls, config_cls, name: str, entry_point: Optional[str] = None):
     """A registry factory: ``make(name, config=config_cls(...))`` or ``make(name, **fields)``
-    (fields mapped onto ``config_cls`` with errors naming the field)."""
+    (fields mapped onto ``config_cls`` with errors naming the field).  ``entry_point``
+    ("module:attribute" of the returned factory) lets certificate directories record
+    how to rebuild the system."""
 
     def factory(config=None, **cfg):
         if config is not None:
@@ -132,6 +134,8 @@ def system_factory(system_cls, config_cls, name: str):
         return system_cls(from_mapping(config_cls, cfg, f"make('{name}')"))
 
     factory.__doc__ = f'make("{name}", config={config_cls.__name__}(...)) or make("{name}", **fields).'
+    factory.config_class = config_cls
+    factory.entry_point = entry_point
     return factory
 
 
@@ -142,4 +146,5 @@ def load_system_config(config_cls: Type[T], path: str | Path, section: str = "sy
         raise ConfigError(f"{path}: missing top-level section '{section}'")
     sec = dict(data[section] or {})
     sec.pop("name", None)
+    sec.pop("factory", None)
     return from_mapping(config_cls, sec, f"{path}: {section}")

@@ -1,0 +1,47 @@
+"""CLI hooks of the robot team scenario (``corwa demo robots``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _verdicts(obj) -> list:
+    """Every 'verdict' value anywhere in a nested report."""
+    if isinstance(obj, dict):
+        own = [obj["verdict"]] if isinstance(obj.get("verdict"), str) else []
+        return own + [v for x in obj.values() for v in _verdicts(x)]
+    if isinstance(obj, list):
+        return [v for x in obj for v in _verdicts(x)]
+    return []
+
+
+def run_demo_cli(args) -> int:
+    """``corwa demo robots``: the encoder ablation, verification and 16-robot reuse."""
+    from .demo import run_robots_demo
+    report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)),
+                             margins=getattr(args, "margins", None) or "sampled")
+    for key in ("markdown", "markdown_continuous", "markdown_16_robots", "markdown_verdicts"):
+        if report.get(key):
+            print(report[key] + "\n")
+    for name, c16 in report.get("verification_16_robots", {}).items():
+        print(f"16 robots, {name}: {c16['summary']}")
+    me = report.get("model_error", {})
+    if me:
+        sd, t3 = me["sampled_data"], me["theorem3"]
+        print(f"plant: {me['plant_model']} (eta {sd['eta']:.2e} m/s, a bound); Theorem 3 margins for comparison: "
+              f"T e^V {me['per_step_budget']['T_e_V']:.3g}, T e^h {me['per_step_budget']['T_e_h']:.3g} "
+              f"({t3['note']})")
+    verdicts = _verdicts(report.get("verification", {}))
+    n_ok = sum(v == "unsat" for v in verdicts)
+    coupling_ok = all(c.get("ok", False) for c in report.get("coupling", {}).values())
+    certified = bool(verdicts) and n_ok == len(verdicts) and coupling_ok
+    print(f"robots: {n_ok}/{len(verdicts)} queries unsat; Lambda / Upsilon checks "
+          f"{'ok' if coupling_ok else 'FAILED'}; {'certified' if certified else 'NOT certified'}; "
+          f"report {Path(args.out) / 'report.json'}")
+    if getattr(args, "quick", False):
+        # as for the platoon: --quick is a smoke run of the whole pipeline (CI-sized
+        # budgets), judged by having run end to end, not by its verdicts
+        ran = bool(verdicts) and (Path(args.out) / "report.json").is_file()
+        print(f"robots --quick: smoke run {'completed' if ran else 'FAILED'} (budgets too small to certify; "
+              f"the default run is the one that proves)")
+        return 0 if ran else 1
+    return 0 if certified else 1

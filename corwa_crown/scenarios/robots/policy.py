@@ -1,0 +1,261 @@
+"""Policy networks of the omnidirectional robot team (issue #6).
+
+Holds the torch modules that make up the shared team policy and the fixed
+piecewise-linear pieces built into it: the obstacle / wall push (:class:`SafetyPush`),
+the neighbour repulsion (:class:`AgentPush`), the gate onto the arrival region
+(:class:`RegionGate`), the barrier prior (:class:`UnsafeDistancePrior`), the bounded
+twist core with the learned encoder (:class:`TwistCore`), and the per-robot wheel-speed
+policy (:class:`RobotPolicy`) with its observation features.  They live here, apart
+from the certificate queries, because the simulator and the trainer run them as plain
+controllers; :mod:`corwa_crown.scenarios.robots.queries` wraps the same modules into
+the conditions the verifier proves (its docstring says what is and is not proven).
+
+Everything is written with relu / min / max / clamp only (no abs, sign or where), so
+that CROWN (auto_LiRPA) bounds it tightly; the ``_absd`` / ``_min`` / ``_max`` /
+``_clamp`` primitives below are shared with the query modules for the same reason.
+The constants and the obstacle geometry come from
+:class:`corwa_crown.scenarios.robots.certificate.RobotCertConfig` and
+:class:`~corwa_crown.scenarios.robots.certificate.RobotGeometry` (imported for type
+hints only, so this module does not depend on the certificate package at run time).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, List, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .system import RobotTeamSystem, wheels_for_twist
+from ...nets.encoders import SlotLayout, make_encoder
+
+if TYPE_CHECKING:   # annotations only: the certificate package imports this module
+    from .certificate import RobotCertConfig, RobotGeometry
+
+
+# -- relu-only primitives (CROWN-friendly) ---------------------------------------------
+def _absd(v: torch.Tensor, c: float) -> torch.Tensor:
+    """|v - c| as relu(v - c) + relu(c - v).  Written with the constant on both sides on
+    purpose: auto_LiRPA 0.3 bounds relu(-(v + a)) (a Neg node) much more loosely than
+    relu(-v - a) (measured: max(|x - 10|, |y + 1.5|) on a small box, CROWN lower bound
+    -0.05 with the Neg form vs the exact 1.7)."""
+    c = float(c)
+    return torch.relu(v - c) + torch.relu(c - v)
+
+
+def _min(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return a - torch.relu(a - b)
+
+
+def _max(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return b + torch.relu(a - b)
+
+
+def _clamp(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """clip(x, lo, hi), nested so that interval bounds stay inside [lo, hi]."""
+    return hi - torch.relu((hi - lo) - torch.relu(x - lo))
+
+# -- fixed modules ----------------------------------------------------------------------------
+class SafetyPush(nn.Module):
+    """Piecewise-linear push (N, 2) [m/s] away from squares and walls.
+
+    Per square face: G relu(min(band - |distance to the face plane|, r + band -
+    |tangential offset|)) along the outward normal; per wall of X_in:
+    G relu(band - |distance to the wall|) inwards.  Every push increases |dx| or |dy|
+    of its square (or the wall distance) while band < r, so it never reduces the
+    L-inf distance it is responsible for."""
+
+    def __init__(self, geom: RobotGeometry, gain: float, band: float) -> None:
+        super().__init__()
+        self.geom, self.gain, self.band = geom, float(gain), float(band)
+        if any(band >= r for _, _, r in geom.squares):
+            raise ValueError("push_band must be smaller than every square half-width")
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        x, y = p[:, 0:1], p[:, 1:2]
+        B = self.band
+        px = None
+        py = None
+        for cx, cy, r in self.geom.squares:
+            gy = (r + B) - _absd(y, cy)
+            gx = (r + B) - _absd(x, cx)
+            right = torch.relu(_min(B - _absd(x, cx + r), gy))
+            left = torch.relu(_min(B - _absd(x, cx - r), gy))
+            top = torch.relu(_min(B - _absd(y, cy + r), gx))
+            bottom = torch.relu(_min(B - _absd(y, cy - r), gx))
+            tx, ty = right - left, top - bottom
+            px = tx if px is None else px + tx
+            py = ty if py is None else py + ty
+        lo, hi = self.geom.X_in.lo, self.geom.X_in.hi
+        wx = torch.relu(B - _absd(x, lo[0])) - torch.relu(B - _absd(x, hi[0]))
+        wy = torch.relu(B - _absd(y, lo[1])) - torch.relu(B - _absd(y, hi[1]))
+        px = wx if px is None else px + wx
+        py = wy if py is None else py + wy
+        return torch.cat([px, py], dim=1) * self.gain
+
+
+class UnsafeDistancePrior(nn.Module):
+    """h prior (N, 1): min(walls of X_in, L-inf distance to each square) - h_margin [m];
+    < 0 on every square and outside X_in."""
+
+    def __init__(self, geom: RobotGeometry, margin: float) -> None:
+        super().__init__()
+        self.geom, self.margin = geom, float(margin)
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        x, y = p[:, 0:1], p[:, 1:2]
+        lo, hi = self.geom.X_in.lo, self.geom.X_in.hi
+        d = _min(_min(x - float(lo[0]), float(hi[0]) - x), _min(y - float(lo[1]), float(hi[1]) - y))
+        for cx, cy, r in self.geom.squares:
+            d = _min(d, _max(_absd(x, cx), _absd(y, cy)) - r)
+        return d - self.margin
+
+
+class AgentPush(nn.Module):
+    """Piecewise-linear repulsion (N, 2) [m/s] from the neighbours at relative positions
+    r_j = p_j - p_i: per neighbour and axis a,
+
+        -gain * (relu(min(P_j, slope r_ja)) - relu(min(P_j, -slope r_ja))),  P_j = band - |r_j|_inf,
+
+    i.e. away from the neighbour along each axis, zero once |r_j|_inf >= band, and zero
+    at r_j = 0 (so a padded slot, whose r is 0, contributes nothing)."""
+
+    def __init__(self, gain: float, band: float, slope: float) -> None:
+        super().__init__()
+        self.gain, self.band, self.slope = float(gain), float(band), float(slope)
+
+    def forward(self, rs: Sequence[torch.Tensor]) -> Optional[torch.Tensor]:
+        if not rs or self.gain == 0.0 or self.band == 0.0:
+            return None
+        tot = None
+        for r in rs:
+            rx, ry = r[:, 0:1], r[:, 1:2]
+            pyr = self.band - _max(_absd(rx, 0.0), _absd(ry, 0.0))
+            px = torch.relu(_min(pyr, self.slope * rx)) - torch.relu(_min(pyr, (-self.slope) * rx))
+            py = torch.relu(_min(pyr, self.slope * ry)) - torch.relu(_min(pyr, (-self.slope) * ry))
+            t = torch.cat([px, py], dim=1)
+            tot = t if tot is None else tot + t
+        return tot * (-self.gain)
+
+
+class RegionGate(nn.Module):
+    """gate(p) (N, 1) = clip(L-inf distance of p outside the box Q / ramp, 0, 1): exactly 0
+    on Q, 1 at L-inf distance >= ramp from it."""
+
+    def __init__(self, region: Sequence[float], ramp: float) -> None:
+        super().__init__()
+        self.region, self.ramp = [float(v) for v in region], float(ramp)
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        x, y = p[:, 0:1], p[:, 1:2]
+        xl, xh, yl, yh = self.region
+        out = _max(_max(xl - x, x - xh), _max(yl - y, y - yh))
+        return _clamp(out * (1.0 / self.ramp), 0.0, 1.0)
+
+
+# -- the shared policy ---------------------------------------------------------------------------
+class TwistCore(nn.Module):
+    """feat = (p (2), e^ (2), r_1..r_K (2K), mask (K)), role scale s -> bounded world twist v (N, 2):
+
+        a = clamp(v_box tanh(g enc(feat) - (1 - g) k_prior e^ / v_box) + agent_push(r), -v_box, v_box),
+        g = gate(p)
+        v = clamp(push(p) + s a, -v_box, v_box)                                   componentwise.
+
+    |a| <= v_box whatever the weights (the policy-agnostic barrier queries use only
+    that); the obstacle / wall push is not scaled by s (the leader, s = leader_scale,
+    is slow in free space but escapes as fast as a follower)."""
+
+    def __init__(self, geom: RobotGeometry, cfg: RobotCertConfig, n_slots: int, sensing_radius: float,
+                 encoder: str = "deepsets", hidden: Sequence[int] = (32, 32), **enc_kwargs) -> None:
+        super().__init__()
+        self.K, self.v_box, self.encoder_name = int(n_slots), float(cfg.v_box), encoder
+        self.layout = SlotLayout(self_dim=4, slot_dim=2, n_slots=self.K, ctx_dim=0)
+        X = geom.X
+        norm = self.layout.normalisation(self_centre=np.r_[X.centre, 0.0, 0.0],
+                                         self_scale=np.r_[0.5 * X.width, cfg.e_clamp, cfg.e_clamp],
+                                         slot_centre=np.zeros(2), slot_scale=np.full(2, sensing_radius))
+        self.enc = make_encoder(encoder, self.layout, 2, hidden=hidden, norm=norm, **enc_kwargs)
+        self.push = SafetyPush(geom, cfg.push_gain, cfg.push_band)
+        self.agent = AgentPush(cfg.agent_gain, cfg.agent_band, cfg.agent_slope)
+        self.k_prior = float(cfg.k_prior)
+        self.gate = RegionGate(cfg.gate, cfg.gate_ramp) if cfg.gate is not None else None
+
+    def learned(self, feat: torch.Tensor, use_enc: bool = True, use_agent: bool = True) -> torch.Tensor:
+        """a (N, 2), |a| <= v_box: the encoder term with the formation prior and the neighbour push.
+
+        use_enc / use_agent = False drop the gated encoder term / the neighbour push: only for
+        inputs where that term is *exactly* zero (p in the gate region Q; every neighbour at
+        L-inf distance >= agent_band), where the result is the same function."""
+        # pre = gate enc + (1 - gate) prior = prior + gate (enc - prior): the prior inside Q,
+        # the encoder alone at distance >= gate_ramp outside it
+        pr = feat[:, 2:4] * (-self.k_prior / self.v_box) if self.k_prior else None
+        pre = pr
+        if use_enc:
+            en = self.enc(feat)
+            if self.gate is None:
+                pre = en if pr is None else en + pr
+            else:
+                g = self.gate(feat[:, 0:2])
+                pre = g * en if pr is None else pr + g * (en - pr)
+        a = self.v_box * torch.tanh(pre) if pre is not None else feat[:, 2:4] * 0.0
+        ap = self.agent([feat[:, 4 + 2 * j:6 + 2 * j] for j in range(self.K)]) if use_agent else None
+        if ap is not None:
+            a = _clamp(a + ap, -self.v_box, self.v_box)
+        return a
+
+    def forward(self, feat: torch.Tensor, scale=1.0, use_enc: bool = True, use_agent: bool = True) -> torch.Tensor:
+        raw = self.push(feat[:, 0:2]) + scale * self.learned(feat, use_enc, use_agent)
+        return _clamp(raw, -self.v_box, self.v_box)
+
+
+class RobotPolicy(nn.Module):
+    """The team policy pi(y) for robot i on the system observation y = (x_i, w_i):
+    wheel speeds u = W R(theta)^T (v, omega) (N, 3), with v = core(feat_i, s_i),
+    omega = -omega_max tanh(k_heading wrap(theta) / omega_max).  One instance per
+    robot (they share ``core``); ``blind`` drops the neighbour slots (masks 0)."""
+
+    def __init__(self, system: RobotTeamSystem, i: int, core: TwistCore, cfg: RobotCertConfig,
+                 blind: bool = False) -> None:
+        super().__init__()
+        self.system, self.i, self.core, self.cfg, self.blind = system, int(i), core, cfg, bool(blind)
+        self.scale = cfg.leader_scale if i == 0 else 1.0
+
+    def features(self, y: torch.Tensor) -> torch.Tensor:
+        return robot_features(self.system, self.i, y, self.cfg, blind=self.blind)
+
+    def twist(self, y: torch.Tensor) -> torch.Tensor:
+        """World twist (N, 3) the policy asks for: (v, omega)."""
+        dt = next(self.core.parameters()).dtype
+        v = self.core(self.features(y).to(dt), self.scale).to(y.dtype)
+        th = torch.atan2(torch.sin(y[:, 2]), torch.cos(y[:, 2]))
+        om = -self.cfg.omega_max * torch.tanh(self.cfg.k_heading * th / self.cfg.omega_max)
+        return torch.cat([v, om.unsqueeze(1)], dim=1)
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        return wheels_for_twist(self.system, y[:, :3], self.twist(y))
+
+
+def reference_position(system: RobotTeamSystem, i: int, w: torch.Tensor) -> torch.Tensor:
+    """Formation reference (N, 2): the target for the leader, leader + offset for followers."""
+    if i == 0:
+        return torch.as_tensor(system.cfg.target, dtype=w.dtype).expand(w.shape[0], 2)
+    _, _, lead = system.split_obs(i, w)
+    return lead + torch.as_tensor(system.cfg.formation_offsets[i - 1], dtype=w.dtype)
+
+
+def robot_features(system: RobotTeamSystem, i: int, y: torch.Tensor, cfg: RobotCertConfig,
+                   blind: bool = False) -> torch.Tensor:
+    """feat_i = (p, clamp(p - ref_i, +-E_c), r_1..r_K, mask) (N, 4 + 3K) from y = (x_i, w_i)."""
+    x, w = y[:, :3], y[:, 3:]
+    slots, mask, _ = system.split_obs(i, w)
+    p = x[:, :2]
+    e = torch.clamp(p - reference_position(system, i, w), -cfg.e_clamp, cfg.e_clamp)
+    r = (slots[:, :, :2] - p.unsqueeze(1)) * mask.unsqueeze(-1)
+    if blind:
+        r, mask = torch.zeros_like(r), torch.zeros_like(mask)
+    return torch.cat([p, e, r.reshape(y.shape[0], -1), mask], dim=1)
+
+
+def team_policies(system: RobotTeamSystem, core: TwistCore, cfg: RobotCertConfig,
+                  blind: bool = False) -> List[RobotPolicy]:
+    return [RobotPolicy(system, i, core, cfg, blind) for i in range(system.q)]
