@@ -259,11 +259,16 @@ def config_fingerprint(cfg: CertifyConfig) -> str:
 
 # -- nets -----------------------------------------------------------------------------
 def build_certificate_nets(system, cfg: CertifyConfig) -> CertificateNets:
-    """Nets for ``system`` (``system.build_nets(cfg.nets)`` if the system defines it,
-    else the generic builder without priors); non-cooperative (train.cooperative = false): Lambda and
+    """Nets for ``system``: ``system.build_nets(cfg.nets)`` if the system defines it,
+    else the generic builder with the system's optional per-agent priors
+    ``barrier_prior(i)`` and ``policy_prior(i)`` (torch modules on y_i); non-cooperative (train.cooperative = false): Lambda and
     Upsilon diagonal (no edges, so off-diagonals are exactly 0 and not trained)."""
-    own = getattr(system, "build_nets", None)  # a system may supply its priors (barrier, policy)
-    nets = own(cfg.nets) if callable(own) else build_nets(system, cfg.nets)
+    own = getattr(system, "build_nets", None)
+    if callable(own):
+        nets = own(cfg.nets)
+    else:  # per-agent priors the system offers (system.barrier_prior(i), system.policy_prior(i))
+        nets = build_nets(system, cfg.nets, barrier_prior=getattr(system, "barrier_prior", None),
+                          policy_prior=getattr(system, "policy_prior", None))
     if not cfg.train.cooperative:
         n = cfg.nets
         nets.Lambda = CouplingMatrix(system.q * nets.m, [], system.dt, diag_hi=n.lambda_diag_hi,

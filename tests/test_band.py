@@ -95,7 +95,7 @@ def test_known_violation_is_sat_with_an_onnx_confirmed_counterexample(consts, tm
     r = verify(q.module, q.spec(), timeout=60, config=band_verify_config())
     assert r.verdict == "sat"
     x = np.asarray(r.counterexample.x, dtype=np.float64).reshape(1, -1)
-    from corwa_crown.scenarios.platoon.benchmark import export_condition
+    from corwa_crown.benchmark import export_condition
     from corwa_crown.spec.ort import run_onnx
     path = tmp_path / "bad.onnx"
     export_condition(q.module, q.n_in, path, q.boxes)

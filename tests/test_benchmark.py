@@ -14,7 +14,7 @@ import pytest
 import torch
 import yaml
 
-from corwa_crown.scenarios.platoon.benchmark import (BenchmarkConfig, export_condition, generate, memory_sources,
+from corwa_crown.benchmark import (BenchmarkConfig, export_condition, generate, memory_sources,
                                                      read_expected_csv)
 from corwa_crown.spec.onnx_export import export_onnx
 from corwa_crown.spec.onnx_standard import (RELU_OPS, STANDARD_OPS, is_piecewise_linear, op_types,
@@ -143,7 +143,7 @@ def test_square_is_not_piecewise_linear(tmp_path):
 def test_condition_export_ops_equality_and_bytes(tmp_path, flavour):
     from corwa_crown.certificate import build_conditions
 
-    src = [s for s in memory_sources(3) if s.label.startswith(flavour)][0]
+    src = [s for s in memory_sources(3, "platoon") if s.label.startswith(flavour)][0]
     conds = {c.name: c for c in build_conditions(src.system, src.nets, src.certificate)}
     for name in ("barrier_2", "lyapunov_2", "domain_1"):
         c = conds[name]
@@ -171,8 +171,8 @@ def test_condition_export_ops_equality_and_bytes(tmp_path, flavour):
 # -- folders ------------------------------------------------------------------------------
 def test_generate_is_deterministic_and_well_formed(tmp_path):
     cfg = BenchmarkConfig(seed=7, kinds=["init_level", "goal"], verify=False)
-    a = generate(tmp_path / "a", memory_sources(7), cfg)
-    generate(tmp_path / "b", memory_sources(7), cfg)
+    a = generate(tmp_path / "a", memory_sources(7, "platoon"), cfg)
+    generate(tmp_path / "b", memory_sources(7, "platoon"), cfg)
     cmp = filecmp.dircmp(tmp_path / "a", tmp_path / "b")
     assert not cmp.diff_files and not cmp.left_only and not cmp.right_only
     for sub in ("onnx", "vnnlib"):
@@ -186,14 +186,14 @@ def test_generate_is_deterministic_and_well_formed(tmp_path):
         assert float(t) == 60.0
     assert not (tmp_path / "a" / "expected.csv").exists()
     # another seed gives other networks
-    generate(tmp_path / "c", memory_sources(8), cfg)
+    generate(tmp_path / "c", memory_sources(8, "platoon"), cfg)
     f = "onnx/relu_r0_init_level_1.onnx"
     assert (tmp_path / "a" / f).read_bytes() != (tmp_path / "c" / f).read_bytes()
 
 
 def test_generate_with_split_and_verify(tmp_path):
     cfg = BenchmarkConfig(seed=0, kinds=["barrier_init"], agents=[0], split=2, timeout=30)
-    insts = generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)
+    insts = generate(tmp_path, memory_sources(0, "platoon", flavours=["relu"]), cfg)
     assert len(insts) == 4 and all("_p" in i.vnnlib for i in insts)
     exp = read_expected_csv(tmp_path / "expected.csv")
     assert len(exp) == 4
@@ -204,7 +204,7 @@ def test_generate_with_split_and_verify(tmp_path):
 
 def test_generate_with_hole(tmp_path):
     cfg = BenchmarkConfig(seed=0, kinds=["lyapunov"], agents=[0], hole=0.2, verify=False)
-    insts = generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)
+    insts = generate(tmp_path, memory_sources(0, "platoon", flavours=["relu"]), cfg)
     assert len(insts) == 6  # 2n boxes around the hole, n = 3 inputs
     from corwa_crown.spec.vnnlib import read_vnnlib
     cases = [read_vnnlib(tmp_path / i.vnnlib).cases[0] for i in insts]
@@ -261,7 +261,7 @@ def test_crosscheck_without_expected_or_marabou(tmp_path, monkeypatch):
     from corwa_crown.commands import REGISTRY
     from corwa_crown.verify import crosscheck as cc
 
-    generate(tmp_path, memory_sources(0, flavours=["relu"]), BenchmarkConfig(kinds=["init_level"], agents=[0],
+    generate(tmp_path, memory_sources(0, "platoon", flavours=["relu"]), BenchmarkConfig(kinds=["init_level"], agents=[0],
                                                                             verify=False))
     run = REGISTRY["crosscheck"][2]
     ns = type("A", (), {"dir": str(tmp_path), "tool": "marabou", "timeout": 5.0, "limit": None, "json": None})
@@ -276,7 +276,7 @@ def test_crosscheck_without_expected_or_marabou(tmp_path, monkeypatch):
 
 @pytest.mark.skipif(not _marabou_importable(), reason="maraboupy is not importable (pip install maraboupy==2.0.0)")
 def test_crosscheck_reports_a_disagreement(tmp_path):
-    generate(tmp_path, memory_sources(0, flavours=["relu"]),
+    generate(tmp_path, memory_sources(0, "platoon", flavours=["relu"]),
              BenchmarkConfig(kinds=["barrier_init"], agents=[0], timeout=30))
     exp = _csv_dicts(tmp_path / "expected.csv")
     assert exp[0]["result"] == "unsat"
@@ -295,12 +295,12 @@ def test_crosscheck_reports_a_disagreement(tmp_path):
 # -- the shipped benchmark ---------------------------------------------------------------------
 def test_shipped_readme_states_seed():
     text = (SHIPPED / "README.md").read_text()
-    assert f"python -m corwa_crown.scenarios.platoon.benchmark {SHIPPED_SEED} OUT {' '.join(SHIPPED_ARGS)}" in text
+    assert f"python -m corwa_crown.benchmark {SHIPPED_SEED} OUT {' '.join(SHIPPED_ARGS)}" in text
 
 
 def test_shipped_benchmark_regenerates_byte_identically(tmp_path):
     out = tmp_path / "regen"
-    r = subprocess.run([sys.executable, "-m", "corwa_crown.scenarios.platoon.benchmark", str(SHIPPED_SEED), str(out),
+    r = subprocess.run([sys.executable, "-m", "corwa_crown.benchmark", str(SHIPPED_SEED), str(out),
                         *SHIPPED_ARGS, "--no-verify"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     for rel in ("instances.csv",):
@@ -392,7 +392,7 @@ def test_abcrown_configs_use_known_keys(name, device):
 
 def test_exclude_leaves_out_named_conditions_and_says_so(tmp_path):
     cfg = BenchmarkConfig(kinds=["init_level"], agents=[0, 1], verify=False, exclude=["relu_r0:init_level_2"])
-    insts = generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)
+    insts = generate(tmp_path, memory_sources(0, "platoon", flavours=["relu"]), cfg)
     names = {i.condition for i in insts}
     assert names == {"init_level_1"}
     assert not (tmp_path / "onnx" / "relu_r0_init_level_2.onnx").exists()
@@ -433,4 +433,4 @@ def test_standardize_folds_constant_subgraphs(tmp_path):
 def test_exclude_of_unknown_condition_is_an_error(tmp_path):
     cfg = BenchmarkConfig(kinds=["init_level"], agents=[0], verify=False, exclude=["relu_r0:no_such_query"])
     with pytest.raises(ValueError, match="no_such_query"):
-        generate(tmp_path, memory_sources(0, flavours=["relu"]), cfg)
+        generate(tmp_path, memory_sources(0, "platoon", flavours=["relu"]), cfg)

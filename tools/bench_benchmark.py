@@ -32,7 +32,7 @@ def main() -> int:
 
     import torch
 
-    from corwa_crown.scenarios.platoon.benchmark import read_expected_csv
+    from corwa_crown.benchmark import read_expected_csv
     from corwa_crown.spec.vnnlib import read_vnnlib
     from corwa_crown.verify.api import Verifier, VerifyConfig
     from corwa_crown.verify.batch import read_instances

@@ -2,7 +2,7 @@
 
 Writes DIR/onnx/, DIR/vnnlib/, DIR/instances.csv, DIR/README.md and (unless
 --no-verify) DIR/expected.csv with our verifier's verdicts and times; see
-corwa_crown.scenarios.platoon.benchmark.  ``--memory`` uses untrained nets built in memory from
+corwa_crown.benchmark.  ``--memory`` uses untrained nets built in memory from
 the seed instead of a certificate directory (both ReLU and tanh flavours).
 Exit code 0 on success, 2 for unusable input (the message names the file).
 """
@@ -16,7 +16,7 @@ from . import register
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    from ..scenarios.platoon.benchmark import add_generation_args
+    from ..benchmark import add_generation_args
 
     p.add_argument("cert_dir", nargs="?", default=None,
                    help="certificate directory (config.yaml, train.yaml, nets.pt, report.json)")
@@ -24,13 +24,15 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the round-0 nets and test inputs (default 0)")
     p.add_argument("--memory", action="store_true",
                    help="no certificate: untrained ReLU and tanh nets built in memory from --seed")
+    p.add_argument("--memory-system", default="platoon",
+                   help="registered system whose nets --memory builds (default platoon)")
     add_generation_args(p)
 
 
 def _run(args) -> int:
     import torch
 
-    from ..scenarios.platoon.benchmark import certificate_sources, config_from_args, generate, memory_sources
+    from ..benchmark import certificate_sources, config_from_args, generate, memory_sources
     from ..spec.onnx_error import OnnxError
 
     if (args.cert_dir is None) == (not args.memory):
@@ -40,7 +42,7 @@ def _run(args) -> int:
     try:
         cfg = config_from_args(args, args.seed)
         if args.memory:
-            sources = memory_sources(args.seed)
+            sources = memory_sources(args.seed, args.memory_system)
         else:
             d = Path(args.cert_dir)
             if not d.is_dir():

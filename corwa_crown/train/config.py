@@ -66,11 +66,12 @@ class LossConfig:
 
 @dataclass
 class TrainConfig:
-    """CEGIS settings (paper defaults in brackets).
+    """CEGIS settings; the defaults fit a small system (a few agents with 2-4 states)
+    in minutes on 2 cores, the paper's values are in brackets.
 
-    n_samples [30000] uniform samples per condition, val_fraction [0.2];
-    lr [1e-3] decayed by lr_decay per round; epochs [<= 50] per round,
-    max_rounds [<= 100]; cex_variants [20] Gaussian variants per counterexample
+    n_samples 4000 [30000] uniform samples per condition, val_fraction [0.2];
+    lr 3e-3 [1e-3] decayed by lr_decay per round; epochs 25 [<= 50] per round,
+    max_rounds 20 [<= 100]; cex_variants [20] Gaussian variants per counterexample
     with standard deviation cex_sigma * (box width), clipped to the box;
     cooperative=False: diagonal Lambda / Upsilon (the non-cooperative baseline).
     freeze_certified: once all conditions of an agent and of every agent it reads
@@ -79,13 +80,13 @@ class TrainConfig:
     time_budget for the whole loop (s)."""
 
     seed: int = 0
-    n_samples: int = 30000
+    n_samples: int = 4000
     val_fraction: float = 0.2
-    batch_size: int = 32
-    lr: float = 1e-3
+    batch_size: int = 250
+    lr: float = 3e-3
     lr_decay: float = 0.95
-    epochs: int = 50
-    max_rounds: int = 100
+    epochs: int = 25
+    max_rounds: int = 20
     cex_variants: int = 20
     cex_sigma: float = 0.02
     cex_per_query: int = 32          # worst points kept per attacked query per round
@@ -96,8 +97,8 @@ class TrainConfig:
     attack_steps: int = 30
     verify_timeout: float = 30.0
     final_timeout: float = 60.0      # per-query timeout of the last verification pass
-    final_budget: float = 900.0      # total seconds of the last verification pass
-    time_budget: float = 3600.0
+    final_budget: float = 300.0      # total seconds of the last verification pass
+    time_budget: float = 600.0       # defaults sized for a small system (a few agents, 2-4 states)
     cooperative: bool = True
     train_policy: bool = True        # False: pi_i keep their initial weights (the nominal law when pi_net_scale = 0);
                                      # their parameters' requires_grad is switched off and stays off

@@ -15,7 +15,7 @@ README.md (expected.csv holds measured times, so only its verdicts repeat).
 
 Module entry, in the spirit of VNN-COMP's generate_properties.py::
 
-    python -m corwa_crown.scenarios.platoon.benchmark SEED OUT [--cert DIR] [--split K] [--timeout S] [--no-verify]
+    python -m corwa_crown.benchmark SEED OUT [--cert DIR] [--split K] [--timeout S] [--no-verify]
 """
 from __future__ import annotations
 
@@ -32,11 +32,11 @@ from typing import List, Optional, Sequence
 import numpy as np
 import torch
 
-from ...spec.onnx_standard import STANDARD_OPS, check_ops, is_piecewise_linear, standardize_file
-from ...spec.spec import Spec
-from ...spec.splits import centred_hole, grid_split, hole_split, widest_dims_counts
-from ...spec.benchmark_folder import EXPECTED_COLUMNS, read_expected_csv, write_expected_csv  # noqa: F401
-from ...spec.vnnlib import format_vnnlib, read_vnnlib
+from .spec.onnx_standard import STANDARD_OPS, check_ops, is_piecewise_linear, standardize_file
+from .spec.spec import Spec
+from .spec.splits import centred_hole, grid_split, hole_split, widest_dims_counts
+from .spec.benchmark_folder import EXPECTED_COLUMNS, read_expected_csv, write_expected_csv  # noqa: F401
+from .spec.vnnlib import format_vnnlib, read_vnnlib
 
 OPSET = 17
 FLAVOURS = ("relu", "tanh")
@@ -104,17 +104,18 @@ class Instance:
 
 
 # -- sources -----------------------------------------------------------------------------
-def memory_sources(seed: int, flavours: Sequence[str] = FLAVOURS, system_name: str = "platoon") -> List[Source]:
-    """Untrained ("round 0") platoon nets per flavour, seeded from ``seed``.
+def memory_sources(seed: int, system_name: str, flavours: Sequence[str] = FLAVOURS) -> List[Source]:
+    """Untrained ("round 0") nets of the registered system ``system_name`` (default
+    config, the system's own priors) per flavour, seeded from ``seed``.
 
     relu: every hidden activation ReLU, clamp-bounded policy (ReLU-only graph);
     tanh: tanh activations (smooth).  Their conditions partly hold and partly fail,
     which is what makes the verdict mix: nothing is forced, every verdict in
     expected.csv is what the verifier returned."""
-    from ...certificate.conditions import CertificateConfig
-    from ...nets.factory import NetsConfig
-    from .nets import build_platoon_nets
-    from ...systems.registry import make
+    from .certificate.conditions import CertificateConfig
+    from .certify import CertifyConfig, build_certificate_nets
+    from .nets.factory import NetsConfig
+    from .systems.registry import make
 
     out = []
     for k, fl in enumerate(flavours):
@@ -122,7 +123,8 @@ def memory_sources(seed: int, flavours: Sequence[str] = FLAVOURS, system_name: s
             raise ValueError(f"unknown flavour {fl!r}; allowed {list(FLAVOURS)}")
         system = make(system_name)
         torch.manual_seed(int(seed) * 1000 + k)
-        nets = build_platoon_nets(system, NetsConfig(act=fl, pi_bound="clamp"))
+        nets = build_certificate_nets(system, CertifyConfig(system_name=system_name,
+                                                            nets=NetsConfig(act=fl, pi_bound="clamp")))
         out.append(Source(f"{fl}_r0", "round0", system, nets, CertificateConfig(),
                           f"{fl} activations, untrained (round 0) nets, torch seed {int(seed) * 1000 + k}"))
     return out
@@ -132,8 +134,8 @@ def certificate_sources(cert_dir, seed: int) -> List[Source]:
     """The certified nets of a certificate directory plus the untrained round-0
     nets of the same configuration (seeded from ``seed``, with the Lyapunov prior
     if the configuration uses one), as the "early round" source."""
-    from ...certify import build_certificate_nets, load_certificate
-    from ...train.priors import apply_lyapunov_prior
+    from .certify import build_certificate_nets, load_certificate
+    from .train.priors import apply_lyapunov_prior
 
     cert = load_certificate(cert_dir)
     cfg = cert.config
@@ -161,9 +163,9 @@ def export_condition(module: torch.nn.Module, n_in: int, path, boxes: Sequence[t
     Checks: onnx.checker (in standardize_file), op types within STANDARD_OPS, and
     onnxruntime equal to the float32 module within tol * max(1, |y|) on n_check
     points drawn uniformly from ``boxes`` (raises OnnxError otherwise)."""
-    from ...spec.onnx_error import OnnxError
-    from ...spec.onnx_export import export_onnx
-    from ...spec.ort import run_onnx
+    from .spec.onnx_error import OnnxError
+    from .spec.onnx_export import export_onnx
+    from .spec.ort import run_onnx
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,7 +217,7 @@ def _vnnlib_comment(inst: Instance, source: Source) -> str:
 def build_instances(out: Path, sources: Sequence[Source], config: BenchmarkConfig,
                     log=None) -> List[Instance]:
     """Write onnx/ and vnnlib/ for every selected condition of every source."""
-    from ...certificate.conditions import build_conditions
+    from .certificate.conditions import build_conditions
 
     out = Path(out)
     insts: List[Instance] = []
@@ -266,7 +268,7 @@ def verify_instances(root: Path, insts: Sequence[Instance], log=None) -> List[di
     """Run our verifier on every instance from its files (ONNX read back with
     load_onnx, VNN-LIB with read_vnnlib), one torch thread.  Returns one row per
     instance with exactly what the verifier returned."""
-    from ...verify.api import Verifier, VerifyConfig
+    from .verify.api import Verifier, VerifyConfig
 
     ver = Verifier(VerifyConfig(threads=1))
     rows = []
@@ -321,20 +323,25 @@ def config_from_args(a, seed: int) -> BenchmarkConfig:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m corwa_crown.scenarios.platoon.benchmark",
+    p = argparse.ArgumentParser(prog="python -m corwa_crown.benchmark",
                                 description="Generate the corwa VNN-COMP benchmark from a seed.")
     p.add_argument("seed", type=int)
     p.add_argument("out")
     p.add_argument("--cert", action="append", default=None,
                    help="certificate directory (repeatable: one source pair per directory; default: nets built "
                         "in memory)")
+    p.add_argument("--system", default=None,
+                   help="registered system whose untrained nets are built in memory (without --cert)")
     add_generation_args(p)
     a = p.parse_args(argv)
     torch.set_num_threads(1)
+    if not a.cert and not a.system:
+        print("error: give --cert DIR (repeatable) or --system NAME", file=sys.stderr)
+        return 2
     try:
         cfg = config_from_args(a, a.seed)
         sources = ([s for d in a.cert for s in certificate_sources(d, a.seed)] if a.cert
-                   else memory_sources(a.seed))
+                   else memory_sources(a.seed, a.system))
         labels = [s.label for s in sources]
         if len(set(labels)) != len(labels):
             raise ValueError(f"certificate directories give clashing source labels {labels} "
@@ -342,7 +349,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    cmd = "python -m corwa_crown.scenarios.platoon.benchmark " + " ".join(
+    cmd = "python -m corwa_crown.benchmark " + " ".join(
         [str(a.seed), "OUT"] + [t for d in (a.cert or []) for t in ("--cert", _cert_arg(d))] + _flag_text(a))
     try:
         insts = generate(a.out, sources, cfg, command=cmd, log=lambda s: print(s, flush=True))
