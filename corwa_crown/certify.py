@@ -104,7 +104,10 @@ class CertifyConfig:
     def factory(self) -> Callable:
         """The system factory: the entry point if given, else the registered name."""
         if self.system_factory:
-            f = load_entry_point(self.system_factory)
+            try:
+                f = load_entry_point(self.system_factory)
+            except ValueError as e:
+                raise ConfigError(f"system.factory: {e}") from None
             if not callable(f):
                 raise ConfigError(f"system.factory {self.system_factory!r} is not callable")
             return f
@@ -145,9 +148,8 @@ def certify_config_from_mapping(data: dict, where: str = "config", system_factor
     for key, v in (("name", name), ("factory", fac)):
         if v is not None and not isinstance(v, str):
             raise ConfigError(f"{where}: system.{key} must be a string")
-    probe = CertifyConfig(system={}, system_name=name, system_factory=fac)
     try:
-        factory = probe.factory()
+        factory = CertifyConfig(system={}, system_name=name, system_factory=fac).factory()
     except (ConfigError, ValueError, TypeError) as e:
         raise ConfigError(f"{where}: {e}") from None
     cls = config_class(factory)

@@ -34,6 +34,8 @@ forward, so training can differentiate through Λ, Υ, δ).
 """
 from __future__ import annotations
 
+import hashlib
+
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Union
 
@@ -527,15 +529,39 @@ class Condition:
         """n inputs from the boxes (volume-weighted), (n, n_in)."""
         return sample_boxes([Box(lo, hi) for lo, hi in self.boxes], n, generator, dtype)
 
+    def fingerprint_material(self) -> bytes:
+        """Every number the frozen module computes with, for the one query fingerprint
+        (corwa_crown.certificate.query): the name, margins and guard, the system's
+        constants, the nets of this agent and of the certified agents it reads (weights
+        and prior constants), its coupling rows, delta_i and the levels b, c of those
+        agents.  Other agents' nets are left out, so a proof survives their training."""
+        from .query import _plain, module_material
+
+        mod = self.module
+        h = hashlib.sha256()
+        h.update(f"{self.name}|{self.kind}|{mod.guard}|{sorted(vars(mod.margins).items())}|".encode())
+        h.update(str(_plain(mod.system)).encode())
+        deps = [self.agent] + [nb.index for nb in mod.system.neighbours(self.agent) if not nb.exogenous]
+        for j in deps:
+            for k in ("V", "h", "pi"):
+                h.update(module_material(getattr(mod, k)[str(j)]))
+        C = mod.coeffs.get()
+        arr = lambda v: np.asarray(v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
+        i, m = self.agent, int(getattr(mod, "m", 1))
+        comps = lambda js: [j * m + k for j in js for k in range(m)]
+        h.update(arr(C["Lambda"])[comps([i])].tobytes())
+        h.update(arr(C["Upsilon"])[i].tobytes())
+        h.update(arr(C["delta"])[comps([i])].tobytes())
+        for key in ("b", "c"):
+            h.update(arr(C[key])[comps(deps)].tobytes())
+        return h.digest()
+
 
 def condition_spec(cond: Condition) -> "Spec":
     """The VNN-LIB style spec "every output > 0 on every box" (violation: some y_j <= 0)."""
-    from ..spec.spec import Spec
+    from .query import query_spec
 
-    (lo, hi), rest = cond.boxes[0], cond.boxes[1:]
-    spec = Spec.all_nonnegative(lo, hi, n_out=cond.n_out, threshold=0.0, boxes=list(rest))
-    spec.source = cond.name
-    return spec
+    return query_spec(cond)
 
 
 def build_conditions(system: InterconnectedSystem, nets: CertificateNets,

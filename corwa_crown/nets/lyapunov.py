@@ -58,6 +58,9 @@ class LyapunovNet(nn.Module):
             raise ValueError(f"components={components} must be >= 1 and divide quad_rank ({quad_rank}) "
                              f"and features ({features})")
         self.components = m
+        # per-component widths as Python ints: slicing by p.shape[1] // m would export
+        # shape arithmetic (Shape/Gather/Div) into the ONNX graph instead of constants
+        self._gp, self._gr = int(features) // m, int(quad_rank) // m
         if eps <= 0:
             raise ValueError(f"eps must be > 0 for positive definiteness, got {eps}")
         if quad not in ("abs", "square"):
@@ -90,8 +93,7 @@ class LyapunovNet(nn.Module):
         p = self.phi.body(z)
         p = p * p if self.phi_form == "square" else self._abs(p)
         e = self.eps * self._abs(z).sum(dim=1, keepdim=True)
-        m = self.components
-        gp = p.shape[1] // m
+        m, gp = self.components, self._gp
         rest = torch.cat([p[:, k * gp:(k + 1) * gp].sum(dim=1, keepdim=True) for k in range(m)], dim=1) + e
         return self.R(z), rest
 
@@ -108,8 +110,7 @@ class LyapunovNet(nn.Module):
         r = self.R(z)
         r = r * r if self.quad == "square" else self._abs(r)
         e = self.eps * self._abs(z).sum(dim=1, keepdim=True)
-        m = self.components
-        gp, gr = p.shape[1] // m, r.shape[1] // m
+        m, gp, gr = self.components, self._gp, self._gr
         cols = [p[:, k * gp:(k + 1) * gp].sum(dim=1, keepdim=True) + r[:, k * gr:(k + 1) * gr].sum(dim=1, keepdim=True)
                 for k in range(m)]
         return torch.cat(cols, dim=1) + e

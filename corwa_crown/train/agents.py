@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..certificate.conditions import Condition
+from ..certificate.query import query_fingerprint
 
 
 def depends_on(system, i: int) -> List[int]:
@@ -97,29 +98,8 @@ class AgentFreezer:
         self._saved = state["saved"]
 
 
-def condition_fingerprint(cond: Condition, system) -> str:
-    """sha1 over every number the frozen module ``cond`` computes with: the nets of
-    the agents it reads, its coupling rows, delta_i, the levels b, c of those
-    agents, the margins and the guard flag."""
-    mod = cond.module
-    h = hashlib.sha1()
-    h.update(f"{cond.name}|{cond.kind}|{mod.guard}|{sorted(vars(mod.margins).items())}".encode())
-    deps = depends_on(system, cond.agent)
-    for j in deps:
-        for k in ("V", "h", "pi"):
-            for name, t in sorted(getattr(mod, k)[str(j)].state_dict().items()):
-                h.update(name.encode())
-                h.update(t.detach().cpu().double().numpy().tobytes())
-    C = mod.coeffs.get()
-    arr = lambda v: np.asarray(v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v, dtype=np.float64)
-    i, m = cond.agent, int(getattr(mod, "m", 1))
-    comps = lambda js: [j * m + k for j in js for k in range(m)]
-    h.update(arr(C["Lambda"])[comps([i])].tobytes())
-    h.update(arr(C["Upsilon"])[i].tobytes())
-    h.update(arr(C["delta"])[comps([i])].tobytes())
-    for key in ("b", "c"):
-        h.update(arr(C[key])[comps(deps)].tobytes())
-    for lo, hi in cond.boxes:
-        h.update(np.asarray(lo, dtype=np.float64).tobytes())
-        h.update(np.asarray(hi, dtype=np.float64).tobytes())
-    return h.hexdigest()
+def condition_fingerprint(cond: Condition, system=None) -> str:
+    """The one query fingerprint (corwa_crown.certificate.query) of a frozen condition:
+    its material (:meth:`Condition.fingerprint_material`) is every number the module
+    computes with, so a stored proof is reused only for the same function."""
+    return query_fingerprint(cond)

@@ -24,34 +24,27 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 import torch
 
-from ..certificate.conditions import CertificateConfig, Condition, build_conditions, condition_spec
+from ..certificate.conditions import CertificateConfig, Condition, build_conditions
 from ..nets.factory import local_box
 from .agents import AgentFreezer, condition_fingerprint, depends_on
 from .config import TrainConfig
 from .data import ConditionData, CounterexampleBuffer
 from .losses import total_loss
+from ..certificate.query import QueryResult, verify_query
 
 CHECKPOINT_DIR = "checkpoints"
 
 
-@dataclass
-class QueryRecord:
-    """Outcome of one query in one round.  source: 'attack' (falsified by our own
-    sampling / PGD, no verifier call), 'verify', or 'cached' (an earlier proof of
-    the identical function)."""
+# one record for every query of every scenario (corwa_crown.certificate.query); source here:
+# 'attack' (falsified by our own sampling / PGD, no verifier call), 'verify', 'cached'
+# (an earlier proof of the identical function) or 'skipped'
+QueryRecord = QueryResult
 
-    name: str
-    agent: int
-    kind: str
-    verdict: str
-    seconds: float
-    boxes: int
-    certified_fraction: float
-    round: int
-    source: str
-    fingerprint: str
-    n_counterexamples: int = 0
-    message: str = ""
+
+def _record(c, verdict: str, seconds: float, boxes: int, frac: float, rnd: int, source: str, fp: str,
+            ncex: int = 0, message: str = "") -> QueryResult:
+    return QueryResult(c.name, c.kind, verdict, float(seconds), float(frac), int(boxes), c.agent, message, source, fp,
+                       n_counterexamples=int(ncex), round=int(rnd))
 
 
 @dataclass
@@ -270,20 +263,15 @@ class Cegis:
             bad = attack(cond, self.cfg, seed=self.cfg.seed + self.round)
             if bad.shape[0]:
                 self.buffer.add(cond, bad)
-                return QueryRecord(cond.name, cond.agent, cond.kind, "sat", time.monotonic() - t0, 0, 0.0,
-                                   self.round, "attack", fp, int(bad.shape[0]), "falsified by sampling/PGD")
-        from ..verify.api import verify
-
-        res = verify(cond.module, condition_spec(cond), timeout=max(1.0, timeout), config=self.verify_config)
-        ncex = 0
-        if res.counterexamples:
+                return _record(cond, "sat", time.monotonic() - t0, 0, 0.0, self.round, "attack", fp,
+                               int(bad.shape[0]), "falsified by sampling/PGD")
+        rec, res = verify_query(cond, max(1.0, timeout), self.verify_config, fp)
+        rec.round = self.round
+        if res is not None and res.counterexamples:
             xs = torch.as_tensor(np.stack([np.asarray(c.x, dtype=np.float64) for c in res.counterexamples]),
                                  dtype=torch.float32)
             self.buffer.add(cond, xs[: max(1, self.cfg.cex_per_query)])
-            ncex = int(xs.shape[0])
-        rec = QueryRecord(cond.name, cond.agent, cond.kind, res.verdict, float(res.time_s), int(res.boxes),
-                          float(res.certified_fraction), self.round, "verify", fp, ncex, res.message)
-        if res.verdict == "unsat":
+        if rec.verdict == "unsat":
             self.proofs[fp] = rec
         return rec
 
@@ -310,22 +298,20 @@ class Cegis:
                 if bad.shape[0]:
                     self.buffer.add(c, bad)
                     failing_agents.add(c.agent)
-                    out[c.name] = QueryRecord(c.name, c.agent, c.kind, "sat", time.monotonic() - t1, 0, 0.0,
-                                              self.round, "attack", fp, int(bad.shape[0]),
-                                              "falsified by sampling/PGD")
+                    out[c.name] = _record(c, "sat", time.monotonic() - t1, 0, 0.0, self.round, "attack", fp,
+                                          int(bad.shape[0]), "falsified by sampling/PGD")
         label = "final" if not allow_attack else f"round {self.round + (0 if self._in_round_zero else 1)}"
         for c in _bar(order, self.cfg.progress, f"{label} verify"):
             if c.name in out:
                 continue
             fp = condition_fingerprint(c, self.system)
             if fp not in self.proofs and set(depends_on(self.system, c.agent)) & failing_agents:
-                out[c.name] = QueryRecord(c.name, c.agent, c.kind, "deferred", 0.0, 0, 0.0, self.round, "skipped",
-                                          fp, 0, "not verified: a query of this agent or one it reads was falsified")
+                out[c.name] = _record(c, "deferred", 0.0, 0, 0.0, self.round, "skipped", fp, 0,
+                                      "not verified: a query of this agent or one it reads was falsified")
                 continue
             left = timeout if deadline is None else min(timeout, deadline - time.monotonic())
             if left <= 0 and fp not in self.proofs:
-                out[c.name] = QueryRecord(c.name, c.agent, c.kind, "timeout", 0.0, 0, 0.0, self.round, "skipped",
-                                          fp, 0, "time budget exhausted")
+                out[c.name] = _record(c, "timeout", 0.0, 0, 0.0, self.round, "skipped", fp, 0, "time budget exhausted")
                 continue
             out[c.name] = self.verify_condition(c, left, allow_attack and not self.cfg.lazy_verify)
         self.verify_seconds += time.monotonic() - t0

@@ -139,8 +139,8 @@ def modal_design(system, slack: float = 0.05, delta_floor: float = 1e-4) -> dict
     with O_ij = d w_i / d x_j.  Returned (float64): rows {i: (n, n)}, moduli,
     Lambda (q n, q n) with 1 + T lam_kk = mu_k + slack (1 - mu_k) and off-diagonals
     (1 + slack) times the gains above divided by T, delta (q n) = (1 + slack) times
-    the exogenous bound / T, at least delta_floor.  Raises ValueError for complex
-    or non-contracting modes (no modal certificate)."""
+    the exogenous bound / T, at least delta_floor.  Raises ValueError for complex,
+    repeated or non-contracting modes (no modal certificate)."""
     T, q = float(system.dt), system.q
     n = len(system.equilibrium(0))
     rows, mus, Linv = {}, {}, {}
@@ -151,8 +151,15 @@ def modal_design(system, slack: float = 0.05, delta_floor: float = 1e-4) -> dict
             raise ValueError(f"agent {i + 1}: complex closed-loop modes {w}; no real modal certificate")
         if np.any(np.abs(w.real) >= 1.0) or np.any(w.real <= 0):
             raise ValueError(f"agent {i + 1}: modes {w.real} must lie in (0, 1)")
+        gaps = np.abs(w.real[:, None] - w.real[None, :]) + np.eye(len(w))
+        if gaps.min() < 1e-6:
+            raise ValueError(f"agent {i + 1}: repeated closed-loop mode {w.real} (a defective or repeated "
+                             f"eigenvalue has no modal coordinates; change the nominal gains)")
         L = Lr.real.T
         L = L / np.abs(L).sum(axis=1, keepdims=True)
+        if np.linalg.cond(L) > 1e8:
+            raise ValueError(f"agent {i + 1}: the modal rows are nearly dependent (condition number "
+                             f"{np.linalg.cond(L):.2g}); modes {w.real} are too close for modal coordinates")
         rows[i], mus[i], Linv[i] = L, w.real, np.linalg.inv(L)
     Lam = np.zeros((q * n, q * n))
     delta = np.full(q * n, float(delta_floor))

@@ -81,12 +81,8 @@ class BandSource:
 
 
 def _fingerprint(q: BandQuery) -> str:
-    from ...reuse.source import module_fingerprint
-    import hashlib
-    h = hashlib.sha1(module_fingerprint(q.module).encode())
-    for lo, hi in q.boxes:
-        h.update(np.asarray(lo, dtype=np.float64).tobytes() + np.asarray(hi, dtype=np.float64).tobytes())
-    return h.hexdigest()
+    from ...certificate.query import query_fingerprint
+    return query_fingerprint(q)
 
 
 def band_verify_config(threads: int = 1):
@@ -103,38 +99,26 @@ def band_verify_config(threads: int = 1):
 
 def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, threads: int = 1,
                         progress: bool = True, log: Optional[Callable[[str], None]] = None) -> List[dict]:
-    """Verify every query (float64 search, see BabConfig.search_float64); a query
-    whose module and boxes are identical to an earlier one gets that verdict,
-    marked ``reused_from``.  Returns one record per query."""
-    from tqdm import tqdm
+    """Verify every query (float64 search, see BabConfig.search_float64) through the
+    one verify-queries loop (corwa_crown.certificate.query); a query whose module and
+    boxes are identical to an earlier one gets that verdict, marked ``reused_from``.
+    Returns one report record per query."""
+    from ...certificate.query import verify_queries
 
-    from ...verify.api import verify
-
-    cfg = band_verify_config(threads)
-    done: Dict[str, dict] = {}
+    results = verify_queries(queries, timeout, config=band_verify_config(threads), progress=progress,
+                             desc="band queries", log=log)
     out = []
-    for q in tqdm(queries, desc="band queries", disable=not progress):
-        fp = _fingerprint(q)
+    for q, r in zip(queries, results):
         rec = {"name": q.name, "kind": q.kind, "follower": q.follower, "role": q.role, "inputs": list(q.labels),
-               "n_boxes": len(q.boxes), "fingerprint": fp}
-        if fp in done:
-            prev = done[fp]
-            rec.update(verdict=prev["verdict"], time_s=0.0, bab_boxes=0, min_lower_bound=prev["min_lower_bound"],
-                       reused_from=prev["name"])
-            if "counterexample" in prev:  # the same module and boxes: the same violation
-                rec["counterexample"] = {k: prev["counterexample"][k] for k in ("x", "y")}
+               "n_boxes": len(q.boxes), "fingerprint": r.fingerprint or _fingerprint(q), "verdict": r.verdict,
+               "time_s": round(r.seconds, 3), "bab_boxes": r.boxes, "min_lower_bound": r.min_lower_bound}
+        if r.reused_from:
+            rec["reused_from"] = r.reused_from
         else:
-            r = verify(q.module, q.spec(), timeout=timeout, config=cfg)
-            rec.update(verdict=r.verdict, time_s=round(r.time_s, 3), bab_boxes=r.boxes,
-                       min_lower_bound=r.min_lower_bound, message=r.message)
-            if r.counterexample is not None:
-                rec["counterexample"] = {"x": np.asarray(r.counterexample.x).tolist(),
-                                         "y": np.asarray(r.counterexample.y).tolist()}
-            done[fp] = rec
+            rec["message"] = r.message
+        if r.counterexample is not None:  # the same module and boxes: the same violation
+            rec["counterexample"] = {"x": r.counterexample["x"], "y": r.counterexample["y"]}
         out.append(rec)
-        if log:
-            log(f"{q.name}: {rec['verdict']} ({rec['time_s']:.1f} s" +
-                (f", same as {rec['reused_from']})" if "reused_from" in rec else ")"))
     return out
 
 

@@ -266,11 +266,17 @@ class BandQuery:
     def n_in(self) -> int:
         return int(self.boxes[0][0].shape[0])
 
+    @property
+    def agent(self) -> int:
+        return self.follower - 1
+
+    @property
+    def tags(self) -> dict:
+        return {"follower": self.follower, "role": self.role}
+
     def spec(self):
-        from ...spec.spec import Spec
-        (lo, hi), rest = self.boxes[0], self.boxes[1:]
-        n_out = int(self.module(torch.as_tensor(lo, dtype=torch.float64).reshape(1, -1)).shape[1])
-        return Spec.all_nonnegative(lo, hi, n_out=n_out, threshold=0.0, boxes=list(rest))
+        from ...certificate.query import query_spec
+        return query_spec(self)
 
 
 def state_box(k: BandConstants, level_a: float, level_g: float) -> List[Tuple[float, float]]:

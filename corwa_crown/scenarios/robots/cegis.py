@@ -31,6 +31,7 @@ from ...nets.mlp import MLP
 from .policy import robot_features
 from .system import RobotTeamSystem
 from .nominal import apf_velocity, visited_states
+from ...certificate.query import QueryResult
 from ...verify.api import VerifyConfig, verify
 from ...verify.attack import pgd_minimize
 from ...verify.bab import BabConfig
@@ -77,18 +78,6 @@ class RobotCegisConfig:
     train_V: bool = False
     barrier_timeout_s: Optional[float] = None
     cert: RobotCertConfig = field(default_factory=RobotCertConfig)
-
-
-@dataclass
-class QueryResult:
-    name: str
-    kind: str
-    k: Optional[int]
-    verdict: str
-    seconds: float
-    certified_fraction: float
-    message: str = ""
-    counterexample: Optional[List[float]] = None
 
 
 @dataclass
@@ -143,57 +132,10 @@ def imitation_data(system: RobotTeamSystem, cfg: RobotCegisConfig):
 
 
 def query_fingerprint(q: RobotQuery) -> str:
-    """A digest of everything q's output depends on: module class and flags, constants,
-    the system config, input boxes and the module's parameters and buffers (the policy
-    encoder's weights are left out only for modules that never evaluate it).  Two queries
-    with the same digest are the same function on the same boxes, so one verdict serves both."""
-    import hashlib
-    m = q.module
-    skip_enc = bool(getattr(m, "policy_free", False) or getattr(m, "reduced", False))
-    skip_h = bool(getattr(m, "reduced", False)) or q.kind in ("lyap_level", "lyap_goal", "lyap_reach_level")
-    hsh = hashlib.sha256()
-    reduced = bool(getattr(m, "reduced", False))
-    flags = {k: getattr(m, k, None) for k in ("agnostic", "leader", "reduced", "use_enc", "use_agent", "blind",
-                                              "h_max", "level", "k", "K", "T")}
-    if not reduced:
-        flags["p_ref"] = getattr(m, "p_ref", None)
-    # every constant of the config, also for reduced queries: a hand-picked subset would
-    # let two queries that differ in a constant the subset forgot share one verdict
-    consts = repr(m.cfg)
-    hsh.update(repr((type(m).__name__, q.kind, q.k, flags, consts,
-                     repr(m.core.push.geom.squares), repr(m.core.push.geom.X), repr(m.core.push.geom.X_in))).encode())
-    for lo, hi in q.boxes:
-        hsh.update(np.asarray(lo, np.float64).tobytes())
-        hsh.update(np.asarray(hi, np.float64).tobytes())
-    dead = _dead_prefixes(m)
-    for name, t in sorted(m.state_dict().items()):
-        if (skip_enc and name.startswith("core.enc.")) or (skip_h and name.startswith("h.")):
-            continue
-        if any(name.startswith(d) for d in dead):
-            continue
-        hsh.update(name.encode())
-        t = t.detach().cpu().contiguous()
-        if t.is_floating_point():
-            t = t + 0.0   # -0.0 -> +0.0: equal values, equal bytes (a zeroed layer keeps its signs)
-        hsh.update(t.numpy().tobytes())
-    return hsh.hexdigest()
-
-
-def _dead_prefixes(m: nn.Module) -> List[str]:
-    """State-dict prefixes of the layers *before* the last Linear of every MLP whose last
-    Linear weight is exactly zero: that MLP is the constant last bias whatever those layers
-    hold (untrained V phi / h residual nets), so two such queries are the same function."""
-    out = []
-    for name, mod in m.named_modules():
-        if isinstance(mod, MLP):
-            lins = [i for i, layer in enumerate(mod.body) if isinstance(layer, nn.Linear)]
-            last = mod.body[lins[-1]]
-            finite = all(bool(torch.isfinite(p).all()) for layer in list(mod.body)[:lins[-1]]
-                         for p in layer.parameters())   # 0 * inf is not 0
-            if finite and bool(torch.all(last.weight == 0)):
-                pre = f"{name}." if name else ""
-                out += [f"{pre}body.{i}." for i in range(lins[-1])] + [f"{pre}norm."]
-    return out
+    """The one query fingerprint (corwa_crown.certificate.query) of a robot query, whose
+    material is :meth:`RobotQuery.fingerprint_material`."""
+    from ...certificate.query import query_fingerprint as fingerprint
+    return fingerprint(q)
 
 
 def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
@@ -221,41 +163,18 @@ def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
 def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples: int = 1 << 13,
                    deadline: Optional[float] = None, cache: Optional[dict] = None,
                    barrier_timeout: Optional[float] = None) -> List[QueryResult]:
-    """Verify each query (verdict, seconds, certified fraction); past ``deadline``
-    (time.monotonic()) the remaining queries are reported 'timeout' without a run.
+    """Verify each query through the one verify-queries loop (corwa_crown.certificate.query);
+    past ``deadline`` (time.monotonic()) the remaining queries are reported 'timeout'
+    without a run.  cache: {fingerprint: (result, timeout used)} (see verify_queries)."""
+    from ...certificate.query import verify_queries as run
 
-    cache: {fingerprint: (result, timeout used)}; a query whose :func:`query_fingerprint` is
-    in it gets that result (message says so, seconds are those of the run that produced it)
-    if it was unsat / sat, or a timeout / unknown under at least the timeout it would get now."""
     # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
     vcfgs = {m: VerifyConfig(bab=BabConfig(method=m, batch_size=2048, attack_every=8, attack_samples=2048),
                              probe_samples=int(probe_samples)) for m in ("crown", "crown+ibp")}
-    out = []
-    for q in queries:
-        key = query_fingerprint(q) if cache is not None else None
-        tq = barrier_timeout if (barrier_timeout is not None and q.kind == "barrier") else timeout
-        if key is not None and key in cache:
-            r0, t0 = cache[key]
-            if r0.verdict in ("unsat", "sat") or t0 >= tq:
-                out.append(dataclasses.replace(r0, name=q.name, message=(r0.message + "; " if r0.message else "")
-                                               + "reused: identical query verified earlier"))
-                continue
-        if deadline is not None and time.monotonic() >= deadline:
-            out.append(QueryResult(q.name, q.kind, q.k, "timeout", 0.0, 0.0, "budget spent before this query"))
-            continue
-        t = min(tq, max(0.5, deadline - time.monotonic())) if deadline is not None else tq
-        try:
-            r = verify(q.module, q.spec(), timeout=t,
-                       config=vcfgs["crown" if q.kind in ("lyap_leader", "lyap_follower", "lyap_reach") else "crown+ibp"])
-            cex = r.counterexample.x.tolist() if r.counterexample is not None else None
-            res = QueryResult(q.name, q.kind, q.k, r.verdict, float(r.time_s), float(r.certified_fraction),
-                              r.message, cex)
-        except Exception as exc:  # an adapter failure is reported, never turned into a verdict
-            res = QueryResult(q.name, q.kind, q.k, "error", 0.0, 0.0, f"{type(exc).__name__}: {exc}")
-        out.append(res)
-        if key is not None and res.verdict != "error":
-            cache[key] = (res, t)
-    return out
+    lyap = ("lyap_leader", "lyap_follower", "lyap_reach")
+    return run(queries, timeout, cache=cache, deadline=deadline,
+               timeout_for=lambda q: barrier_timeout if (barrier_timeout is not None and q.kind == "barrier") else timeout,
+               config_for=lambda q: vcfgs["crown" if q.kind in lyap else "crown+ibp"])
 
 
 def _depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
@@ -339,15 +258,15 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
         n_cex = 0
         for q, r in zip(queries, results):
             if r.counterexample is not None:
-                buffer[q.name] = torch.cat([buffer[q.name], torch.tensor([r.counterexample], dtype=torch.float32)])
+                buffer[q.name] = torch.cat([buffer[q.name], torch.tensor([r.counterexample["x"]], dtype=torch.float32)])
                 n_cex += 1
         history.append({"round": rnd, "loss": loss_v, "n_unsat": sum(r.verdict == "unsat" for r in results),
                         "n_cex": n_cex, "seconds": time.monotonic() - t_start})
         if all(r.verdict == "unsat" for r in results):
             break
     if cfg.verify and not results:
-        results = [QueryResult(q.name, q.kind, q.k, "timeout", 0.0, 0.0, "budget spent before verification")
-                   for q in queries]
+        results = [QueryResult(q.name, q.kind, "timeout", source="skipped", tags=dict(q.tags),
+                               message="budget spent before verification") for q in queries]
     return RobotCegisResult(encoder=cfg.encoder, seed=cfg.seed, blind=cfg.blind, mu_c=cfg.cert.mu_c,
                             queries=results, rounds=rounds, train_seconds=train_s, verify_seconds=verify_s,
                             imitation_mse=mse, history=history, cert=cert)

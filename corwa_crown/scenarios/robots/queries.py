@@ -356,12 +356,53 @@ class RobotQuery:
         from ...certificate.domains import sample_boxes
         return sample_boxes([Box(lo, hi) for lo, hi in self.boxes], n, generator, torch.float32)
 
+    n_out = 1
+
+    @property
+    def tags(self) -> dict:
+        return {"k": self.k}
+
     def spec(self):
-        from ...spec.spec import Spec
-        (lo, hi), rest = self.boxes[0], self.boxes[1:]
-        s = Spec.all_nonnegative(lo, hi, n_out=1, threshold=0.0, boxes=list(rest))
-        s.source = self.name
-        return s
+        from ...certificate.query import query_spec
+        return query_spec(self)
+
+    def fingerprint_material(self) -> bytes:
+        """What the query's output depends on, for the one query fingerprint
+        (corwa_crown.certificate.query): module class and flags, every constant of the
+        certificate config, the obstacle geometry, the neighbour count and the module's
+        parameters and buffers (the encoder's weights left out only for modules that never
+        evaluate it, the h net's for reduced and level queries, and the dead layers of
+        zeroed MLPs).  It names no team size, so the queries of a larger team with the
+        same constants and nets are, by fingerprint, the smaller team's."""
+        import hashlib
+
+        from ...certificate.query import dead_prefixes
+
+        m = self.module
+        reduced = bool(getattr(m, "reduced", False))
+        skip_enc = bool(getattr(m, "policy_free", False) or reduced)
+        skip_h = reduced or self.kind in ("lyap_level", "lyap_goal", "lyap_reach_level")
+        hsh = hashlib.sha256()
+        flags = {k: getattr(m, k, None) for k in ("agnostic", "leader", "reduced", "use_enc", "use_agent", "blind",
+                                                  "h_max", "level", "k", "K", "T")}
+        if not reduced:
+            flags["p_ref"] = getattr(m, "p_ref", None)
+        # every constant of the config, also for reduced queries: a hand-picked subset would
+        # let two queries that differ in a constant the subset forgot share one verdict
+        hsh.update(repr((type(m).__name__, self.kind, self.k, flags, repr(m.cfg), repr(m.core.push.geom.squares),
+                         repr(m.core.push.geom.X), repr(m.core.push.geom.X_in))).encode())
+        dead = dead_prefixes(m)
+        for name, t in sorted(m.state_dict().items()):
+            if (skip_enc and name.startswith("core.enc.")) or (skip_h and name.startswith("h.")):
+                continue
+            if any(name.startswith(d) for d in dead):
+                continue
+            hsh.update(name.encode())
+            t = t.detach().cpu().contiguous()
+            if t.is_floating_point():
+                t = t + 0.0   # -0.0 -> +0.0: equal values, equal bytes (a zeroed layer keeps its signs)
+            hsh.update(t.numpy().tobytes())
+        return hsh.digest()
 
 
 def _cat_boxes(parts: Sequence[Tuple[Sequence[float], Sequence[float]]]) -> Tuple[np.ndarray, np.ndarray]:

@@ -31,6 +31,9 @@ nets:
 prior:
   lyapunov: true
   kind: modal         # V, Lambda and delta designed from the linearised closed loop
+  modal_slack: 0.02
+  modal_delta_floor: 0.01
+  phi_scale: 0.0      # V is the modal design alone (its learned part starts at zero)
 certificate:
   beta: 6.0
   levels: init
@@ -42,10 +45,10 @@ train:
   seed: 0
   verify_first: true  # the designed certificate is verified before any training
   max_rounds: 3
-  verify_timeout: 30.0
-  final_timeout: 30.0
-  final_budget: 120.0
-  time_budget: 120.0
+  verify_timeout: 120.0
+  final_timeout: 120.0
+  final_budget: 900.0
+  time_budget: 900.0
   train_policy: false
   progress: false
 export:

@@ -253,7 +253,7 @@ def test_leader_reach_queries_prove_and_refute_and_hold_in_simulation(system):
     rf = verify_queries([qf], timeout=60.0, cache={})[0]
     assert rf.verdict == "sat"
     with torch.no_grad():
-        assert float(qf.module(torch.tensor([rf.counterexample])).min()) <= 0.0
+        assert float(qf.module(torch.tensor([rf.counterexample["x"]])).min()) <= 0.0
     # closed loop of the reduced leader step with the worst-case-sized random drift: from
     # V <= reach_level, V never increases while V > b and reaches b within the proven step count
     g = torch.Generator().manual_seed(6)

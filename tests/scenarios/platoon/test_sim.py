@@ -281,7 +281,7 @@ def test_shipped_trained_controller_1000_runs_safe_and_settle_under_configured_l
     consistent with the refuted Lyapunov queries of that certificate."""
     from pathlib import Path
     from corwa_crown.certify import load_certificate
-    d = Path(__file__).resolve().parents[1] / "vnnlib" / "corwa_platoon" / "certificates" / "tanh"
+    d = Path(__file__).resolve().parents[3] / "vnnlib" / "corwa_platoon" / "certificates" / "tanh"
     cert = load_certificate(d)
     mc = monte_carlo_check(cert.system, nets_controller(cert.system, cert.nets), n_runs=1000, n_steps=2000, seed=0)
     assert mc["unsafe_runs"] == 0 and mc["min_spacing_m"] > cert.system.cfg.s_min

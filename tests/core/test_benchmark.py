@@ -22,7 +22,7 @@ from corwa_crown.spec.onnx_standard import (RELU_OPS, STANDARD_OPS, is_piecewise
 from corwa_crown.spec.ort import run_onnx
 from corwa_crown.spec.splits import centred_hole, grid_split, hole_split, widest_dims_counts
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "vnnlib" / "corwa_platoon"
 SHIPPED_SEED = 0  # the README's command line; test_shipped_readme_states_seed checks it
 # the shipped folder is built from the two trained certificates it carries (tanh and ReLU nets)

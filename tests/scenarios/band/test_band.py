@@ -21,7 +21,7 @@ from corwa_crown.spec.spec import Spec
 from corwa_crown.verify.api import VerifyConfig, verify
 from corwa_crown.verify.bab import BabConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 CONFIG = ROOT / "configs" / "platoon_band.yaml"
 
 

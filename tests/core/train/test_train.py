@@ -206,7 +206,8 @@ def test_train_config_validation():
         TrainConfig(val_fraction=1.0)
     with pytest.raises(ValueError):
         LossConfig(margins={"nope": 0.1})
-    assert TrainConfig().n_samples == 30000 and TrainConfig().cex_variants == 20
+    # defaults sized for a small system (the paper used 30000 samples); 20 Gaussian variants per counterexample
+    assert TrainConfig().n_samples == 4000 and TrainConfig().cex_variants == 20 and TrainConfig().time_budget <= 600
 
 
 def test_square_lyapunov_option_and_eigen_prior():

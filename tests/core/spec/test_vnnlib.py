@@ -26,7 +26,7 @@ def _acas_dir() -> Path:
     """The ACAS Xu vnnlib folder of the shared material (beside the repo, or inside it)."""
     here = Path(__file__).resolve()
     roots = [Path(os.environ["CORWA_SHARED"])] if os.environ.get("CORWA_SHARED") else []
-    roots += [here.parents[2] / "shared", here.parents[1] / "shared"]
+    roots += [here.parents[4] / "shared", here.parents[3] / "shared"]
     for root in roots:
         d = root / "benchmarks" / "acasxu" / "vnnlib"
         if d.is_dir():

@@ -236,7 +236,7 @@ def test_levels_and_steps_to_goal():
 
 def test_config_file_builds_conditions(tmp_path):
     import pathlib
-    root = pathlib.Path(__file__).resolve().parents[1]
+    root = pathlib.Path(__file__).resolve().parents[3]
     setup = load_platoon_setup(root / "configs" / "platoon.yaml")
     assert setup.certificate.beta == 4.0 and setup.certificate.margins.eps0 == 0.01
     assert setup.nets.hidden == [16, 16]

@@ -185,7 +185,7 @@ def test_unsat_verdicts_survive_dense_sampling(system):
             assert _dense_ok(q) > 0.0, q.name
         if r.verdict == "sat":
             with torch.no_grad():
-                assert float(q.module(torch.tensor([r.counterexample], dtype=torch.float32)).min()) <= 1e-6
+                assert float(q.module(torch.tensor([r.counterexample["x"]], dtype=torch.float32)).min()) <= 1e-6
     assert n_unsat >= 2   # barrier_unsafe / barrier_safe hold for the fixed h prior
     lyap = [r for q, r in zip(qs, res) if q.kind in ("lyap_leader", "lyap_follower")]
     assert lyap and all(r.verdict == "unsat" for r in lyap), [(r.name, r.verdict) for r in lyap]
@@ -262,7 +262,7 @@ def test_sixteen_robot_team_queries_are_the_four_robot_queries(system):
     s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
     q4 = build_queries(c4, agnostic_barrier=True)
     # a stand-in cache: these verdicts are not computed here; only the plumbing is tested
-    cache = {query_fingerprint(q): (QueryResult(q.name, q.kind, q.k, "unsat" if i % 2 else "timeout", 1.0, 1.0), 1e9)
+    cache = {query_fingerprint(q): (QueryResult(q.name, q.kind, "unsat" if i % 2 else "timeout", 1.0, 1.0, tags={"k": q.k}), 1e9)
              for i, q in enumerate(q4)}
     cfg = RobotCegisConfig(seed=2)
     out = certify_team(s16, c4, cfg, cache)

@@ -18,7 +18,7 @@ from corwa_crown.scenarios.robots.system import (RobotTeamConfig, RobotTeamSyste
                                                  load_robots_config, wheel_matrix, wheels_from_body)
 from corwa_crown.scenarios.robots.nominal import apf_local, wheel_speeds
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 torch.set_num_threads(1)
 
 

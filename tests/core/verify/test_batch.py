@@ -18,7 +18,7 @@ from corwa_crown import Spec, export_onnx, write_vnnlib
 from corwa_crown.spec.ort import run_onnx
 from corwa_crown.verify.batch import InstancesError, load_done, read_instances
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def _corwa(*args, timeout=300):

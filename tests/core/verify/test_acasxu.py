@@ -14,7 +14,7 @@ from corwa_crown.spec.ort import run_onnx
 from corwa_crown.spec.vnnlib import read_vnnlib
 from corwa_crown.verify.batch import run_batch
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 CANDIDATES = [Path(os.environ["CORWA_SHARED"]) / "benchmarks" / "acasxu"] if os.environ.get("CORWA_SHARED") else []
 CANDIDATES += [REPO.parent / "shared" / "benchmarks" / "acasxu", REPO / "shared" / "benchmarks" / "acasxu"]
 ROOT = next((c for c in CANDIDATES if (c / "expected.csv").is_file()), None)

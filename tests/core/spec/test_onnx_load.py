@@ -23,7 +23,7 @@ from corwa_crown.spec.ort import run_onnx
 
 from _onnx_graphs import RNG, arr, assert_agrees, crown_sound, ints, node, save_model
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 _CANDIDATES = [REPO.parent / "shared", REPO / "shared"]
 SHARED = next((p for p in _CANDIDATES if (p / "benchmarks" / "acasxu" / "onnx").is_dir()), None)
 ACAS = sorted((SHARED / "benchmarks" / "acasxu" / "onnx").glob("*.onnx")) if SHARED else []

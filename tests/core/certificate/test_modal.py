@@ -26,7 +26,7 @@ from corwa_crown.systems import make
 from corwa_crown.train.priors import apply_modal_prior, modal_design
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _designed(cfg=None):

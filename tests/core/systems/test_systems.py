@@ -15,7 +15,7 @@ from corwa_crown.scenarios.platoon.leader import (LeaderConfig, RandomAccelerati
 from corwa_crown.scenarios.platoon.system import PlatoonConfig, PlatoonSystem
 from corwa_crown.scenarios.platoon.leader import DEFAULT_TRACE, make_leader
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 torch.set_num_threads(1)
 
 
