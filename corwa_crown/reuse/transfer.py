@@ -27,6 +27,7 @@ from typing import Dict, List, Optional
 import numpy as np
 import torch
 
+from ..report import write_report
 from ..systems.base import InterconnectedSystem
 from .assemble import Assembled, assemble, edge_arrays
 from .checks import check_goal_level, check_hurwitz, check_levels, check_metzler, check_order_preserving
@@ -67,22 +68,10 @@ class ReuseReport:
         """Write report.json (and mapping.npy, the source agent of each target
         agent, 0-based) into ``out_dir``; returns the report path."""
         d = Path(out_dir)
-        d.mkdir(parents=True, exist_ok=True)
-        p = d / "report.json"
-        p.write_text(json.dumps(self.to_dict(), indent=2, default=_json_default))
+        p = write_report(d, self.to_dict())
         if self.phi is not None:
             np.save(d / "mapping.npy", self.phi)
         return p
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def chain_target(source: SourceCertificate, n_agents: int) -> InterconnectedSystem:

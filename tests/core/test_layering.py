@@ -10,7 +10,7 @@ from typing import Iterator, List, Tuple
 PKG_ROOT = Path(__file__).resolve().parents[2] / "corwa_crown"
 
 # bottom first; a module may import from its own layer and the layers before it
-LAYERS = ["spec", "verify", "systems", "nets", "certificate", "train", "reuse", "sim", "report", "certify",
+LAYERS = ["report", "spec", "verify", "systems", "nets", "certificate", "train", "reuse", "sim", "certify",
           "benchmark_readme", "benchmark"]
 ABOVE_CORE = ["scenarios", "commands", "cli"]
 
