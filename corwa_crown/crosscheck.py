@@ -158,7 +158,7 @@ def crosscheck(root, timeout: float = 60.0, log: Optional[Callable[[str], None]]
 
     import_marabou()
     root = Path(root)
-    insts = read_instances(root / "instances.csv")
+    insts = read_instances(root / "instances.csv", malformed="raise")
     exp_path = root / "expected.csv"
     if not exp_path.is_file():
         raise FileNotFoundError(f"{exp_path}: no expected verdicts to compare with")

@@ -39,7 +39,7 @@ def main() -> int:
 
     torch.set_num_threads(a.threads)
     root = Path(a.dir)
-    insts = read_instances(root / "instances.csv")
+    insts = read_instances(root / "instances.csv", malformed="raise")
     exp_path = root / "expected.csv"
     expected = read_expected_csv(exp_path) if exp_path.is_file() else {}
     ver = Verifier(VerifyConfig(threads=a.threads))

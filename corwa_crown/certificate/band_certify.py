@@ -179,9 +179,11 @@ def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Optional[Path
             path = out / "queries" / f"{q.name}.onnx" if out is not None else Path(tmp) / f"{q.name}.onnx"
             if not path.is_file():
                 export_onnx(q.module, q.n_in, path, dtype=torch.float64, tol=1e-12)
-            y = run_onnx(str(path), np.asarray(cex["x"], dtype=np.float64).reshape(1, -1))
+            x = np.asarray(cex["x"], dtype=np.float64).reshape(1, -1)
+            y = run_onnx(str(path), x)
             cex["onnxruntime_y"] = y[0].tolist()
-            cex["confirmed_by_onnxruntime"] = bool(y.min() <= 0.0)
+            # the query's own reading decides (outputs >= 0: an output of exactly 0 holds)
+            cex["confirmed_by_onnxruntime"] = bool(q.spec().is_violation(x, y)[0])
             if r["verdict"] == "sat" and not cex["confirmed_by_onnxruntime"]:
                 r["verdict"] = "unknown"
                 r["message"] = "counterexample not reproduced by onnxruntime"

@@ -240,7 +240,8 @@ def build_instances(out: Path, sources: Sequence[Source], config: BenchmarkConfi
                 inst = Instance(stem, onnx_rel, f"vnnlib/{stem}.vnnlib", float(config.timeout), src.label,
                                 src.stage, flavour, cond.name, cond.kind, cond.agent + 1,
                                 list(cond.input_names), cond.n_out, np.asarray(lo), np.asarray(hi))
-                spec = Spec.all_nonnegative(lo, hi, n_out=cond.n_out, threshold=0.0)
+                # the file states the strict reading (Y_j > 0), as its comment says
+                spec = Spec.all_greater_than(lo, hi, n_out=cond.n_out, threshold=0.0)
                 (out / "vnnlib").mkdir(parents=True, exist_ok=True)
                 with open(out / inst.vnnlib, "w", encoding="utf-8", newline="\n") as fh:
                     fh.write(format_vnnlib(spec, _vnnlib_comment(inst, src)))

@@ -6,9 +6,23 @@ an output satisfying any of that case's terms.
 
     violation  <=>  OR_cases ( x in [lower, upper]  AND  OR_terms ( A y <= b ) )
 
-where ``A y <= b`` is a conjunction of linear rows over the network output y.
-An input disjunction (several boxes) and an output DNF become the product of
-boxes and terms, which is how VNN-COMP files with ``(or (and X...) ...)`` read.
+where ``A y <= b`` is a conjunction of linear rows over the network output y
+(``A y < b`` for a term marked ``strict``).  An input disjunction (several boxes)
+and an output DNF become the product of boxes and terms, which is how VNN-COMP
+files with ``(or (and X...) ...)`` read.
+
+Two readings of "the outputs are at least t" exist and both are offered:
+
+* non-strict, ``Spec.all_at_least`` (also ``Spec.all_nonnegative``): every
+  Y_j >= t; the violation is Y_j < t (strict terms), so an output exactly at t is
+  no counterexample.  This is the reading of the certificate conditions
+  ("outputs must be >= 0").
+* strict, ``Spec.all_greater_than``: every Y_j > t; the violation is Y_j <= t,
+  which is what a VNN-LIB file with ``(<= Y_j t)`` states.
+
+Either way ``unsat`` rests on a float64 lower bound above a small positive
+margin (``BabConfig.float64_margin``), which proves the strict reading and so
+both; the readings differ in which points count as counterexamples.
 """
 from __future__ import annotations
 
@@ -24,13 +38,15 @@ class SpecError(ValueError):
 
 @dataclass
 class Term:
-    """One conjunction of linear output rows: violated-when ``A @ y <= b`` (all rows).
+    """One conjunction of linear output rows: violated-when ``A @ y <= b`` (all rows),
+    or ``A @ y < b`` (all rows) when ``strict``.
 
     A: (m, n_out) float64, b: (m,) float64.
     """
 
     A: np.ndarray
     b: np.ndarray
+    strict: bool = False
 
     def __post_init__(self) -> None:
         self.A = np.atleast_2d(np.asarray(self.A, dtype=np.float64))
@@ -46,6 +62,12 @@ class Term:
         The term is violated at a point iff every margin is <= 0.
         """
         return np.asarray(y, dtype=np.float64) @ self.A.T - self.b
+
+    def violates(self, y: np.ndarray) -> np.ndarray:
+        """Boolean (N,) mask: outputs y (N, n_out) at which every row is violated
+        (margin < 0 for a strict term, <= 0 otherwise)."""
+        m = self.margins(y)
+        return np.all(m < 0.0 if self.strict else m <= 0.0, axis=1)
 
 
 @dataclass
@@ -79,7 +101,7 @@ class Case:
         """Boolean (N,) mask: which outputs y (N, n_out) satisfy some term (i.e. violate)."""
         out = np.zeros(np.asarray(y).shape[0], dtype=bool)
         for t in self.terms:
-            out |= np.all(t.margins(y) <= 0.0, axis=1)
+            out |= t.violates(y)
         return out
 
     def contains(self, x: np.ndarray, tol: float = 0.0) -> np.ndarray:
@@ -110,24 +132,51 @@ class Spec:
 
     # -- constructors -------------------------------------------------------
     @classmethod
-    def all_nonnegative(cls, lower: Sequence[float] | np.ndarray, upper: Sequence[float] | np.ndarray,
-                        n_out: int = 1, threshold: float = 0.0,
-                        boxes: Optional[Sequence[tuple]] = None) -> "Spec":
-        """"Every output is > threshold on the box(es)".
-
-        The violation is ``OR_j Y_j <= threshold``.  Certifying it proves the strict
-        inequality y_j > threshold everywhere on the boxes.  ``boxes`` is an optional
-        list of extra (lower, upper) pairs forming an input disjunction with the first.
-        """
+    def _all_outputs(cls, lower, upper, n_out: int, threshold: float, boxes, strict_violation: bool) -> "Spec":
         n_out = int(n_out)
         terms = []
         for j in range(n_out):
             a = np.zeros((1, n_out))
             a[0, j] = 1.0
-            terms.append(Term(a, np.array([threshold], dtype=np.float64)))
+            terms.append(Term(a, np.array([threshold], dtype=np.float64), strict=strict_violation))
         pairs = [(lower, upper)] + list(boxes or [])
         cases = [Case(lo, hi, list(terms)) for lo, hi in pairs]
         return cls(n_in=cases[0].lower.shape[0], n_out=n_out, cases=cases)
+
+    @classmethod
+    def all_at_least(cls, lower: Sequence[float] | np.ndarray, upper: Sequence[float] | np.ndarray,
+                     n_out: int = 1, threshold: float = 0.0,
+                     boxes: Optional[Sequence[tuple]] = None) -> "Spec":
+        """Non-strict reading: "every output Y_j >= threshold on the box(es)".
+
+        The violation is ``OR_j Y_j < threshold``: an output equal to the threshold
+        is not a counterexample.  ``boxes`` is an optional list of extra (lower,
+        upper) pairs forming an input disjunction with the first.
+        """
+        return cls._all_outputs(lower, upper, n_out, threshold, boxes, strict_violation=True)
+
+    @classmethod
+    def all_greater_than(cls, lower: Sequence[float] | np.ndarray, upper: Sequence[float] | np.ndarray,
+                         n_out: int = 1, threshold: float = 0.0,
+                         boxes: Optional[Sequence[tuple]] = None) -> "Spec":
+        """Strict reading: "every output Y_j > threshold on the box(es)".
+
+        The violation is ``OR_j Y_j <= threshold`` (what VNN-LIB's ``(<= Y_j t)``
+        states): an output equal to the threshold is a counterexample.
+        """
+        return cls._all_outputs(lower, upper, n_out, threshold, boxes, strict_violation=False)
+
+    @classmethod
+    def all_nonnegative(cls, lower: Sequence[float] | np.ndarray, upper: Sequence[float] | np.ndarray,
+                        n_out: int = 1, threshold: float = 0.0,
+                        boxes: Optional[Sequence[tuple]] = None) -> "Spec":
+        """"Every output is >= threshold (default 0)": the same as :meth:`all_at_least`.
+
+        This is the README's reading of a certificate condition.  Until issue 19 this
+        constructor meant the strict y > threshold; that reading is now
+        :meth:`all_greater_than`.
+        """
+        return cls.all_at_least(lower, upper, n_out=n_out, threshold=threshold, boxes=boxes)
 
     # -- evaluation helpers ----------------------------------------------------
     def is_violation(self, x: np.ndarray, y: np.ndarray, tol: float = 0.0) -> np.ndarray:

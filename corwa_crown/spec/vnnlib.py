@@ -33,6 +33,11 @@ Semantics and the choices made
     :func:`format_vnnlib`.
   * The writer prints each float as the shortest decimal that reads back to the
     same float64, in plain positional notation (no exponent, as strict SMT-LIB).
+  * VNN-COMP files use closed comparisons only, so the writer prints a strict
+    violation term (from a non-strict spec such as ``Spec.all_at_least``: Y < t)
+    closed, ``(<= Y t)``, and says so in a comment: the file states the strict
+    property (Y > t), whose proof proves the spec; a counterexample of the file
+    lying exactly on Y = t is none of the spec.
 """
 from __future__ import annotations
 
@@ -579,7 +584,7 @@ def _or_block(conjs: List[List[str]]) -> List[str]:
 
 def _same_terms(a: List[Term], b: List[Term]) -> bool:
     return len(a) == len(b) and all(np.array_equal(s.A, t.A) and np.array_equal(s.b, t.b)
-                                    for s, t in zip(a, b))
+                                    and s.strict == t.strict for s, t in zip(a, b))
 
 
 def format_vnnlib(spec: Spec, comment: Optional[str] = None) -> str:
@@ -591,6 +596,11 @@ def format_vnnlib(spec: Spec, comment: Optional[str] = None) -> str:
     holding that case's box and the term's rows.  ``comment`` lines become ``;`` lines.
     """
     lines: List[str] = []
+    if any(t.strict for c in spec.cases for t in c.terms):
+        extra = ("the spec's violation is strict (Y < t: the property is Y >= t); VNN-LIB is written "
+                 "closed (<=),\nso this file states the stricter property Y > t: a counterexample "
+                 "with Y = t exactly is none of the spec")
+        comment = f"{comment}\n{extra}" if comment else extra
     if comment:
         lines += [("; " + s).rstrip() for s in comment.splitlines()]
         lines.append("")

@@ -153,10 +153,16 @@ class Verifier:
             with torch.no_grad():
                 f = obj(cand)
             cand = cand[f <= 1e-6 * (1 + f.abs())]
-            if cand.shape[0]:
-                found = conf.confirm(case, cand.double().numpy())
-                if found:
-                    return result(SAT, 0, 0.0, found, "counterexample found by falsification")
+            # The box's corners and centre also go to the confirmer as given (float64):
+            # their float32 copies above may round off the box, and a violation exactly
+            # on the boundary (an output equal to the threshold, strict reading) is only
+            # seen at the exact point.
+            exact = corner_and_centre_points(torch.as_tensor(case.lower).unsqueeze(0),
+                                             torch.as_tensor(case.upper).unsqueeze(0))
+            found = conf.confirm(case, np.concatenate([exact.reshape(-1, spec.n_in).numpy(),
+                                                       cand.double().numpy()]))
+            if found:
+                return result(SAT, 0, 0.0, found, "counterexample found by falsification")
             if time.monotonic() > deadline:
                 return result(TIMEOUT, 0, 0.0, msg="timeout during falsification")
 

@@ -19,7 +19,7 @@ import torch
 
 from ..spec.spec import Case
 from .attack import pgd_minimize
-from .confirm import Confirmer
+from .confirm import Confirmer, add_new
 from .frontier import Frontier, split_boxes
 from .objective import CaseRows
 from .result import SAT, TIMEOUT, UNKNOWN, UNSAT, Counterexample
@@ -106,7 +106,7 @@ class CaseSearch:
         if cand.shape[0] == 0:
             return False
         found = self.confirmer.confirm(self.case, cand[:256].double().numpy())
-        self.cex.extend(found)
+        add_new(self.cex, found)
         return bool(found)
 
     def attack(self, lo: torch.Tensor, hi: torch.Tensor) -> bool:
@@ -248,6 +248,9 @@ class CaseSearch:
             if sat:
                 return self._outcome(SAT)
             if self._stuck:
+                # book what float32 already certified before giving up (float64-confirmed)
+                if self._pending and self._confirm64(strict):
+                    return self._outcome(SAT)
                 return self._outcome(UNKNOWN, self._stuck)
         return self._outcome(UNSAT)
 

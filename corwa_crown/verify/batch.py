@@ -33,14 +33,21 @@ class Instance:
     vnnlib: str
     timeout: float
     line: int        # 1-based line in instances.csv, for messages
+    error: str = ""  # a malformed row: it becomes an ``error`` result, the job goes on
 
     @property
     def key(self) -> Tuple[str, str]:
         return (self.onnx, self.vnnlib)
 
 
-def read_instances(path: Path) -> List[Instance]:
-    """Parse instances.csv rows ``onnx,vnnlib,timeout`` (no header, as in VNN-COMP)."""
+def read_instances(path: Path, malformed: str = "error_row") -> List[Instance]:
+    """Parse instances.csv rows ``onnx,vnnlib,timeout`` (no header, as in VNN-COMP).
+
+    A malformed row (wrong column count, a timeout that is not a positive number)
+    becomes an Instance with ``error`` set, so that the batch records an ``error``
+    row for it and goes on (``malformed="raise"``: InstancesError instead).  An
+    unusable file (missing, no rows) always raises.
+    """
     path = Path(path)
     if not path.is_file():
         raise InstancesError(f"{path}: no such file")
@@ -49,19 +56,33 @@ def read_instances(path: Path) -> List[Instance]:
         for i, row in enumerate(csv.reader(fh), start=1):
             if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
                 continue
-            if len(row) < 3:
-                raise InstancesError(f"{path}:{i}: expected 'onnx,vnnlib,timeout', got {row!r}")
+            while row and not row[-1].strip():  # "a,b,60," has a trailing empty cell only
+                row = row[:-1]
+            cells = [c.strip() for c in row]
+            onnx, vnnlib = (cells + ["", ""])[:2]
+            if len(cells) != 3:
+                out.append(Instance(onnx, vnnlib or f"<line {i}>", 0.0, i,
+                                    f"{path}:{i}: expected 3 columns 'onnx,vnnlib,timeout', "
+                                    f"got {len(cells)}: {row!r}"))
+                continue
             try:
-                timeout = float(row[2])
+                timeout = float(cells[2])
             except ValueError:
                 if i == 1:  # tolerate a header line
                     continue
-                raise InstancesError(f"{path}:{i}: timeout {row[2]!r} is not a number") from None
+                out.append(Instance(onnx, vnnlib, 0.0, i,
+                                    f"{path}:{i}: timeout {cells[2]!r} is not a number"))
+                continue
             if not timeout > 0:
-                raise InstancesError(f"{path}:{i}: timeout must be positive, got {row[2]!r}")
-            out.append(Instance(row[0].strip(), row[1].strip(), timeout, i))
+                out.append(Instance(onnx, vnnlib, 0.0, i,
+                                    f"{path}:{i}: timeout must be positive, got {cells[2]!r}"))
+                continue
+            out.append(Instance(onnx, vnnlib, timeout, i))
     if not out:
         raise InstancesError(f"{path}: no instances")
+    bad = [inst for inst in out if inst.error]
+    if bad and malformed == "raise":
+        raise InstancesError(bad[0].error)
     return out
 
 
@@ -101,6 +122,10 @@ _VERIFIER = None
 
 def run_instance(inst: Instance, root: str, cex_dir: Optional[str]) -> dict:
     """Verify one instance; never raises (errors become an ``error`` row)."""
+    if inst.error:
+        return {"onnx": inst.onnx, "vnnlib": inst.vnnlib, "result": ERROR, "time_s": "0.000",
+                "boxes": 0, "certified_fraction": f"{0.0:.6f}", "message": inst.error[:500],
+                "counterexample_file": ""}
     from .instance import verify_files
     global _VERIFIER
     if _VERIFIER is None:

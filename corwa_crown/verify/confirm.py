@@ -68,8 +68,28 @@ class Confirmer:
                 pts.append(np.clip(x, case.lower, case.upper))
         if not pts:
             return []
-        X = np.stack(pts)
+        X = unique_rows(np.stack(pts))
         Y = self.outputs(X)
         ok = case.contains(X) & case.violated(Y)
         return [Counterexample(x=X[i].copy(), y=Y[i].copy(), checked_by=self.name)
                 for i in np.nonzero(ok)[0]]
+
+
+def unique_rows(X: np.ndarray) -> np.ndarray:
+    """The distinct rows of X (K, n), in order of first appearance."""
+    _, first = np.unique(X, axis=0, return_index=True)
+    return X[np.sort(first)]
+
+
+def add_new(found: List[Counterexample], more: List[Counterexample]) -> List[Counterexample]:
+    """Append to ``found`` the counterexamples of ``more`` whose input is not there yet;
+    returns the ones added (PGD restarts and probes often land on the same point)."""
+    seen = {np.asarray(c.x, dtype=np.float64).tobytes() for c in found}
+    added = []
+    for c in more:
+        key = np.asarray(c.x, dtype=np.float64).tobytes()
+        if key not in seen:
+            seen.add(key)
+            found.append(c)
+            added.append(c)
+    return added

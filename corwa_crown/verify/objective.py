@@ -1,8 +1,11 @@
 """The violation objective of one spec case, shared by bounds, attacks and checks.
 
-A case is violated at x when some term has every row margin ``C_k y - d_k <= 0``.
-Its objective is ``f(x) = min_terms max_{rows in term} (C_k y(x) - d_k)``:
-violation iff f(x) <= 0, and a box is certified when a lower bound of f stays > 0.
+A case is violated at x when some term has every row margin ``C_k y - d_k <= 0``
+(``< 0`` for a strict term, i.e. a non-strict property).  Its objective is
+``f(x) = min_terms max_{rows in term} (C_k y(x) - d_k)``: f(x) <= 0 at every
+violation, so a box is certified when a lower bound of f stays > 0, which proves
+either reading.  Whether a point with f(x) = 0 is a violation is decided by the
+spec itself (``Case.violated``) when a candidate is confirmed.
 """
 from __future__ import annotations
 
