@@ -201,7 +201,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     16-robot team use the first."""
     if int(train_seeds) < 1:
         raise ValueError(f"train_seeds must be >= 1, got {train_seeds}")
-    from tqdm import tqdm
+    from .progress import progress_bar
     torch.set_num_threads(1)
     t0 = time.monotonic()
     out = Path(out_dir)
@@ -227,7 +227,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     cfgs: Dict[str, RobotCegisConfig] = {}
     variants = _variants(encoders, noncoop)
     cache: dict = {}   # verdicts of identical queries (same function, same boxes) are shared between variants
-    bar = tqdm(variants, desc="robots ablation", disable=not show_progress)
+    bar = progress_bar(variants, desc="robots ablation", disable=not show_progress)
     for v in bar:
         bar.set_postfix_str(v["name"])
         cc = base_cc if not v["blind"] else dataclasses.replace(base_cc, mu_c=0.0)

@@ -129,8 +129,11 @@ def test_empty_and_malformed_instances(tmp_path):
     with pytest.raises(InstancesError, match="no instances"):
         read_instances(tmp_path / "empty.csv")
     (tmp_path / "bad.csv").write_text("a.onnx,b.vnnlib,ten\na.onnx,b.vnnlib,ten\n")
+    # line 1 reads as a header; line 2 becomes an error instance (an error row in a batch)
+    (inst,) = read_instances(tmp_path / "bad.csv")
+    assert inst.line == 2 and "bad.csv:2" in inst.error and "'ten' is not a number" in inst.error
     with pytest.raises(InstancesError, match=r"bad.csv:2"):
-        read_instances(tmp_path / "bad.csv")
+        read_instances(tmp_path / "bad.csv", malformed="raise")
     r = _corwa("batch", str(tmp_path / "empty.csv"), "--results", str(tmp_path / "r.csv"))
     assert r.returncode != 0 and "no instances" in r.stderr
 

@@ -106,27 +106,27 @@ def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, thread
     """Verify every query (float64 search, see BabConfig.search_float64); a query
     whose module and boxes are identical to an earlier one gets that verdict,
     marked ``reused_from``.  Returns one record per query."""
-    from tqdm import tqdm
-
+    from ..progress import progress_bar
     from ..verify.api import verify
 
     cfg = band_verify_config(threads)
     done: Dict[str, dict] = {}
     out = []
-    for q in tqdm(queries, desc="band queries", disable=not progress):
+    for q in progress_bar(queries, desc="band queries", disable=not progress):
         fp = _fingerprint(q)
         rec = {"name": q.name, "kind": q.kind, "follower": q.follower, "role": q.role, "inputs": list(q.labels),
                "n_boxes": len(q.boxes), "fingerprint": fp}
         if fp in done:
             prev = done[fp]
             rec.update(verdict=prev["verdict"], time_s=0.0, bab_boxes=0, min_lower_bound=prev["min_lower_bound"],
-                       reused_from=prev["name"])
+                       certified_fraction=prev["certified_fraction"], reused_from=prev["name"])
             if "counterexample" in prev:  # the same module and boxes: the same violation
                 rec["counterexample"] = {k: prev["counterexample"][k] for k in ("x", "y")}
         else:
             r = verify(q.module, q.spec(), timeout=timeout, config=cfg)
             rec.update(verdict=r.verdict, time_s=round(r.time_s, 3), bab_boxes=r.boxes,
-                       min_lower_bound=r.min_lower_bound, message=r.message)
+                       min_lower_bound=r.min_lower_bound, message=r.message,
+                       certified_fraction=round(r.certified_fraction, 6))
             if r.counterexample is not None:
                 rec["counterexample"] = {"x": np.asarray(r.counterexample.x).tolist(),
                                          "y": np.asarray(r.counterexample.y).tolist()}
@@ -142,10 +142,15 @@ def _export(queries: List[BandQuery], out: Path, timeout: float) -> None:
     """float64 ONNX: the Lyapunov margins (T delta = 1e-8) are below float32
     resolution, and a float32 copy of the graph violates them by rounding (its
     outputs at e = 0 on the band's edge come out about -6e-8).  Verify the files
-    with ``corwa verify --float64-search``."""
+    with ``corwa verify --float64-search``; the folder's abcrown.yaml sets
+    α-β-CROWN's double_fp for the same reason (expected.csv: write_expected_rows)."""
+    import sys
+
     import torch
 
+    from ..spec.abcrown_config import write_config
     from ..spec.onnx_export import export_onnx
+    from ..spec.precision import float32_margin_check
     from ..spec.vnnlib import write_vnnlib
 
     d = out / "queries"
@@ -156,8 +161,24 @@ def _export(queries: List[BandQuery], out: Path, timeout: float) -> None:
         rows.append(f"{q.name}.onnx,{q.name}.vnnlib,{timeout:g}")
         write_vnnlib(q.spec(), d / f"{q.name}.vnnlib",
                      comment=f"{q.name}: violation of the band-chain query (inputs {', '.join(q.labels)})")
+        chk = float32_margin_check(q.module, q.boxes)
+        if chk.tight:
+            print(f"warning: {chk.message(q.name)}", file=sys.stderr)
     # VNN-COMP layout: corwa batch queries/instances.csv --float64-search
     (d / "instances.csv").write_text("\n".join(rows) + "\n")
+    write_config(d, double_fp=True, why_double="the ONNX files are float64 and the Lyapunov margins "
+                 "(1e-8) are below float32 resolution")
+
+
+def write_expected_rows(d: Path, queries: List[BandQuery], recs: List[dict]) -> None:
+    """expected.csv (VNN-COMP columns) from the verification records of the queries: the
+    query modules verified in float64, every sat re-evaluated by onnxruntime on the file."""
+    from ..spec.benchmark import write_expected_csv
+
+    write_expected_csv(d, [{"onnx": f"{q.name}.onnx", "vnnlib": f"{q.name}.vnnlib", "result": r["verdict"],
+                            "time_s": f"{r['time_s']:.3f}", "boxes": str(r["bab_boxes"]),
+                            "certified_fraction": f"{r.get('certified_fraction', 0.0):.6f}"}
+                           for q, r in zip(queries, recs)])
 
 
 def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Optional[Path]) -> None:
@@ -203,6 +224,8 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
     if out is not None and export:
         _export(queries, Path(out), timeout)
     _confirm_onnx(queries, recs, Path(out) if out is not None and export else None)
+    if out is not None and export:  # a sat that onnxruntime refuted is now unknown there too
+        write_expected_rows(Path(out) / "queries", queries, recs)
     total = time.perf_counter() - t0
     src = BandSource(k, p, p.n_followers, {r["name"]: r["verdict"] for r in recs},
                      {r["name"]: r["fingerprint"] for r in recs}, origin=str(out) if out else "in-memory",

@@ -45,12 +45,12 @@ def _add(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args) -> int:
-    from tqdm import tqdm
+    from ..progress import progress_bar
     from ..verify.api import Verifier
     from ..verify.instance import verify_files
 
-    bar = tqdm(total=1.0, desc="certified volume", unit="", disable=args.no_progress,
-               bar_format="{desc}: {percentage:5.1f}% |{bar}| {postfix}", file=sys.stderr)
+    bar = progress_bar(total=1.0, desc="certified volume", unit="", disable=args.no_progress,
+                       bar_format="{desc}: {percentage:5.1f}% |{bar}| {postfix}", file=sys.stderr)
 
     def progress(frac, boxes):
         bar.n = min(frac, 1.0)

@@ -6,6 +6,8 @@
   vnnlib/<label>_<condition>_b<k>[_p<j>].vnnlib   one input box each (the violation)
   instances.csv                          onnx,vnnlib,timeout rows (no header)
   README.md                              what each instance asserts, how it was made
+  abcrown.yaml                           an α-β-CROWN config for the folder (double_fp when a
+                                         condition's margins are below float32 resolution)
   expected.csv                           our verifier's verdicts and times (when verified)
 
 A *source* is a set of condition networks: the nets of a certificate directory
@@ -32,7 +34,9 @@ from typing import List, Optional, Sequence
 import numpy as np
 import torch
 
+from .abcrown_config import write_config as write_abcrown_config
 from .onnx_standard import STANDARD_OPS, check_ops, is_piecewise_linear, standardize_file
+from .precision import float32_margin_check
 from .spec import Spec
 from .splits import centred_hole, grid_split, hole_split, widest_dims_counts
 from .vnnlib import format_vnnlib, read_vnnlib
@@ -100,6 +104,7 @@ class Instance:
     n_out: int = 1
     lo: Optional[np.ndarray] = None
     hi: Optional[np.ndarray] = None
+    float32_note: str = ""   # set when the condition's margins are below float32 resolution
 
 
 # -- sources -----------------------------------------------------------------------------
@@ -235,11 +240,13 @@ def build_instances(out: Path, sources: Sequence[Source], config: BenchmarkConfi
             onnx_rel = f"onnx/{src.label}_{cond.name}.onnx"
             flavour = export_condition(cond.module, cond.n_in, out / onnx_rel, cond.boxes, config.opset,
                                        seed=config.seed)
+            chk = float32_margin_check(cond.module, cond.boxes, seed=config.seed)
+            note = chk.message(f"{src.label}:{cond.name}") if chk.tight else ""
             for k, j, lo, hi in _boxes_for(cond, config):
                 stem = f"{src.label}_{cond.name}_b{k}" + (f"_p{j}" if j >= 0 else "")
                 inst = Instance(stem, onnx_rel, f"vnnlib/{stem}.vnnlib", float(config.timeout), src.label,
                                 src.stage, flavour, cond.name, cond.kind, cond.agent + 1,
-                                list(cond.input_names), cond.n_out, np.asarray(lo), np.asarray(hi))
+                                list(cond.input_names), cond.n_out, np.asarray(lo), np.asarray(hi), note)
                 # the file states the strict reading (Y_j > 0), as its comment says
                 spec = Spec.all_greater_than(lo, hi, n_out=cond.n_out, threshold=0.0)
                 (out / "vnnlib").mkdir(parents=True, exist_ok=True)
@@ -311,6 +318,11 @@ def generate(out, sources: Sequence[Source], config: Optional[BenchmarkConfig] =
     write_instances_csv(out, insts)
     with open(out / "README.md", "w", encoding="utf-8", newline="\n") as fh:
         fh.write(readme_text(insts, sources, cfg, command))
+    notes = list(dict.fromkeys(i.float32_note for i in insts if i.float32_note))
+    for n in notes:
+        print(f"warning: {n}", file=sys.stderr)
+    write_abcrown_config(out, double_fp=bool(notes),
+                         why_double=f"{len(notes)} condition(s) have margins below float32 resolution")
     if cfg.verify:
         write_expected_csv(out, verify_instances(out, insts, log))
     return insts

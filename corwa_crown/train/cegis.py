@@ -409,8 +409,5 @@ def _round_zero_entry(records: Dict[str, QueryRecord], seconds: float) -> dict:
 def _bar(it, enabled: bool, desc: str):
     if not enabled:
         return it
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return it
-    return tqdm(it, desc=desc, leave=False)
+    from ..progress import progress_bar
+    return progress_bar(it, desc=desc, leave=False)

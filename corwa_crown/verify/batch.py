@@ -156,7 +156,7 @@ def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
 
     options: BabConfig fields (branching, method, batch_size, ...) for every instance.
     """
-    from tqdm import tqdm
+    from ..progress import progress_bar
     insts = read_instances(instances_csv)
     root = Path(root)
     results = Path(results)
@@ -180,7 +180,7 @@ def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
             w.writeheader()
             fh.flush()
         args = [(inst, str(root), str(cex_dir) if cex_dir else None) for inst in todo]
-        bar = tqdm(total=len(todo), desc="instances", unit="inst", disable=not show_progress)
+        bar = progress_bar(total=len(todo), desc="instances", unit="inst", disable=not show_progress)
         if workers == 1:
             _worker_init(threads, options)
             it: Iterable[dict] = map(_star, args)

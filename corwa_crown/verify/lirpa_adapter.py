@@ -40,6 +40,7 @@ import inspect
 import os
 import sys
 import types
+import warnings
 from typing import Dict, Iterable, Optional, Tuple
 
 import torch
@@ -427,7 +428,17 @@ def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
     for pid, fn in _PRE.items():
         if pid not in sk and fn():
             _applied.add(pid)
-    import auto_LiRPA  # noqa: F401  (may raise if a needed pre-import patch was skipped)
+    # auto_LiRPA 0.3 decorates helpers with @torch.jit.script at import, and torch 2.13 warns
+    # that torch.jit.script is deprecated: once per process, on every corwa command, about
+    # code we cannot change.  auto_LiRPA also calls warnings.simplefilter("once") while it
+    # is imported, which would override a filter set here; so the import's warnings are
+    # recorded and all but that one message are re-issued under the normal filters.
+    with warnings.catch_warnings(record=True) as caught:
+        import auto_LiRPA  # noqa: F401  (may raise if a needed pre-import patch was skipped)
+    for w in caught:
+        if issubclass(w.category, DeprecationWarning) and "`torch.jit.script` is deprecated" in str(w.message):
+            continue
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     _imported = True
     for pid, fn in _POST.items():
         if pid not in sk and fn():
