@@ -159,6 +159,54 @@ def test_batch_records_errors_and_goes_on(bench, tmp_path):
         assert len(list(csv.DictReader(fh))) == len(rows)
 
 
+def test_malformed_csv_rows_become_error_rows(bench, tmp_path):
+    """Wrong column counts and bad timeouts: one error row each (naming the line), the
+    valid rows, even of the same files, are still verified."""
+    inst = tmp_path / "instances.csv"
+    inst.write_text("safe.onnx,pos.vnnlib\n"             # 2 columns
+                    "safe.onnx,pos.vnnlib,30,extra\n"    # 4 columns
+                    "unsafe.onnx,pos.vnnlib,-1\n"        # timeout not positive
+                    "safe.onnx,pos.vnnlib,30,\n"         # a trailing empty cell is fine
+                    "unsafe.onnx,pos.vnnlib,30\n")
+    res = tmp_path / "results.csv"
+    r = _corwa("batch", str(inst), "--root", str(bench), "--results", str(res), "--workers", "1", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    with open(res) as fh:
+        rows = {(row["onnx"], row["vnnlib"]): row for row in csv.DictReader(fh)}
+    assert len(rows) == 5
+    errs = {k[1]: v["message"] for k, v in rows.items() if v["result"] == "error"}
+    assert set(errs) == {"<line 1: malformed>", "<line 2: malformed>", "<line 3: malformed>"}
+    assert "instances.csv:1: expected 3 columns" in errs["<line 1: malformed>"] and "got 2" in errs["<line 1: malformed>"]
+    assert "got 4" in errs["<line 2: malformed>"]
+    assert "instances.csv:3: timeout must be positive" in errs["<line 3: malformed>"]
+    assert rows[("safe.onnx", "pos.vnnlib")]["result"] == "unsat"
+    assert rows[("unsafe.onnx", "pos.vnnlib")]["result"] == "sat"
+    # resume: nothing is redone
+    r2 = _corwa("batch", str(inst), "--root", str(bench), "--results", str(res), "--workers", "1", "--no-progress")
+    assert r2.returncode == 0 and len(res.read_text().splitlines()) == 6
+
+
+def test_logs_get_lines_not_carriage_returns(bench, tmp_path):
+    """Progress output to a file (not a terminal): whole lines only; no DeprecationWarning."""
+    inst = tmp_path / "instances.csv"
+    inst.write_text("safe.onnx,pos.vnnlib,30\nunsafe.onnx,pos.vnnlib,30\n")
+    log = tmp_path / "batch.log"
+    with open(log, "wb") as fh:
+        r = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "batch", str(inst), "--root", str(bench),
+                            "--results", str(tmp_path / "r.csv"), "--workers", "1"],
+                           cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, timeout=300)
+    data = log.read_bytes()
+    assert r.returncode == 0, data[-2000:]
+    assert b"\r" not in data
+    assert b"instances: 2/2 inst (100.0%)" in data   # the closing progress line
+    assert b"DeprecationWarning" not in data
+    v = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "verify", str(bench / "safe.onnx"),
+                        str(bench / "pos.vnnlib"), "--timeout", "30"], cwd=REPO, capture_output=True, timeout=300)
+    assert v.returncode == 0
+    assert b"\r" not in v.stdout + v.stderr and b"DeprecationWarning" not in v.stdout + v.stderr
+    assert b"certified volume: 1/1 (100.0%)" in v.stderr
+
+
 def test_batch_resumes_after_kill(bench, tmp_path):
     """kill -9 mid-job, re-run: every instance exactly once, earlier rows untouched."""
     lo, hi = -np.ones(5), np.ones(5)

@@ -303,7 +303,7 @@ def test_shipped_benchmark_regenerates_byte_identically(tmp_path):
     r = subprocess.run([sys.executable, "-m", "corwa_crown.spec.benchmark", str(SHIPPED_SEED), str(out),
                         *SHIPPED_ARGS, "--no-verify"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    for rel in ("instances.csv",):
+    for rel in ("instances.csv", "abcrown.yaml"):
         assert (out / rel).read_bytes() == (SHIPPED / rel).read_bytes()
     # README: identical except the generation line that mentions --no-verify
     got = (out / "README.md").read_text().replace(" --no-verify", "")
@@ -357,37 +357,7 @@ def test_shipped_benchmark_agrees_with_marabou():
     assert s["agree"] >= 1
 
 
-# -- α-β-CROWN configs -----------------------------------------------------------------------
-# YAML paths checked against complete_verifier/arguments.py of Verified-Intelligence/alpha-beta-CROWN
-# (commit 4ff061572cc3): each is the "hierarchy" of an add_argument call there.
-ABCROWN_KEYS = {
-    "general.device", "general.csv_name", "general.root_path", "general.enable_incomplete_verification",
-    "general.loss_reduction_func", "general.results_file", "solver.batch_size", "solver.bound_prop_method",
-    "solver.alpha-crown.iteration", "solver.alpha-crown.share_alphas", "bab.timeout", "bab.branching.method",
-    "bab.branching.input_split.enable", "bab.branching.input_split.enhanced_bound_prop_method",
-    "bab.branching.input_split.enhanced_branching_method", "bab.branching.input_split.enhanced_bound_patience",
-    "bab.branching.input_split.attack_patience", "bab.branching.input_split.sb_coeff_thresh",
-    "attack.pgd_order", "attack.pgd_restarts",
-}
-
-
-def _leaf_paths(d, prefix=""):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from _leaf_paths(v, f"{prefix}{k}.")
-        else:
-            yield f"{prefix}{k}"
-
-
-@pytest.mark.parametrize("name,device", [("corwa_platoon_cpu.yaml", "cpu"), ("corwa_platoon_gpu.yaml", "cuda")])
-def test_abcrown_configs_use_known_keys(name, device):
-    cfg = yaml.safe_load((ROOT / "configs" / "abcrown" / name).read_text())
-    assert set(_leaf_paths(cfg)) <= ABCROWN_KEYS
-    assert cfg["general"]["device"] == device
-    assert cfg["bab"]["branching"]["input_split"]["enable"] is True
-    assert cfg["bab"]["branching"]["input_split"]["enhanced_branching_method"] in ("sb", "naive")
-    assert cfg["general"]["csv_name"] == "instances.csv"
-    assert cfg["general"]["root_path"].endswith("vnnlib/corwa_platoon")
+# α-β-CROWN configs: tests/test_abcrown_config.py
 
 
 def test_exclude_leaves_out_named_conditions_and_says_so(tmp_path):

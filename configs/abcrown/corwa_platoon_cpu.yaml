@@ -1,5 +1,5 @@
 # α-β-CROWN configuration for the corwa_platoon benchmark (vnnlib/corwa_platoon/) on CPU,
-# with input-domain splitting (the queries have 2-6 inputs, so input BaB is the right tool).
+# with input-domain splitting (the queries have 2-5 inputs, so input BaB is the right tool).
 #
 # Every key is checked by tests/test_abcrown_config.py against corwa_crown/spec/abcrown_keys.txt,
 # the keys of complete_verifier/arguments.py of github.com/Verified-Intelligence/alpha-beta-CROWN

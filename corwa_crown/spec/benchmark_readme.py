@@ -90,6 +90,9 @@ def readme_text(insts: Sequence, sources: Sequence, cfg, command: str = "") -> s
           "* the same command gives byte-identical onnx/, vnnlib/, instances.csv and README.md;",
           "  `expected.csv` holds the verdicts and times corwa-crown's verifier (CROWN bounds +",
           "  input branch-and-bound, one CPU thread) returned on these files; times vary by machine.",
+          "* `abcrown.yaml` runs the folder in α-β-CROWN (input-split BaB; its header gives the",
+          "  command); `general.double_fp` is set when a condition's sampled margins are below",
+          "  float32 resolution (the export warns about each such condition).",
           "", "## Instances", "",
           "| # | vnnlib | onnx | follower | condition | box |", "|---|---|---|---|---|---|"]
     for k, i in enumerate(insts, 1):

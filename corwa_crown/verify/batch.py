@@ -59,22 +59,25 @@ def read_instances(path: Path, malformed: str = "error_row") -> List[Instance]:
             while row and not row[-1].strip():  # "a,b,60," has a trailing empty cell only
                 row = row[:-1]
             cells = [c.strip() for c in row]
-            onnx, vnnlib = (cells + ["", ""])[:2]
+            # a malformed row is keyed by its line, so that it never shadows (or is
+            # shadowed by) a valid row of the same files, also on resume
+            onnx, bad_key = cells[0], f"<line {i}: malformed>"
             if len(cells) != 3:
-                out.append(Instance(onnx, vnnlib or f"<line {i}>", 0.0, i,
+                out.append(Instance(onnx, bad_key, 0.0, i,
                                     f"{path}:{i}: expected 3 columns 'onnx,vnnlib,timeout', "
                                     f"got {len(cells)}: {row!r}"))
                 continue
+            vnnlib = cells[1]
             try:
                 timeout = float(cells[2])
             except ValueError:
                 if i == 1:  # tolerate a header line
                     continue
-                out.append(Instance(onnx, vnnlib, 0.0, i,
+                out.append(Instance(onnx, bad_key, 0.0, i,
                                     f"{path}:{i}: timeout {cells[2]!r} is not a number"))
                 continue
             if not timeout > 0:
-                out.append(Instance(onnx, vnnlib, 0.0, i,
+                out.append(Instance(onnx, bad_key, 0.0, i,
                                     f"{path}:{i}: timeout must be positive, got {cells[2]!r}"))
                 continue
             out.append(Instance(onnx, vnnlib, timeout, i))
