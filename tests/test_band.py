@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from corwa_crown.certificate.band import (BandConstants, BandLyapunov, agent_queries, band_controller, band_values,
                                           build_band_queries)
@@ -111,6 +112,17 @@ def test_source_is_fully_proven_and_exported(source_dir):
     assert {r["name"]: r.get("reused_from") for r in rep["queries"]}["band_lyapunov_3"] == "band_lyapunov_2"
     files = sorted(p.name for p in (source_dir / "queries").iterdir())
     assert "band_lyapunov_1.onnx" in files and "band_lyapunov_1.vnnlib" in files
+    # the exported folder carries our verdicts and an α-β-CROWN config that asks for float64
+    from corwa_crown.spec.abcrown_config import unknown_keys
+    from corwa_crown.spec.benchmark import read_expected_csv
+    from corwa_crown.verify.batch import read_instances
+
+    exp = read_expected_csv(source_dir / "queries" / "expected.csv")
+    insts = read_instances(source_dir / "queries" / "instances.csv")
+    assert {(i.onnx, i.vnnlib) for i in insts} == set(exp)
+    assert {r["result"] for r in exp.values()} == {"unsat"}
+    cfg = yaml.safe_load((source_dir / "queries" / "abcrown.yaml").read_text())
+    assert unknown_keys(cfg) == [] and cfg["general"]["double_fp"] is True
 
 
 def test_exported_lyapunov_query_is_float64_and_proven_from_the_files(source_dir):
