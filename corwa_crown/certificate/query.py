@@ -200,11 +200,11 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
     sat, or a timeout / unknown under at least the timeout it would get now.  deadline
     (time.monotonic()): past it the remaining queries are 'timeout' without a run.
     timeout_for / config_for: per-query timeout and VerifyConfig (default timeout, config)."""
-    from tqdm import tqdm
+    from ..progress import progress_bar
 
     cache = {} if cache is None else cache
     out = []
-    for q in tqdm(queries, desc=desc, disable=not progress):
+    for q in progress_bar(queries, desc=desc, disable=not progress):
         fp = query_fingerprint(q)
         tq = float(timeout_for(q)) if timeout_for is not None else float(timeout)
         hit = cache.get(fp)
