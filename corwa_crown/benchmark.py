@@ -22,9 +22,6 @@ Module entry, in the spirit of VNN-COMP's generate_properties.py::
 from __future__ import annotations
 
 import argparse
-import csv
-import io
-import os
 import sys
 import tempfile
 from dataclasses import dataclass, field

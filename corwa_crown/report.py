@@ -6,6 +6,7 @@ scalars and arrays become plain numbers and lists, NaN becomes null and +-inf
 becomes +-1e308 (JSON has neither)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Optional, Union
@@ -28,7 +29,16 @@ def jsonable(v):
         return bool(v)
     if isinstance(v, float) and not np.isfinite(v):
         return None if np.isnan(v) else (1e308 if v > 0 else -1e308)
-    return v
+    if isinstance(v, (str, int, float, bool)) or v is None:
+        return v
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return jsonable(dataclasses.asdict(v))
+    if isinstance(v, Path):
+        return str(v)
+    try:  # a number-like object (e.g. a 0-d tensor)
+        return jsonable(float(v))
+    except (TypeError, ValueError):
+        raise TypeError(f"report value of type {type(v).__name__} is not JSON-able: {v!r}") from None
 
 
 

@@ -15,8 +15,6 @@ the predecessors' v-ranges); a non-platoon target must ensure it itself.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
 import resource
 import time
 import tracemalloc
@@ -25,7 +23,6 @@ from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
-import torch
 
 from ..report import write_report
 from ..systems.base import InterconnectedSystem

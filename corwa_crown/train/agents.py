@@ -10,10 +10,8 @@ about the same function.
 """
 from __future__ import annotations
 
-import hashlib
 from typing import Dict, List, Set
 
-import numpy as np
 import torch
 
 from ..certificate.conditions import Condition

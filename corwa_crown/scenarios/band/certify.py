@@ -22,6 +22,7 @@ from typing import Callable, Dict, List, Optional, Tuple, Union
 import numpy as np
 import yaml
 
+from ...report import write_report
 from ...systems.configio import from_mapping, load_yaml
 from ..platoon.system import PlatoonConfig
 from .queries import KINDS, ROLES, BandConfig, BandConstants, BandQuery, build_band_queries
@@ -222,7 +223,7 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
         rep = {"kind": KIND, "n_followers": p.n_followers, "all_unsat": src.all_unsat, "constants": asdict(k),
                "queries": recs, "times": {"total_s": round(total, 3)},
                "verifier": {"search_float64": True, "timeout_s": timeout}}
-        (d / "report.json").write_text(json.dumps(rep, indent=2))
+        write_report(d, rep)
     return src
 
 

@@ -21,18 +21,15 @@ import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence
 
-import numpy as np
 import torch
-from torch import nn
 
 from .certificate import RobotCertConfig, RobotCertificate
 from .queries import RobotQuery, build_queries
-from ...nets.mlp import MLP
 from .policy import robot_features
 from .system import RobotTeamSystem
 from .nominal import apf_velocity, visited_states
 from ...certificate.query import QueryResult
-from ...verify.api import VerifyConfig, verify
+from ...verify.api import VerifyConfig
 from ...verify.attack import pgd_minimize
 from ...verify.bab import BabConfig
 

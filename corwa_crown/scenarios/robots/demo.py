@@ -19,7 +19,6 @@ tables pool all runs (mean +- std over training seeds x initial states).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
@@ -31,6 +30,7 @@ from .certificate import RobotCertConfig, RobotCertificate, coupling_report
 from .policy import team_policies
 from .metrics import RobotRollout, plot_robots, robot_metrics, simulate
 from .plots import ablation_plots, plot_sampled_deviation
+from ...report import write_report
 from .system import RobotTeamConfig, RobotTeamSystem
 from .continuous import SampledRobotTeam
 from .nominal import policies_controller
@@ -295,7 +295,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     report["markdown_continuous"] = markdown_table(rows_cont)
     report["markdown_16_robots"] = markdown_table(big) if big else ""
     report["markdown_verdicts"] = verdict_table(cegis)
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    write_report(out, report)
     return report
 
 
