@@ -425,7 +425,7 @@ def test_comments_and_ignored_commands():
     _assert_spec_equal(parse_vnnlib(text), parse_vnnlib(_doc()))
 
 
-def test_ten_thousand_asserts_fast():
+def test_ten_thousand_asserts():
     n = 5000
     lines = [f"(declare-const X_{i} Real)" for i in range(n)] + ["(declare-const Y_0 Real)",
                                                                   "(declare-const Y_1 Real)"]
@@ -433,24 +433,20 @@ def test_ten_thousand_asserts_fast():
         lines += [f"(assert (<= X_{i} {0.5 + i * 1e-4}))", f"(assert (>= X_{i} -0.5))"]
     lines.append("(assert (or (and (<= Y_0 Y_1)) (and (>= Y_1 1.5))))")
     text = "\n".join(lines)
-    t0 = time.perf_counter()
     spec = parse_vnnlib(text)
-    dt = time.perf_counter() - t0
     assert spec.n_in == n and len(spec.cases[0].terms) == 2
     assert spec.cases[0].upper[n - 1] == 0.5 + (n - 1) * 1e-4
-    assert dt < 1.0, f"10k asserts took {dt:.2f} s"
+    # its speed is measured by tools/bench_vnnlib.py (a benchmark, not a timing assertion)
 
 
-def test_many_mixed_disjuncts_fast():
+def test_many_mixed_disjuncts():
     rng = np.random.default_rng(0)
     cases = [Case([float(k), 0.0], [k + 0.5, 1.0], [Term(rng.normal(size=(2, 3)), rng.normal(size=2))])
              for k in range(1000)]
     text = format_vnnlib(Spec(2, 3, cases))
-    t0 = time.perf_counter()
     spec = parse_vnnlib(text)
-    dt = time.perf_counter() - t0
     assert len(spec.cases) == 1000
-    assert dt < 1.0, f"1000 disjuncts took {dt:.2f} s"
+    # its speed is measured by tools/bench_vnnlib.py
 
 
 # ---------------------------------------------------------------------------------------

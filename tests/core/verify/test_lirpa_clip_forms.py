@@ -9,7 +9,7 @@ REPO = Path(__file__).resolve().parents[3]
 
 CODE = r"""
 import sys, tempfile, torch
-sys.path.insert(0, "tests")
+sys.path.insert(0, "tests/core/verify")
 from corwa_crown.spec.onnx_export import export_onnx
 if sys.argv[1] == "after-export":
     net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(), torch.nn.Linear(4, 1))
