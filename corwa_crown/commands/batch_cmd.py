@@ -19,8 +19,9 @@ def _add(p: argparse.ArgumentParser) -> None:
                         "skipped, so re-running resumes (default results.csv)")
     p.add_argument("--workers", type=int, default=2,
                    help="worker processes, one instance each (default 2)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads per worker (default: cores / workers)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads per worker, set before anything is loaded (default 1; "
+                        "more only help on an otherwise idle machine)")
     p.add_argument("--cex-dir", default=None,
                    help="write each instance's VNN-COMP result file here (counterexamples for sat)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
@@ -33,7 +34,7 @@ def _run(args) -> int:
     inst = Path(args.instances)
     root = Path(args.root) if args.root else inst.parent
     opts = {"branching": args.branching, "method": args.method, "batch_size": args.batch_size,
-            "search_float64": args.float64_search}
+            "search_float64": args.float64_search, "max_boxes": args.max_boxes}
     try:
         summary = run_batch(inst, root, Path(args.results), workers=args.workers,
                             threads=args.threads, cex_dir=args.cex_dir,

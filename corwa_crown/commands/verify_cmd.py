@@ -17,6 +17,10 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=["crown", "ibp", "crown+ibp", "alpha-crown"], default="crown",
                    help="bound method for the float32 search (default crown)")
     p.add_argument("--batch-size", type=int, default=512, help="boxes per bound call (default 512)")
+    p.add_argument("--max-boxes", type=int, default=None,
+                   help="work budget per instance in bounded boxes (default: none); the search "
+                        "ends 'unknown' once spent, the same on a quiet or a busy machine, while "
+                        "--timeout stays a wall-clock cap")
     p.add_argument("--float64-search", action="store_true",
                    help="branch and bound in float64 from the start (for margins below float32 "
                         "resolution, e.g. the band-chain queries of corwa band-certify)")
@@ -27,6 +31,7 @@ def config_from_args(args):
     from ..verify.bab import BabConfig
     return VerifyConfig(bab=BabConfig(batch_size=args.batch_size, branching=args.branching,
                                       method=args.method,
+                                      max_boxes=getattr(args, "max_boxes", None),
                                       search_float64=bool(getattr(args, "float64_search", False))),
                         threads=getattr(args, "threads", None))
 
@@ -34,17 +39,24 @@ def config_from_args(args):
 def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("onnx", help="network (ONNX)")
     p.add_argument("vnnlib", help="property (VNN-LIB; asserts the violation)")
-    p.add_argument("--timeout", type=float, default=116.0, help="seconds, start-up included (default 116)")
+    p.add_argument("--timeout", type=float, default=116.0,
+                   help="wall-clock seconds from the process's start, start-up included "
+                        "(default 116); every phase watches it")
     p.add_argument("--result-file", default=None,
                    help="write the VNN-COMP result (verdict line, counterexample for sat) here")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: on 2 shared cores, 2 threads were up to 9x "
-                        "slower than 1 when the other core was busy; see README)")
+                   help="torch threads, set before the network is loaded (default 1: on 2 "
+                        "shared cores, 2 threads were up to 9x slower than 1 when the other "
+                        "core was busy; see README)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verify_options(p)
 
 
 def _run(args) -> int:
+    from ..verify.deadline import process_age_s
+    started = process_age_s()  # interpreter start-up and imports count, as in VNN-COMP
+    import torch
+    torch.set_num_threads(max(1, int(args.threads)))  # before anything runs a kernel
     from tqdm import tqdm
     from ..verify.api import Verifier
     from ..verify.instance import verify_files
@@ -59,7 +71,8 @@ def _run(args) -> int:
 
     res = verify_files(args.onnx, args.vnnlib, args.timeout,
                        verifier=Verifier(config_from_args(args)),
-                       result_file=args.result_file, progress=progress)
+                       result_file=args.result_file, progress=progress,
+                       already_elapsed=started)
     bar.close()
     print(res.summary())
     if res.verdict == "error":

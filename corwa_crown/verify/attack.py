@@ -10,6 +10,8 @@ from typing import Callable, Optional, Tuple
 
 import torch
 
+from .deadline import Deadline
+
 Objective = Callable[[torch.Tensor], torch.Tensor]
 
 
@@ -39,7 +41,8 @@ def corner_and_centre_points(lo: torch.Tensor, hi: torch.Tensor, max_corners: in
 def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int = 30,
                  restarts: int = 4, step_frac: float = 0.1, seed: Optional[int] = 0,
                  early_stop_below: Optional[float] = None,
-                 starts: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+                 starts: Optional[torch.Tensor] = None,
+                 deadline: Optional[Deadline] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Minimise a per-point objective inside each box with signed-gradient PGD.
 
     fn: maps (N, n) -> (N,) ; lower values are "more violating".
@@ -48,6 +51,9 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
     Returns (x_best (B, n), f_best (B,)) over all restarts and steps; no gradient
     flows out.  ``early_stop_below``: stop once every box has f_best below it.
     starts: optional (B, R, n) start points (then ``restarts`` is R and no centre start).
+    deadline: checked before every step; raises DeadlineExceeded once it has passed
+    (the work done is a fixed count of steps otherwise, so results never depend on
+    the machine's speed).
     """
     B, n = lo.shape
     R = max(1, int(restarts)) if starts is None else starts.shape[1]
@@ -67,6 +73,8 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
     with torch.no_grad():
         best_f = fn(best_x).reshape(-1).detach().clone()
     for t in range(int(steps)):
+        if deadline is not None:
+            deadline.check()
         x = x.detach().requires_grad_(True)
         f = fn(x).reshape(-1)
         (g,) = torch.autograd.grad(f.sum(), x)
@@ -91,12 +99,16 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
 
 
 def sample_starts(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, samples: int, keep: int,
-                  seed: int = 0, chunk: int = 65536) -> Tuple[torch.Tensor, torch.Tensor]:
+                  seed: int = 0, chunk: int = 8192,
+                  deadline: Optional[Deadline] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Evaluate ``samples`` uniform points in one box (1, n) and return the ``keep``
     lowest as PGD starts (1, keep, n) with their values (keep,).
 
     Violations confined to tiny regions are often missed by a few gradient restarts
     (which settle in a nearby local minimum) but hit by dense sampling.
+    deadline: checked before every chunk (raises DeadlineExceeded).  The chunk size
+    does not change the samples drawn (one generator stream), only how often the
+    deadline is looked at: 8192 points of a wide network take about a second.
     """
     g = torch.Generator().manual_seed(int(seed))
     n = lo.shape[1]
@@ -105,6 +117,8 @@ def sample_starts(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, samples: in
     done = 0
     with torch.no_grad():
         while done < samples:
+            if deadline is not None:
+                deadline.check()
             m = min(chunk, samples - done)
             x = lo + torch.rand((m, n), generator=g, dtype=lo.dtype) * (hi - lo)
             f = fn(x).reshape(-1)

@@ -10,9 +10,8 @@ onnxruntime, or float64 torch) reproduces the violation.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional
+from typing import Callable, List, Optional, Union
 
 import numpy as np
 import torch
@@ -20,16 +19,42 @@ import torch
 from ..spec.spec import Case
 from .attack import pgd_minimize
 from .confirm import Confirmer
+from .deadline import Deadline, DeadlineExceeded
 from .frontier import Frontier, split_boxes
 from .objective import CaseRows
-from .result import SAT, TIMEOUT, UNKNOWN, UNSAT, Counterexample
+from .result import (BUDGET, SAT, SEARCH_LIMIT, TIMEOUT, UNKNOWN, UNSAT, WALL_CAP,
+                     Counterexample)
 
 BRANCHING = ("smart", "widest", "mixed", "fsb")
 
 
 @dataclass
 class BabConfig:
-    """Search settings.  Widths and margins are in the network's input/output units."""
+    """Search settings.  Widths and margins are in the network's input/output units.
+
+    **Work budget.**  ``max_boxes`` (None = unlimited) caps the boxes one query (one
+    ``verify()`` call, all cases of its spec together) may bound: the root box of each
+    case, every child of a split, in float32 or float64; the float64 re-check of a
+    box already certified in float32 is not counted (it is at most one per certified
+    box, and skipping it would lose certified volume).  A call never bounds past the
+    budget: the last batch is shrunk to fit.  The search order does not look at the
+    clock (batches, splits, attacks and their seeds all follow counts), so the same
+    config, seed and model give the same verdict, ``boxes`` and certified fraction on
+    a quiet or a busy machine (with the same torch build and thread count; threads
+    default to 1).  A search that spends its budget ends ``unknown`` with
+    ``stopped_by == "budget"``.  The wall-clock ``timeout`` of ``verify()`` stays as
+    a safety cap: when it, not the budget, ends the search, the verdict is
+    ``timeout`` with ``stopped_by == "wall_cap"`` and "wall-clock cap" in the
+    message, and that verdict is the only one that can depend on machine load.
+
+    What a certification pipeline must set for load-independent verdicts:
+    ``VerifyConfig(bab=BabConfig(max_boxes=N, ...), threads=1)``, a ``timeout`` well
+    above the time N boxes take on a busy machine (the cap should never fire; e.g.
+    N / 500 boxes/s x 3 for small condition networks), the same ``seed``, and then
+    treat ``stopped_by == "wall_cap"`` as a failed run to report, not as a verdict.
+    The falsification before the search (``VerifyConfig.probe_samples``,
+    ``attack_restarts``, ``attack_steps``) is count-based already.
+    """
 
     batch_size: int = 512          # boxes bounded per CROWN call (small batches are faster per box)
     branching: str = "smart"       # smart: split where |A|*width most improves the worst term;
@@ -53,6 +78,11 @@ class BabConfig:
                                    # margins below float32 resolution (a slack of 1e-7 on
                                    # states of size 10 is lost in float32 rounding)
     seed: int = 0
+    max_boxes: Optional[int] = None  # work budget per query, in bounded boxes (see above)
+
+    def __post_init__(self) -> None:
+        if self.max_boxes is not None and int(self.max_boxes) < 1:
+            raise ValueError(f"max_boxes must be >= 1 (or None), got {self.max_boxes}")
 
 
 @dataclass
@@ -63,6 +93,8 @@ class CaseOutcome:
     counterexamples: List[Counterexample] = field(default_factory=list)
     min_lower_bound: Optional[float] = None
     message: str = ""
+    search_boxes: int = 0                  # boxes counted against the budget
+    stopped_by: Optional[str] = None       # see result.VerifyResult.stopped_by
 
 
 class CaseSearch:
@@ -70,14 +102,21 @@ class CaseSearch:
 
     bounder32 / bounder64: objects with ``bound(lo, hi, C, method, need_A)`` (see
     lirpa_adapter.CrownBounder); model32: the float32 module used for probes.
+    deadline: a :class:`Deadline` or a ``time.monotonic()`` value (the wall cap).
+    box_budget: boxes this case may bound (None: ``cfg.max_boxes``); the caller
+    passes what is left of the query's budget.
     """
 
     def __init__(self, case: Case, model32: torch.nn.Module, bounder32, bounder64,
-                 confirmer: Confirmer, cfg: BabConfig, deadline: float,
-                 progress: Optional[Callable[[float, int], None]] = None):
+                 confirmer: Confirmer, cfg: BabConfig, deadline: Union[Deadline, float, None],
+                 progress: Optional[Callable[[float, int], None]] = None,
+                 box_budget: Optional[int] = None):
         self.case, self.model, self.cfg = case, model32, cfg
         self.b32, self.b64, self.confirmer = bounder32, bounder64, confirmer
-        self.deadline, self.progress = deadline, progress
+        self.deadline = deadline if isinstance(deadline, Deadline) else Deadline(deadline)
+        self.progress = progress
+        self.budget = cfg.max_boxes if box_budget is None else int(box_budget)
+        self.search_boxes = 0
         self.rows = CaseRows.from_case(case)
         self.C32, self.d32, _ = self.rows.torch(torch.float32)
         self.C64, self.d64, _ = self.rows.torch(torch.float64)
@@ -105,7 +144,7 @@ class CaseSearch:
         cand = x[f <= 1e-6 * (1.0 + f.abs())]
         if cand.shape[0] == 0:
             return False
-        found = self.confirmer.confirm(self.case, cand[:256].double().numpy())
+        found = self.confirmer.confirm(self.case, cand[:256].double().numpy(), deadline=self.deadline)
         self.cex.extend(found)
         return bool(found)
 
@@ -129,7 +168,7 @@ class CaseSearch:
         if self._try_candidates(starts.reshape(-1, n)):
             return True
         xb, _ = pgd_minimize(self.objective32, lo, hi, steps=cfg.attack_steps, starts=starts,
-                             early_stop_below=0.0)
+                             early_stop_below=0.0, deadline=self.deadline)
         return self._try_candidates(xb)
 
     # -- bounding ------------------------------------------------------------
@@ -217,15 +256,22 @@ class CaseSearch:
         self._pending: List[tuple] = []                  # provisionally certified (float32)
         sink = self._pending if cfg.confirm_float64 else None
         try:
-            return self._search(lo0, hi0, main, strict, sink)
+            with self.deadline.in_phase("branch-and-bound"):
+                return self._search(lo0, hi0, main, strict, sink)
         except NotImplementedError as exc:
             # the bounder refuses (e.g. a denominator interval containing 0): nothing is
             # claimed for the open boxes
-            return self._outcome(UNKNOWN, f"bound refused: {exc}")
+            return self._outcome(UNKNOWN, f"bound refused: {exc}", SEARCH_LIMIT)
+        except DeadlineExceeded as exc:
+            # provisionally certified boxes not yet re-checked in float64 do not count
+            return self._outcome(TIMEOUT, f"{exc} (wall-clock cap)", WALL_CAP)
 
     def _search(self, lo0, hi0, main: Frontier, strict: Frontier, sink) -> CaseOutcome:
         cfg = self.cfg
         vol0 = torch.ones(1, dtype=torch.float64)
+        if self.budget is not None and self.budget < 1:
+            return self._outcome(UNKNOWN, "box budget spent before this case", BUDGET)
+        self.search_boxes += 1
         if cfg.search_float64:
             lo0 = torch.as_tensor(self.case.lower, dtype=torch.float64).unsqueeze(0)
             hi0 = torch.as_tensor(self.case.upper, dtype=torch.float64).unsqueeze(0)
@@ -234,13 +280,16 @@ class CaseSearch:
         elif self._classify(lo0, hi0, vol0, self.b32, torch.float32, main, sink):
             return self._outcome(SAT)
         while len(main) or len(strict) or self._pending:
-            if time.monotonic() > self.deadline:
-                return self._outcome(TIMEOUT, "timeout")
+            self.deadline.check()
+            spent = self._budget_left() < 2 * self._k()
             if self._pending and (sum(p[0].shape[0] for p in self._pending) >= cfg.batch_size
-                                  or not len(main)):
+                                  or not len(main) or spent):
                 if self._confirm64(strict):
                     return self._outcome(SAT)
                 continue
+            if spent:
+                return self._outcome(UNKNOWN, f"box budget of {self.budget} boxes spent "
+                                     f"({self.search_boxes} bounded)", BUDGET)
             if len(strict):
                 sat = self._expand(strict, self.b64, torch.float64, None)
             else:
@@ -248,10 +297,17 @@ class CaseSearch:
             if sat:
                 return self._outcome(SAT)
             if self._stuck:
-                return self._outcome(UNKNOWN, self._stuck)
+                return self._outcome(UNKNOWN, self._stuck, SEARCH_LIMIT)
         return self._outcome(UNSAT)
 
     _stuck: str = ""
+
+    def _k(self) -> int:
+        """Children bounded per split: 2 per candidate dimension."""
+        return self.cfg.fsb_candidates if self.cfg.branching == "fsb" else 1
+
+    def _budget_left(self) -> float:
+        return float("inf") if self.budget is None else self.budget - self.search_boxes
 
     def _classify(self, lo, hi, vol, bounder, dtype, frontier: Frontier, sink,
                   bounds=None) -> bool:
@@ -285,8 +341,11 @@ class CaseSearch:
         the children of the chosen split.  True on a confirmed SAT."""
         cfg = self.cfg
         self._batches += 1
-        k = cfg.fsb_candidates if cfg.branching == "fsb" else 1
-        box = frontier.pop(max(1, cfg.batch_size // (2 * k)))
+        k = self._k()
+        # never bound past the budget: shrink the last batch to fit (the caller has
+        # checked that at least one split fits)
+        room = min(cfg.batch_size, self._budget_left())
+        box = frontier.pop(max(1, int(room // (2 * k))))
         lo, hi, vol = box["lo"], box["hi"], box["vol"]
         if self._batches % cfg.attack_every == 0:
             worst = torch.argsort(box["val"])[: cfg.attack_boxes]
@@ -302,7 +361,7 @@ class CaseSearch:
         # boxes several levels deep at once (dimension choices from the parent's
         # bound with the children's widths), so each call bounds about a batch.
         levels = 0
-        while (lo.shape[0] * 2 * k * 2 <= cfg.batch_size and levels < cfg.max_multi_split
+        while (lo.shape[0] * 2 * k * 2 <= room and levels < cfg.max_multi_split
                and bool(((hi - lo).max(dim=1).values > 2 * cfg.min_width).all())):
             d1 = self._candidate_dims(lo, hi, row_lb0, A0)[:, 0]
             lo, hi = split_boxes(lo, hi, d1)
@@ -319,6 +378,7 @@ class CaseSearch:
         clo, chi = torch.cat(kids_lo), torch.cat(kids_hi)            # (k*2N, n)
         row_lb, val, A = self._bound(bounder, clo, chi, dtype, self.need_A)
         self.boxes += clo.shape[0]
+        self.search_boxes += clo.shape[0]
         if k > 1:
             # keep, per parent, the split whose worse child has the highest bound
             v = val.view(k, 2, N)
@@ -343,7 +403,8 @@ class CaseSearch:
         if self.progress is not None:
             self.progress(self.certified, self.boxes)
 
-    def _outcome(self, verdict: str, message: str = "") -> CaseOutcome:
+    def _outcome(self, verdict: str, message: str = "", stopped_by: Optional[str] = None) -> CaseOutcome:
         return CaseOutcome(verdict=verdict, boxes=self.boxes,
                            certified_volume=1.0 if verdict == UNSAT else min(self.certified, 1.0),
-                           counterexamples=self.cex, min_lower_bound=self.min_lb, message=message)
+                           counterexamples=self.cex, min_lower_bound=self.min_lb, message=message,
+                           search_boxes=self.search_boxes, stopped_by=stopped_by)

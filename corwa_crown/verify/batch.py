@@ -89,11 +89,12 @@ def _worker_init(threads: int, options: Optional[dict] = None) -> None:
     import warnings
     import torch
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from auto_LiRPA
-    torch.set_num_threads(threads)
+    torch.set_num_threads(threads)  # before anything is loaded
     global _VERIFIER
     from .api import Verifier, VerifyConfig
     from .bab import BabConfig
-    _VERIFIER = Verifier(VerifyConfig(bab=BabConfig(**(options or {}))))
+    from . import lirpa_adapter  # noqa: F401  (imported here, never cut by an instance's hard stop)
+    _VERIFIER = Verifier(VerifyConfig(bab=BabConfig(**(options or {})), threads=threads))
 
 
 _VERIFIER = None
@@ -145,8 +146,7 @@ def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
             seen.add(inst.key)
             todo.append(inst)
     workers = max(1, int(workers))
-    ncores = os.cpu_count() or 1
-    threads = threads or max(1, ncores // workers)
+    threads = threads or 1  # one per worker unless asked (see verify/threads.py)
     new_file = not results.exists() or results.stat().st_size == 0
     t0 = time.monotonic()
     with open(results, "a", newline="") as fh:

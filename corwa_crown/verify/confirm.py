@@ -8,6 +8,7 @@ receives (float32 for ONNX) that still lie inside the box.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import List, Optional
 
@@ -55,8 +56,14 @@ class Confirmer:
         with torch.no_grad():
             return self._model64(torch.as_tensor(x, dtype=torch.float64)).numpy()
 
-    def confirm(self, case: Case, candidates: np.ndarray) -> List[Counterexample]:
-        """Return the candidates (K, n_in) that really violate ``case``, re-evaluated."""
+    def confirm(self, case: Case, candidates: np.ndarray, deadline=None,
+                chunk: int = 64) -> List[Counterexample]:
+        """Return the candidates (K, n_in) that really violate ``case``, re-evaluated.
+
+        deadline: a :class:`~corwa_crown.verify.deadline.Deadline` checked before each
+        chunk of ``chunk`` candidates (files with a fixed batch of 1 are evaluated one
+        sample at a time, which adds up on big graphs).
+        """
         pts = []
         for x in np.atleast_2d(candidates):
             if self.onnx_path is not None:
@@ -69,7 +76,13 @@ class Confirmer:
         if not pts:
             return []
         X = np.stack(pts)
-        Y = self.outputs(X)
+        parts = []
+        with (deadline.in_phase("confirmation") if deadline is not None else contextlib.nullcontext()):
+            for i in range(0, X.shape[0], chunk):
+                if deadline is not None:
+                    deadline.check()
+                parts.append(self.outputs(X[i:i + chunk]))
+        Y = np.concatenate(parts)
         ok = case.contains(X) & case.violated(Y)
         return [Counterexample(x=X[i].copy(), y=Y[i].copy(), checked_by=self.name)
                 for i in np.nonzero(ok)[0]]

@@ -1,8 +1,10 @@
 """One VNN-COMP instance from files: ONNX + VNN-LIB in, a result file out.
 
-The clock starts before anything is read, as in VNN-COMP.  Any failure to read
-or convert the inputs becomes an ``error`` verdict with the reason; it never
-raises, so a batch job can go on.
+The clock starts before anything is read, as in VNN-COMP (the command line also
+counts the process's own start-up, see ``already_elapsed``).  Every phase watches
+the deadline, with a SIGALRM hard stop 1 s after it as a backstop, so a run returns
+within about timeout + 1 s.  Any failure to read or convert the inputs becomes an
+``error`` verdict with the reason; it never raises, so a batch job can go on.
 """
 from __future__ import annotations
 
@@ -11,7 +13,8 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from .result import ERROR, SAT, VerifyResult
+from .deadline import Deadline, DeadlineExceeded, hard_stop
+from .result import ERROR, SAT, TIMEOUT, WALL_CAP, VerifyResult
 
 
 def format_result_file(res: VerifyResult) -> str:
@@ -36,28 +39,45 @@ def write_result_file(res: VerifyResult, path: str) -> None:
 
 
 def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None,
-                 result_file: Optional[str] = None, progress=None) -> VerifyResult:
-    """Verify one (ONNX, VNN-LIB) pair; errors become an ``error`` result."""
-    t0 = time.monotonic()
+                 result_file: Optional[str] = None, progress=None,
+                 already_elapsed: float = 0.0) -> VerifyResult:
+    """Verify one (ONNX, VNN-LIB) pair; errors become an ``error`` result.
+
+    already_elapsed: seconds of the timeout spent before this call (the process's
+    start-up for ``corwa verify``); they count in the deadline and in ``time_s``.
+    """
+    t0 = time.monotonic() - max(0.0, float(already_elapsed))
+    dl = Deadline(t0 + float(timeout))
+    stop, res = None, None
     try:
-        from ..spec.onnx_load import load_onnx  # noqa: F401  (import errors surface here)
-        from ..spec.vnnlib import read_vnnlib
-        from .api import Verifier
-        verifier = verifier or Verifier()
-        if not os.path.isfile(onnx_path):
-            raise FileNotFoundError(f"{onnx_path}: no such ONNX file")
-        if not os.path.isfile(vnnlib_path):
-            raise FileNotFoundError(f"{vnnlib_path}: no such VNN-LIB file")
-        model = verifier.model_for(onnx_path)
-        spec = read_vnnlib(vnnlib_path, n_in=model.n_in, n_out=model.n_out)
-        remaining = max(0.0, float(timeout) - (time.monotonic() - t0))
-        res = verifier.verify(onnx_path, spec, timeout=remaining, progress=progress)
-        res.time_s = time.monotonic() - t0
+        with hard_stop(dl) as stop:
+            from ..spec.onnx_load import load_onnx  # noqa: F401  (import errors surface here)
+            from ..spec.vnnlib import read_vnnlib
+            from .api import Verifier
+            verifier = verifier or Verifier()
+            if not os.path.isfile(onnx_path):
+                raise FileNotFoundError(f"{onnx_path}: no such ONNX file")
+            if not os.path.isfile(vnnlib_path):
+                raise FileNotFoundError(f"{vnnlib_path}: no such VNN-LIB file")
+            model = verifier.model_for(onnx_path, deadline=dl)
+            dl.enter("reading the VNN-LIB file")
+            spec = read_vnnlib(vnnlib_path, n_in=model.n_in, n_out=model.n_out)
+            dl.check()
+            res = verifier.verify(onnx_path, spec, progress=progress, deadline=dl)
+            res.time_s = time.monotonic() - t0
+    except DeadlineExceeded as exc:
+        # (an alarm in the instant after the result was made must not replace it)
+        if res is None:
+            res = VerifyResult(verdict=TIMEOUT, time_s=time.monotonic() - t0,
+                               message=f"{exc} (wall-clock cap)", stopped_by=WALL_CAP)
     except Exception as exc:  # noqa: BLE001 - every failure must become a result row
         msg = str(exc) or type(exc).__name__
         if not isinstance(exc, (ValueError, FileNotFoundError, OSError)):
             msg = f"{type(exc).__name__}: {msg}"
         res = VerifyResult(verdict=ERROR, time_s=time.monotonic() - t0, message=msg)
+    if stop is not None and stop.fired and verifier is not None:
+        # the alarm may have cut a bound computation short: rebuild this network next time
+        verifier.forget(onnx_path)
     if result_file:
         write_result_file(res, result_file)
     return res

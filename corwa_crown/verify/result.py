@@ -13,6 +13,11 @@ TIMEOUT = "timeout"
 ERROR = "error"
 VERDICTS = (UNSAT, SAT, UNKNOWN, TIMEOUT, ERROR)
 
+# Why a search ended without a verdict (VerifyResult.stopped_by; None when it finished):
+BUDGET = "budget"            # BabConfig.max_boxes spent: deterministic, same on any machine
+WALL_CAP = "wall_cap"        # the wall-clock timeout (a safety cap): depends on machine load
+SEARCH_LIMIT = "search_limit"  # boxes below min_width, or a bound the bounder refuses
+
 
 @dataclass
 class Counterexample:
@@ -29,7 +34,12 @@ class VerifyResult:
     """Outcome of :func:`corwa_crown.verify`.
 
     certified_fraction: share of the spec's input volume proven safe (1.0 for unsat).
-    boxes: number of boxes whose bounds were computed.
+    boxes: number of boxes whose bounds were computed (search boxes plus the float64
+    re-checks of provisionally certified ones).
+    search_boxes: the boxes counted against ``BabConfig.max_boxes`` (every box the
+    search bounded, float32 or float64, except those float64 re-checks).
+    stopped_by: None when the search finished (sat / unsat), else BUDGET, WALL_CAP or
+    SEARCH_LIMIT.  Only a WALL_CAP verdict may differ between a quiet and a busy machine.
     """
 
     verdict: str
@@ -40,6 +50,8 @@ class VerifyResult:
     message: str = ""
     min_lower_bound: Optional[float] = None
     settings: dict = field(default_factory=dict)
+    search_boxes: int = 0
+    stopped_by: Optional[str] = None
 
     @property
     def counterexample(self) -> Optional[Counterexample]:
