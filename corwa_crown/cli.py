@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from typing import List, Optional
@@ -32,6 +33,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.print_help()
         return 2
     _help, _add, run = REGISTRY[args.command]
+    global _LAST_COMMAND
+    _LAST_COMMAND = args.command
     try:
         return int(run(args) or 0)
     except ConfigError as e:
@@ -40,5 +43,24 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
 
 
+_LAST_COMMAND: Optional[str] = None
+
+# Commands whose outputs are all written and closed when they return (verify writes its
+# result file atomically): the process may end at once.  Tearing down torch and a
+# large traced bound graph takes about a second on a loaded machine, which would push
+# `corwa verify --timeout T` past T + 2 s measured from outside.
+_FAST_EXIT = {"verify"}
+
+
+def entry() -> None:
+    """Console-script entry point: ``main()``, then a fast exit for ``_FAST_EXIT`` commands."""
+    rc = main()
+    if _LAST_COMMAND in _FAST_EXIT:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(int(rc or 0))
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

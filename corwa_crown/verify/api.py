@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..spec.spec import Spec, SpecError
-from .attack import corner_and_centre_points, pgd_minimize, sample_starts
+from .attack import corner_and_centre_points, pgd_minimize, sample_chunk, sample_starts
 from .bab import BabConfig, CaseSearch
 from .confirm import Confirmer
 from .deadline import Deadline, DeadlineExceeded
@@ -178,6 +178,7 @@ class Verifier:
 
         # 1. falsification on the whole case boxes
         dl.enter("falsification")
+        chunk = sample_chunk(m32)
         for case in spec.cases:
             rows = CaseRows.from_case(case)
             C, d, _ = rows.torch(torch.float32)
@@ -189,7 +190,7 @@ class Verifier:
 
             pts = corner_and_centre_points(lo, hi).reshape(-1, spec.n_in)
             starts, _ = sample_starts(obj, lo, hi, cfg.probe_samples, cfg.attack_restarts,
-                                      seed=cfg.bab.seed, deadline=dl)
+                                      seed=cfg.bab.seed, chunk=chunk, deadline=dl)
             xs, _ = pgd_minimize(obj, lo, hi, steps=cfg.attack_steps, seed=cfg.bab.seed,
                                  early_stop_below=0.0, starts=starts, deadline=dl)
             cand = torch.cat([pts, starts[0], xs])

@@ -98,6 +98,18 @@ def pgd_minimize(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, steps: int =
     return xb.detach(), f2[torch.arange(B), idx].detach()
 
 
+def sample_chunk(model: torch.nn.Module, budget: int = 1 << 22, most: int = 8192,
+                 least: int = 64) -> int:
+    """Points per sampling chunk so that one chunk costs about ``budget`` multiply-adds
+    (parameters x points): the deadline is looked at about every 0.1 s even on wide
+    networks.  Depends on the model only, never on the clock."""
+    tensors = list(model.parameters()) + list(model.buffers())
+    if hasattr(model, "constants"):   # OnnxModule keeps its weights as plain tensors
+        tensors += list(model.constants().values())
+    n_par = sum(t.numel() for t in tensors) or 1
+    return int(min(most, max(least, budget // n_par)))
+
+
 def sample_starts(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, samples: int, keep: int,
                   seed: int = 0, chunk: int = 8192,
                   deadline: Optional[Deadline] = None) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -108,7 +120,7 @@ def sample_starts(fn: Objective, lo: torch.Tensor, hi: torch.Tensor, samples: in
     (which settle in a nearby local minimum) but hit by dense sampling.
     deadline: checked before every chunk (raises DeadlineExceeded).  The chunk size
     does not change the samples drawn (one generator stream), only how often the
-    deadline is looked at: 8192 points of a wide network take about a second.
+    deadline is looked at (see :func:`sample_chunk`).
     """
     g = torch.Generator().manual_seed(int(seed))
     n = lo.shape[1]

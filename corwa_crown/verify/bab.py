@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ..spec.spec import Case
-from .attack import pgd_minimize
+from .attack import pgd_minimize, sample_chunk
 from .confirm import Confirmer
 from .deadline import Deadline, DeadlineExceeded
 from .frontier import Frontier, split_boxes
@@ -129,6 +129,7 @@ class CaseSearch:
         self.min_lb: Optional[float] = None
         self._batches = 0
         self._gen = torch.Generator().manual_seed(cfg.seed)
+        self._chunk = sample_chunk(model32)  # points per objective call (deadline checks between)
 
     # -- probes ------------------------------------------------------------
     def objective32(self, x: torch.Tensor) -> torch.Tensor:
@@ -160,8 +161,13 @@ class CaseSearch:
         R = max(2, cfg.attack_samples // max(1, N))
         u = torch.rand((N, R, n), generator=self._gen, dtype=lo.dtype)
         x = lo.unsqueeze(1) + u * (hi - lo).unsqueeze(1)
+        flat = x.reshape(-1, n)
+        parts = []
         with torch.no_grad():
-            f = self.objective32(x.reshape(-1, n)).view(N, R)
+            for i in range(0, flat.shape[0], self._chunk):
+                self.deadline.check()
+                parts.append(self.objective32(flat[i:i + self._chunk]))
+        f = torch.cat(parts).view(N, R)
         k = min(cfg.attack_restarts, R)
         idx = f.topk(k, dim=1, largest=False).indices
         starts = torch.gather(x, 1, idx.unsqueeze(2).expand(N, k, n))

@@ -2,8 +2,8 @@
 
 The clock starts before anything is read, as in VNN-COMP (the command line also
 counts the process's own start-up, see ``already_elapsed``).  Every phase watches
-the deadline, with a SIGALRM hard stop 1 s after it as a backstop, so a run returns
-within about timeout + 1 s.  Any failure to read or convert the inputs becomes an
+the deadline, with a SIGALRM hard stop 0.5 s after it as a backstop (for one step
+that runs long, e.g. tracing a huge graph), so a run returns within about timeout + 1 s.  Any failure to read or convert the inputs becomes an
 ``error`` verdict with the reason; it never raises, so a batch job can go on.
 """
 from __future__ import annotations
@@ -50,7 +50,7 @@ def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None
     dl = Deadline(t0 + float(timeout))
     stop, res = None, None
     try:
-        with hard_stop(dl) as stop:
+        with hard_stop(dl, grace_s=0.5) as stop:
             from ..spec.onnx_load import load_onnx  # noqa: F401  (import errors surface here)
             from ..spec.vnnlib import read_vnnlib
             from .api import Verifier
