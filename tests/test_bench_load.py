@@ -1,0 +1,44 @@
+"""tools/bench_load.py: reading verdicts from report.json files and comparing passes
+(the runs themselves are the benchmark, not a test)."""
+import importlib.util
+from pathlib import Path
+
+spec = importlib.util.spec_from_file_location(
+    "bench_load", Path(__file__).resolve().parents[1] / "tools" / "bench_load.py")
+bench_load = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bench_load)
+
+
+def test_report_verdicts_reads_certify_and_band_forms():
+    certify_like = {"queries": [{"name": "lyap_1", "agent": 1, "condition": "lyapunov", "verdict": "unsat"},
+                                {"agent": 2, "condition": "barrier", "verdict": "timeout"}],
+                    "reverify": {"tanh_cert_barrier_1": {"verdict": "unsat", "seconds": 1.0}},
+                    "seed": 0}
+    v = bench_load.report_verdicts(certify_like)
+    assert v["lyap_1"] == "unsat"
+    assert v["agent2/barrier"] == "timeout"
+    assert v["/reverify/tanh_cert_barrier_1"] == "unsat"
+    assert len(v) == 3
+
+
+def _pass(rows):
+    return {"rows": rows, "wall_s": 1.0, "loadavg_before": [0, 0, 0], "loadavg_after": [0, 0, 0]}
+
+
+def test_compare_batch_flags_any_difference():
+    a = {"i1": {"verdict": "unsat", "search_boxes": 10, "certified_fraction": 1.0, "stopped_by": None, "time_s": 1}}
+    same = bench_load.compare_batch(_pass(a), _pass({"i1": dict(a["i1"], time_s=5)}))
+    assert same["identical"] and same["differing"] == []
+    other = bench_load.compare_batch(_pass(a), _pass({"i1": dict(a["i1"], search_boxes=11)}))
+    assert not other["identical"] and other["differing"] == ["i1"]
+    cap = bench_load.compare_batch(_pass(a), _pass({"i1": dict(a["i1"], verdict="timeout",
+                                                                 stopped_by="wall_cap")}))
+    assert not cap["identical"] and cap["stopped_by_wall_cap"] == ["i1"]
+
+
+def test_compare_command_needs_verdicts_on_both_sides():
+    q = {"rc": 0, "wall_s": 1, "verdicts": {"a": "unsat"}, "loadavg_before": [], "loadavg_after": [],
+         "output_tail": ""}
+    assert bench_load.compare_command(q, dict(q))["identical"]
+    assert not bench_load.compare_command(q, dict(q, verdicts={"a": "timeout"}))["identical"]
+    assert not bench_load.compare_command(dict(q, verdicts={}), dict(q, verdicts={}))["identical"]
