@@ -271,3 +271,53 @@ def test_batch_worker_sets_threads_before_loading():
     finally:
         batch._VERIFIER = None
         torch.set_num_threads(old)
+
+
+def test_max_boxes_on_the_command_line(slow_instances, tmp_path):
+    """``corwa verify --max-boxes`` and ``corwa batch --max-boxes``: a spent budget is an
+    ``unknown`` that says so (the VNN-COMP --timeout stays the wall-clock cap)."""
+    onnx_path, spec_path = slow_instances["branch-and-bound"]
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    p = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "verify", str(onnx_path), str(spec_path),
+                        "--timeout", "300", "--max-boxes", "300", "--no-progress"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.startswith("unknown") and "box budget of 300" in p.stdout, p.stdout
+    boxes = int(p.stdout.split("boxes=")[1].split()[0])
+    assert 0 < boxes <= 300 + 512  # search boxes <= 300, plus float64 re-checks at most
+    csv_path = tmp_path / "instances.csv"
+    csv_path.write_text(f"{onnx_path.name},{spec_path.name},300\n")
+    res = tmp_path / "results.csv"
+    p = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "batch", str(csv_path),
+                        "--root", str(onnx_path.parent), "--results", str(res), "--workers", "1",
+                        "--max-boxes", "300", "--no-progress"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    import csv
+    rows = list(csv.DictReader(open(res)))
+    assert rows[0]["result"] == "unknown" and "box budget of 300" in rows[0]["message"], rows
+
+
+class _Sleepy(torch.nn.Module):
+    """A network whose big batches take 60 s each: only the hard stop can end that."""
+
+    def __init__(self):
+        super().__init__()
+        self.lin = torch.nn.Linear(2, 1)
+
+    def forward(self, x):
+        if x.shape[0] > 100 and not torch.jit.is_tracing():
+            time.sleep(60)
+        return self.lin(x) * 0 + 1.0
+
+
+def test_api_hard_stop_ends_a_step_that_runs_long():
+    spec = Spec.all_nonnegative(-np.ones(2), np.ones(2), 1)
+    t = time.monotonic()
+    res = verify(_Sleepy(), spec, timeout=1.0)
+    elapsed = time.monotonic() - t
+    assert res.verdict == "timeout" and res.stopped_by == "wall_cap", res.summary()
+    assert "timeout during falsification (hard stop)" in res.message, res.message
+    assert elapsed < 1.0 + 1.5, elapsed
+    import signal
+    assert signal.getsignal(signal.SIGALRM) == signal.SIG_DFL  # the caller's handler is back

@@ -21,7 +21,7 @@ from ..spec.spec import Spec, SpecError
 from .attack import corner_and_centre_points, pgd_minimize, sample_chunk, sample_starts
 from .bab import BabConfig, CaseSearch
 from .confirm import Confirmer
-from .deadline import Deadline, DeadlineExceeded
+from .deadline import Deadline, DeadlineExceeded, hard_stop
 from .objective import CaseRows
 from .result import BUDGET, SAT, TIMEOUT, UNKNOWN, UNSAT, WALL_CAP, VerifyResult
 from .threads import torch_threads
@@ -150,13 +150,24 @@ class Verifier:
                     "unsat_confirmed_in_float64": cfg.bab.confirm_float64}
         with torch_threads(cfg.threads) as n_threads:
             settings["threads"] = n_threads
+            res, stop = None, None
             try:
-                return self._run(model, spec, dl, t0, settings, progress)
+                # The phases check the deadline between units of work; on a heavily loaded
+                # machine one bound call can take many seconds, so a SIGALRM 0.5 s after
+                # the deadline interrupts it (main thread only; not armed when the caller
+                # owns SIGALRM or an outer hard stop is armed, e.g. by verify_files).
+                with hard_stop(dl, grace_s=0.5) as stop:
+                    res = self._run(model, spec, dl, t0, settings, progress)
             except DeadlineExceeded as exc:
-                # only reached outside branch-and-bound (which keeps its partial result)
-                return VerifyResult(verdict=TIMEOUT, time_s=time.monotonic() - t0,
-                                    message=f"{exc} (wall-clock cap)", settings=settings,
-                                    stopped_by=WALL_CAP)
+                # only reached outside branch-and-bound (which keeps its partial result);
+                # an alarm in the instant after the result was made must not replace it
+                if res is None:
+                    res = VerifyResult(verdict=TIMEOUT, time_s=time.monotonic() - t0,
+                                       message=f"{exc} (wall-clock cap)", settings=settings,
+                                       stopped_by=WALL_CAP)
+            if stop is not None and stop.fired and isinstance(model, (str, Path)):
+                self.forget(model)  # the alarm may have cut a bound computation short
+            return res
 
     def _run(self, model, spec: Spec, dl: Deadline, t0: float, settings: dict,
              progress) -> VerifyResult:
