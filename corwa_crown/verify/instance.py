@@ -51,6 +51,7 @@ def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None
     stop, res = None, None
     try:
         with hard_stop(dl, grace_s=0.5) as stop:
+            dl.check()  # "start-up": the process's own start may have used the timeout
             from ..spec.onnx_load import load_onnx  # noqa: F401  (import errors surface here)
             from ..spec.vnnlib import read_vnnlib
             from .api import Verifier
