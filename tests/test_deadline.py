@@ -324,3 +324,14 @@ def test_api_hard_stop_ends_a_step_that_runs_long():
     assert elapsed < 1.0 + 1.5, elapsed
     import signal
     assert signal.getsignal(signal.SIGALRM) == signal.SIG_DFL  # the caller's handler is back
+
+
+def test_infinite_timeout_arms_no_alarm():
+    import signal
+    net = torch.nn.Sequential(torch.nn.Linear(2, 1))
+    with torch.no_grad():
+        net[0].weight.zero_()
+        net[0].bias.fill_(1.0)
+    res = verify(net, Spec.all_nonnegative(-np.ones(2), np.ones(2), 1), timeout=float("inf"))
+    assert res.verdict == "unsat" and res.stopped_by is None
+    assert signal.getsignal(signal.SIGALRM) == signal.SIG_DFL

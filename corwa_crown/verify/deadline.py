@@ -15,6 +15,7 @@ from count budgets (``BabConfig.max_boxes``), never from this clock.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import threading
@@ -110,7 +111,8 @@ def hard_stop(deadline: Deadline, grace_s: float = 1.0) -> Iterator[HardStop]:
     deadline, or when SIGALRM already has a handler of the caller's.
     """
     state = HardStop()
-    usable = (deadline.at is not None and threading.current_thread() is threading.main_thread()
+    usable = (deadline.at is not None and math.isfinite(deadline.at)
+              and threading.current_thread() is threading.main_thread()
               and hasattr(signal, "setitimer")
               and signal.getsignal(signal.SIGALRM) in (signal.SIG_DFL, None))
     if not usable:
