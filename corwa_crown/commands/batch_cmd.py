@@ -18,9 +18,16 @@ def _add(p: argparse.ArgumentParser) -> None:
                    help="results CSV, appended and flushed per instance; rows already there are "
                         "skipped, so re-running resumes (default results.csv)")
     p.add_argument("--workers", type=int, default=2,
-                   help="worker processes, one instance each (default 2)")
+                   help="worker processes, one instance each (default 2); with --backend ray and "
+                        "no --address, the CPUs of the local Ray started for the run")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch threads per worker (default: cores / workers)")
+                   help="torch threads per worker (default: cores / workers; 1 with --backend ray)")
+    p.add_argument("--backend", choices=["process", "ray"], default="process",
+                   help="process: a local process pool (default); ray: every instance a Ray task "
+                        "(needs pip install 'corwa-crown[ray]'); this process alone writes the results")
+    p.add_argument("--address", default=None,
+                   help="with --backend ray: the cluster, 'auto' or HOST:PORT of a `ray start --head` "
+                        "node (default: start a local Ray for this run)")
     p.add_argument("--cex-dir", default=None,
                    help="write each instance's VNN-COMP result file here (counterexamples for sat)")
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
@@ -30,6 +37,10 @@ def _add(p: argparse.ArgumentParser) -> None:
 
 def _run(args) -> int:
     from ..verify.batch import InstancesError, run_batch
+    from ..verify.executor import ExecutorError
+    if args.address is not None and args.backend != "ray":
+        print("error: --address needs --backend ray", file=sys.stderr)
+        return EXIT_ERROR
     inst = Path(args.instances)
     root = Path(args.root) if args.root else inst.parent
     opts = {"branching": args.branching, "method": args.method, "batch_size": args.batch_size,
@@ -37,8 +48,9 @@ def _run(args) -> int:
     try:
         summary = run_batch(inst, root, Path(args.results), workers=args.workers,
                             threads=args.threads, cex_dir=args.cex_dir,
-                            show_progress=not args.no_progress, options=opts)
-    except InstancesError as exc:
+                            show_progress=not args.no_progress, options=opts,
+                            backend=args.backend, address=args.address)
+    except (InstancesError, ExecutorError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     text = json.dumps(summary, indent=2)

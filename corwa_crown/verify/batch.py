@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import io
-import multiprocessing as mp
 import os
 import statistics
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Tuple
 
 from .result import ERROR, VERDICTS
+from .executor import JobFailed, make_executor
 
 RESULT_COLUMNS = ["onnx", "vnnlib", "result", "time_s", "boxes", "certified_fraction",
                   "message", "counterexample_file"]
@@ -112,12 +112,39 @@ def run_instance(inst: Instance, root: str, cex_dir: Optional[str]) -> dict:
     if cex_dir:
         stem = f"{Path(inst.onnx).stem}__{Path(inst.vnnlib).stem}.counterexample"
         cex_file = os.path.join(cex_dir, stem)
-    rec = verify_files(onnx_path, spec_path, inst.timeout, verifier=_VERIFIER, result_file=cex_file)
-    return {"onnx": inst.onnx, "vnnlib": inst.vnnlib, "result": rec.verdict,
-            "time_s": f"{rec.time_s:.3f}", "boxes": rec.boxes,
-            "certified_fraction": f"{rec.certified_fraction:.6f}",
-            "message": rec.message.replace("\n", " ")[:500],
-            "counterexample_file": cex_file if (cex_file and rec.verdict == "sat") else ""}
+    # The result file's text travels back with the row and the driver writes it:
+    # on a Ray cluster this worker may be on another machine.
+    rec = verify_files(onnx_path, spec_path, inst.timeout, verifier=_VERIFIER)
+    row = {"onnx": inst.onnx, "vnnlib": inst.vnnlib, "result": rec.verdict,
+           "time_s": f"{rec.time_s:.3f}", "boxes": rec.boxes,
+           "certified_fraction": f"{rec.certified_fraction:.6f}",
+           "message": rec.message.replace("\n", " ")[:500],
+           "counterexample_file": cex_file if (cex_file and rec.verdict == "sat") else ""}
+    if cex_file:
+        from .instance import format_result_file
+        row[_RESULT_FILE] = (cex_file, format_result_file(rec))
+    return row
+
+
+_RESULT_FILE = "_result_file"  # (path, text) in a worker's row; popped by the driver
+
+
+def _failed_row(inst: Instance, failed: JobFailed, cex_dir: Optional[str]) -> dict:
+    """The ``error`` row of an instance whose worker kept dying (or that raised)."""
+    row = {"onnx": inst.onnx, "vnnlib": inst.vnnlib, "result": ERROR, "time_s": "0.000", "boxes": 0,
+           "certified_fraction": f"{0.0:.6f}", "message": failed.reason.replace("\n", " ")[:500],
+           "counterexample_file": ""}
+    if cex_dir:
+        stem = f"{Path(inst.onnx).stem}__{Path(inst.vnnlib).stem}.counterexample"
+        row[_RESULT_FILE] = (os.path.join(cex_dir, stem), ERROR + "\n")
+    return row
+
+
+def _write_text_atomic(path: str, text: str) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
 
 
 def _star(args):
@@ -126,10 +153,15 @@ def _star(args):
 
 def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
               threads: Optional[int] = None, cex_dir: Optional[Path] = None,
-              show_progress: bool = True, options: Optional[dict] = None) -> dict:
+              show_progress: bool = True, options: Optional[dict] = None,
+              backend: str = "process", address: Optional[str] = None) -> dict:
     """Run every instance not yet in ``results``; returns the summary of the whole file.
 
     options: BabConfig fields (branching, method, batch_size, ...) for every instance.
+    backend: "process" (local pool, ``workers`` processes) or "ray" (one task per
+             instance on the cluster at ``address``; None starts a local Ray with
+             ``workers`` CPUs); see verify/executor.py.  Only this process writes
+             ``results`` and the result files.
     """
     from tqdm import tqdm
     insts = read_instances(instances_csv)
@@ -146,26 +178,29 @@ def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
             todo.append(inst)
     workers = max(1, int(workers))
     ncores = os.cpu_count() or 1
-    threads = threads or max(1, ncores // workers)
+    # Ray: one torch thread per task (the measured best on CPU); the cluster packs tasks on cores.
+    threads = threads or (1 if backend == "ray" else max(1, ncores // workers))
     new_file = not results.exists() or results.stat().st_size == 0
     t0 = time.monotonic()
+    cex_str = str(cex_dir) if cex_dir else None
+    # Made before the results file is touched: a missing backend leaves nothing behind.
+    ex = make_executor(backend, workers, address, init=_worker_init, initargs=(threads, options),
+                       threads=threads) if todo else None
     with open(results, "a", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
         if new_file:
             w.writeheader()
             fh.flush()
-        args = [(inst, str(root), str(cex_dir) if cex_dir else None) for inst in todo]
+        args = [(inst, str(root), cex_str) for inst in todo]
         bar = tqdm(total=len(todo), desc="instances", unit="inst", disable=not show_progress)
-        if workers == 1:
-            _worker_init(threads, options)
-            it: Iterable[dict] = map(_star, args)
-            pool = None
-        else:
-            ctx = mp.get_context("spawn")  # torch and fork do not mix well
-            pool = ctx.Pool(workers, initializer=_worker_init, initargs=(threads, options))
-            it = pool.imap_unordered(_star, args)
+        it: Iterable = ex.imap_unordered(_star, args) if ex is not None else ()
         try:
-            for row in it:
+            for idx, row in it:
+                if isinstance(row, JobFailed):
+                    row = _failed_row(todo[idx], row, cex_str)
+                result_file = row.pop(_RESULT_FILE, None)
+                if result_file is not None:
+                    _write_text_atomic(*result_file)
                 w.writerow(row)
                 fh.flush()
                 os.fsync(fh.fileno())
@@ -173,11 +208,12 @@ def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
                 bar.set_postfix_str(f"{row['result']} {Path(row['onnx']).stem}")
         finally:
             bar.close()
-            if pool is not None:
-                pool.terminate()
+            if ex is not None:
+                ex.close()
     summary = summarize(results)
     summary["wall_s_this_run"] = round(time.monotonic() - t0, 3)
     summary["workers"], summary["threads_per_worker"] = workers, threads
+    summary["backend"] = backend
     summary["skipped_already_done"] = len(insts) - len(todo)
     return summary
 
