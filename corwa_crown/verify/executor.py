@@ -3,7 +3,9 @@
 ``make_executor(kind, workers, address)`` returns an :class:`Executor` whose
 ``imap_unordered(fn, jobs)`` yields ``(index, outcome)`` pairs as jobs finish, in
 completion order.  ``outcome`` is ``fn(jobs[index])`` or a :class:`JobFailed`;
-every index is yielded exactly once.  Nothing here writes files: the caller (the
+every index is yielded exactly once.  Jobs are taken from the iterable only
+as workers become free (Ray: at most twice the cluster's CPUs ahead), so a
+generator may stop early, e.g. at a deadline.  Nothing here writes files: the caller (the
 driver) alone records results, so a driver killed with ``kill -9`` loses only
 the jobs in flight.
 
@@ -182,19 +184,43 @@ class ProcessExecutor(Executor):
         self._slots: List[_Slot] = []
 
     def imap_unordered(self, fn, jobs):
-        jobs = list(jobs)
-        queue = deque(range(len(jobs)))
-        attempts = [0] * len(jobs)
+        source = enumerate(jobs)
+        held: Dict[int, Any] = {}      # jobs taken from `jobs` and not finished yet
+        attempts: Dict[int, int] = {}
+        retry: deque = deque()         # indices of jobs whose process died, run first
+
+        def take() -> Optional[int]:
+            # Jobs are pulled only when a process is free, so a generator can decide late.
+            if retry:
+                return retry.popleft()
+            nxt = next(source, None)
+            if nxt is None:
+                return None
+            held[nxt[0]] = nxt[1]
+            attempts[nxt[0]] = 0
+            return nxt[0]
+
         try:
-            while queue or any(s.job is not None for s in self._slots):
-                for s in self._slots:  # hand queued jobs to idle processes, start more up to `workers`
-                    if s.job is None and queue:
-                        self._give(s, queue.popleft(), fn, jobs, attempts)
-                while queue and len(self._slots) < min(self.workers, len(jobs)):
+            while True:
+                for s in [s for s in self._slots if s.job is None and not s.proc.is_alive()]:
+                    self._slots.remove(s)  # an idle process that died (e.g. the OOM killer): replace it
+                    s.stop(hard=True)
+                for s in self._slots:  # hand jobs to idle processes, start more up to `workers`
+                    if s.job is None:
+                        idx = take()
+                        if idx is None:
+                            break
+                        self._give(s, idx, fn, held, attempts)
+                while len(self._slots) < self.workers:
+                    idx = take()
+                    if idx is None:
+                        break
                     s = _Slot(self._ctx, self.init, self.initargs)
                     self._slots.append(s)
-                    self._give(s, queue.popleft(), fn, jobs, attempts)
+                    self._give(s, idx, fn, held, attempts)
                 busy = [s for s in self._slots if s.job is not None]
+                if not busy:
+                    return
                 ready = set(_wait_ready([s.conn for s in busy] + [s.proc.sentinel for s in busy]))
                 for s in busy:
                     if s.conn not in ready and s.proc.sentinel not in ready:
@@ -211,25 +237,27 @@ class ProcessExecutor(Executor):
                         self._slots.remove(s)
                         s.stop(hard=True)
                         if attempts[idx] > self.max_retries:
+                            del held[idx]
                             yield idx, JobFailed(f"worker process died {attempts[idx]} times "
                                                  f"(last exit code {code})", attempts[idx])
                         else:
-                            queue.appendleft(idx)
+                            retry.append(idx)
                         continue
                     tag, idx, payload = msg
                     if tag == "init-failed":
                         raise ExecutorError(f"worker set-up failed:\n{payload}")
                     s.job = None
+                    del held[idx]
                     yield idx, (payload if tag == "ok" else JobFailed(payload, attempts[idx]))
         finally:
             # Stopped early (an error, Ctrl-C, a consumer that broke off): no process outlives us.
             if any(s.job is not None for s in self._slots):
                 self.close()
 
-    def _give(self, s: _Slot, idx: int, fn, jobs, attempts) -> None:
+    def _give(self, s: _Slot, idx: int, fn, held, attempts) -> None:
         attempts[idx] += 1
         s.job = idx
-        s.conn.send((idx, fn, jobs[idx]))
+        s.conn.send((idx, fn, held[idx]))
 
     def close(self) -> None:
         slots, self._slots = self._slots, []
