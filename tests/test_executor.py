@@ -105,3 +105,51 @@ def test_ray_local_executor_retries_killed_workers(tmp_path, monkeypatch):
         assert isinstance(lost[0], JobFailed) and lost[0].attempts == 3, lost
     import ray
     assert not ray.is_initialized()  # the executor started this Ray and shut it down
+
+
+def test_process_batch_reruns_the_instance_of_a_killed_worker(tmp_path):
+    """run_batch on the pool: SIGKILL a worker process mid-instance; the batch finishes,
+    every instance exactly once, the killed one rerun (not an error row)."""
+    import multiprocessing as mp
+    import os
+    import signal
+    import threading
+    import time
+
+    import numpy as np
+    import torch
+    from corwa_crown import Spec, export_onnx, write_vnnlib
+    from corwa_crown.verify.batch import load_done, run_batch
+    from test_batch import _net, _shifted
+
+    lo, hi = -np.ones(5), np.ones(5)
+    names = []
+    for s in range(4):  # tanh nets with a tiny sampled margin: seconds of search each
+        export_onnx(_shifted(_net(20 + s, 5, 48, torch.nn.Tanh), lo, hi, 1e-4), 5, tmp_path / f"t{s}.onnx")
+        names.append(f"t{s}.onnx")
+    write_vnnlib(Spec.all_nonnegative(lo, hi, 1), tmp_path / "p5.vnnlib")
+    inst = tmp_path / "instances.csv"
+    inst.write_text("".join(f"{n},p5.vnnlib,2\n" for n in names))
+    res = tmp_path / "results.csv"
+    killed = []
+
+    def killer():
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            if res.exists() and len(load_done(res)) >= 1:
+                kids = [p for p in mp.active_children() if p.is_alive()]
+                if kids:
+                    os.kill(kids[0].pid, signal.SIGKILL)
+                    killed.append(kids[0].pid)
+            time.sleep(0.05)
+
+    th = threading.Thread(target=killer, daemon=True)
+    th.start()
+    run_batch(inst, tmp_path, res, workers=2, show_progress=False)
+    th.join()
+    assert killed, "no worker process was killed"
+    with open(res) as fh:
+        rows = list(__import__("csv").DictReader(fh))
+    assert sorted(r["onnx"] for r in rows) == names  # each exactly once
+    assert all(r["result"] != "error" for r in rows), rows  # the killed instance was rerun, not given up
+    assert not [p for p in mp.active_children() if p.is_alive()]

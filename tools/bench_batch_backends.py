@@ -4,7 +4,8 @@
   python3 tools/bench_batch_backends.py                 # all 186 ACAS Xu instances, both backends
   python3 tools/bench_batch_backends.py --subset 30     # 30 of them (half sat), as bench_acasxu.py picks
 
-Each backend runs ``corwa batch`` in its own process with the same ``--workers`` (2:
+Each backend runs ``corwa batch`` in its own process (``--repeat`` times, alternating
+which goes first) with the same ``--workers`` (2:
 two pool processes, or a local Ray with 2 CPUs and one task per instance), into its
 own fresh results file; "wall_s" is the whole command (start-up of Ray and of the
 workers included), "batch_wall_s" the batch's own clock.  Verdicts are compared
@@ -110,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=None, help="override every instance's timeout")
     ap.add_argument("--workers", type=int, default=2, help="pool processes / local Ray CPUs (default 2)")
     ap.add_argument("--trivial", type=int, default=100, help="trivial instances for the overhead (default 100)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="ACAS Xu runs per backend, in alternating order (default 1)")
     ap.add_argument("--skip-acasxu", action="store_true", help="only the overhead measurements")
     ap.add_argument("--json-out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
@@ -135,14 +138,19 @@ def main(argv=None) -> int:
         inst = tmp / "acasxu.csv"
         with open(inst, "w", newline="") as fh:
             csv.writer(fh).writerows(rows)
-        pool = run_cli_batch(inst, root, tmp / "acas_pool.csv", "process", args.workers)
-        rayr = run_cli_batch(inst, root, tmp / "acas_ray.csv", "ray", args.workers)
-        cmp_ = compare(pool, rayr)
-        bad += cmp_["sat_unsat_contradictions"]
-        out["acasxu"] = {"instances": len(rows), "subset": bool(args.subset), "process": pool, "ray": rayr,
-                         "verdicts": cmp_,
-                         "ray_over_pool_wall": round(rayr["wall_s"] / pool["wall_s"], 3),
-                         "ray_over_pool_batch_wall": round(rayr["batch_wall_s"] / pool["batch_wall_s"], 3)}
+        runs = []
+        for rep in range(args.repeat):
+            # alternate the order (pool first, then Ray first, ...) so a load trend favours neither
+            order = ("process", "ray") if rep % 2 == 0 else ("ray", "process")
+            got = {b: run_cli_batch(inst, root, tmp / f"acas_{b}_{rep}.csv", b, args.workers) for b in order}
+            cmp_ = compare(got["process"], got["ray"])
+            bad += cmp_["sat_unsat_contradictions"]
+            runs.append({"order": list(order), "process": got["process"], "ray": got["ray"], "verdicts": cmp_,
+                         "ray_over_pool_wall": round(got["ray"]["wall_s"] / got["process"]["wall_s"], 3)})
+        ratios = sorted(r["ray_over_pool_wall"] for r in runs)
+        out["acasxu"] = {"instances": len(rows), "subset": bool(args.subset), "runs": runs,
+                         "ray_over_pool_wall_median": ratios[len(ratios) // 2],
+                         "ray_over_pool_wall_all": ratios}
     if args.trivial:
         inst = trivial_instances(tmp, args.trivial)
         pool = run_cli_batch(inst, tmp, tmp / "triv_pool.csv", "process", args.workers)

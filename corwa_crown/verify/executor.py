@@ -25,6 +25,18 @@ attempt and the job is run again, up to ``max_retries`` times (Ray: task
 retries, which also cover a lost node); after that the job yields a
 :class:`JobFailed`.  An exception raised by ``fn`` is not retried (it is
 deterministic): it yields a :class:`JobFailed` at once.
+
+From a pipeline (one job per query; the job and its result must pickle, torch
+modules and numpy arrays do; the function must be importable by name, i.e. at
+module level)::
+
+    def _verify_job(job):                      # module level
+        module, spec, timeout, vcfg = job
+        return verify(module, spec, timeout=timeout, config=vcfg)
+
+    with make_executor(kind, workers, address, init=set_torch_threads, initargs=(1,)) as ex:
+        for i, out in ex.imap_unordered(_verify_job, ((q.module, q.spec(), t, vcfg) for q in queries)):
+            results[i] = error_result(out.reason) if isinstance(out, JobFailed) else out
 """
 from __future__ import annotations
 
@@ -233,9 +245,9 @@ class ProcessExecutor(Executor):
                         msg = None
                     if msg is None:  # the process died holding this job
                         idx, s.job = s.job, None
-                        code = s.proc.exitcode
                         self._slots.remove(s)
                         s.stop(hard=True)
+                        code = s.proc.exitcode
                         if attempts[idx] > self.max_retries:
                             del held[idx]
                             yield idx, JobFailed(f"worker process died {attempts[idx]} times "
