@@ -99,7 +99,7 @@ class Cluster:
         # an earlier local Ray would otherwise switch it on for the head only.
         self.env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": str(REPO),
                     "OMP_NUM_THREADS": "1", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
-        for var in ("RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH"):
+        for var in ("RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"):
             self.env.pop(var, None)
         self.roots, self.seen = [], {}
         common = ["--block", "--num-cpus", "1", "--object-store-memory", str(80 * 1024 * 1024),

@@ -312,15 +312,22 @@ class RayExecutor(Executor):
         super().__init__(workers, init, initargs, max_retries)
         self.address = address
         self.threads = max(1, int(threads))
-        if address is None and "ray" not in sys.modules:
+        single = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+        set_single = address is None and "ray" not in sys.modules and single not in os.environ
+        if set_single:
             # Ray rewrites 127.0.0.1 to this machine's routable address (and then
-            # listens on every interface) unless told it runs as a single machine:
-            # a private Ray for one run has no business on the network.
-            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+            # listens on every interface) unless told it runs as a single machine;
+            # a private Ray for one run has no business on the network.  Ray reads
+            # the variable when it is imported; it is removed again below so that
+            # processes this one starts later (e.g. `ray start`) do not inherit it.
+            os.environ[single] = "0"
         try:
             import ray
         except ImportError as exc:
             raise BackendUnavailable(RAY_INSTALL_HINT) from exc
+        finally:
+            if set_single:
+                os.environ.pop(single, None)
         self._ray = ray
         self._owns = False
         if not ray.is_initialized():
