@@ -153,3 +153,19 @@ def test_process_batch_reruns_the_instance_of_a_killed_worker(tmp_path):
     assert sorted(r["onnx"] for r in rows) == names  # each exactly once
     assert all(r["result"] != "error" for r in rows), rows  # the killed instance was rerun, not given up
     assert not [p for p in mp.active_children() if p.is_alive()]
+
+
+@pytest.mark.skipif(not HAVE_RAY, reason="ray not installed (tools/install.sh installs corwa-crown[ray])")
+def test_batch_ray_address_where_nothing_listens_exits_2(tmp_path):
+    import socket
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    inst = tmp_path / "instances.csv"
+    inst.write_text("a.onnx,b.vnnlib,10\n")
+    r = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "batch", str(inst), "--results",
+                        str(tmp_path / "r.csv"), "--backend", "ray", "--address", f"127.0.0.1:{port}",
+                        "--no-progress"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert f"no Ray cluster at 127.0.0.1:{port}" in r.stderr
+    assert not (tmp_path / "r.csv").exists()

@@ -290,11 +290,19 @@ def _ray_task(token: str, init, initargs, fn, job):
     return fn(job)
 
 
-def _is_loopback(address: Optional[str]) -> bool:
-    if not address or address == "auto":
-        return False
-    host = address.rsplit(":", 1)[0].strip("[]")
-    return host in ("localhost", "::1") or host.startswith("127.")
+def _probe(address: str, timeout: float = 10.0) -> None:
+    """Raise ExecutorError unless something accepts TCP connections at HOST:PORT."""
+    import socket
+    addr = address.split("://", 1)[-1]
+    host, sep, port = addr.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ExecutorError(f"Ray address {address!r}: expected 'auto' or HOST:PORT")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ExecutorError(f"no Ray cluster at {address}: {exc} (start one with `ray start --head`, "
+                            f"see README 'Batches on a Ray cluster')") from None
 
 
 class RayExecutor(Executor):
@@ -330,6 +338,8 @@ class RayExecutor(Executor):
                 os.environ.pop(single, None)
         self._ray = ray
         self._owns = False
+        if not ray.is_initialized() and address not in (None, "auto"):
+            _probe(address)  # ray.init waits minutes on an address where nothing listens
         if not ray.is_initialized():
             pkg = str(Path(__file__).resolve().parents[1])
             common = dict(logging_level=logging.WARNING, log_to_driver=False,
