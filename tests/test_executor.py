@@ -88,6 +88,7 @@ def test_ray_import_failure_is_backend_unavailable(monkeypatch):
         make_executor("ray", 2)
 
 
+@pytest.mark.slow  # ~35 s: the fast suite's Ray retry check is tests/test_batch_ray.py on a real cluster
 @pytest.mark.skipif(not HAVE_RAY, reason="ray not installed (tools/install.sh installs corwa-crown[ray])")
 def test_ray_local_executor_retries_killed_workers(tmp_path, monkeypatch):
     # the local Ray's workers inherit this environment: let them import the job module
