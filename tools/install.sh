@@ -5,7 +5,8 @@
 #                   is first given corrected requirements (tools/repack_auto_lirpa.py:
 #                   version 0.3+corwa1, same code), so that pip reports no conflict now
 #                   or on any later install
-#   the package itself, with its test extras (pytest, the independent vnnlib parser)
+#   the package itself, with its test extras (pytest, the independent vnnlib parser) and the
+#   optional Ray backend (so CI tests `corwa batch --backend ray`; 8-35 s, about 240 MB)
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 py="${PYTHON:-python3}"
@@ -25,6 +26,6 @@ pip_q install "torch==2.13.0"
 pip_q download --no-deps --only-binary=:all: "auto-lirpa==0.3" -d "$tmp/pypi"
 "$py" "$here/tools/repack_auto_lirpa.py" "$tmp"/pypi/auto_LiRPA-0.3-*.whl "$tmp/wheel" >/dev/null
 pip_q install --no-deps "$tmp"/wheel/auto_LiRPA-0.3+corwa1-*.whl
-pip_q install -e "$here[test]"
+pip_q install -e "$here[test,ray]"
 "$py" -c "import corwa_crown.verify.lirpa_adapter" >/dev/null
 echo "corwa-crown installed"
