@@ -101,6 +101,10 @@ def test_timeout_10_within_12_s_with_both_cores_busy(slow_instances, phase):
     try:
         time.sleep(0.5)
         elapsed, p = _verify_cli(*slow_instances[phase], timeout=10)
+        # for the failure message: what interpreter start-up + `import torch` alone cost now
+        t = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import torch"], check=True, timeout=120)
+        import_torch_s = time.monotonic() - t
     finally:
         _kill(burners)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -108,7 +112,8 @@ def test_timeout_10_within_12_s_with_both_cores_busy(slow_instances, phase):
     # alone can exceed 10 s: then the run says "timeout during start-up" (still on time).
     assert p.stdout.startswith("timeout"), p.stdout
     assert (f"timeout during {phase}" in p.stdout or "timeout during start-up" in p.stdout), p.stdout
-    assert elapsed < 12.0, (elapsed, p.stdout, "load average", os.getloadavg())
+    assert elapsed < 12.0, (elapsed, p.stdout, "load average", os.getloadavg(),
+                            "python -c 'import torch' took", import_torch_s)
 
 
 # -- deadline hooks of each phase (in-process, no waiting) ------------------------
