@@ -17,8 +17,9 @@ trap 'rm -rf "$tmp"' EXIT
 # configuration lists a file:// index folder lacking a package gets one "Location
 # 'file://...' is ignored: it is neither a file nor a directory" warning per package,
 # even with --quiet; it says nothing about this project's install.
+# PIP_ROOT_USER_ACTION=ignore: CI and these machines install as root on purpose (no venv).
 pip_q() {
-  "$py" -m pip "$@" --quiet --disable-pip-version-check \
+  PIP_ROOT_USER_ACTION=ignore "$py" -m pip "$@" --quiet --disable-pip-version-check \
     2> >(grep -v -E "^WARNING: Location 'file://[^']*' is ignored: it is neither a file nor a directory\.$" >&2)
 }
 
