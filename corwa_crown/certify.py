@@ -252,7 +252,7 @@ def config_fingerprint(cfg: CertifyConfig) -> str:
 
     m = certify_config_to_mapping(cfg)
     tr = dict(m.get("train", {}))
-    for k in ("time_budget", "max_rounds", "final_timeout", "final_budget", "progress"):
+    for k in ("time_budget", "max_rounds", "final_timeout", "final_budget", "final_max_boxes", "progress"):
         tr.pop(k, None)
     m["train"] = tr
     m.pop("export", None)
@@ -363,6 +363,9 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
         "queries": [_query_entry(r) for r in final.values()],
         "checks": checks,
         "history": _jsonable(res.history),
+        "budgets": {"verify_max_boxes": cfg.train.verify_max_boxes, "final_max_boxes": cfg.train.final_max_boxes,
+                    "deterministic": cfg.train.verify_max_boxes is not None and cfg.train.final_max_boxes is not None,
+                    "wall_clock_caps_hit": sorted(set(cg.wall_caps))},
         "times": {"train_s": res.train_seconds, "cegis_verify_s": res.verify_seconds,
                   "cegis_s": t1 - t0, "final_verify_s": t2 - t1},
     }
@@ -437,6 +440,18 @@ def _write_report(cert: Certificate, out: Path) -> None:
     write_report(out, cert.report, summary_markdown(cert.report))
 
 
+def _budget_line(b: dict) -> str:
+    if not b:
+        return "* verification budget: not recorded"
+    caps = b.get("wall_clock_caps_hit") or []
+    if b.get("deterministic"):
+        head = (f"* verification budget: {b.get('verify_max_boxes')} boxes per query in the rounds, "
+                f"{b.get('final_max_boxes')} in the final pass (verdicts do not depend on machine load)")
+    else:
+        head = "* verification budget: wall-clock timeouts only (verdicts may depend on machine load)"
+    return head + (f"; wall-clock safety caps hit (verdicts of these depend on load): {', '.join(caps)}" if caps else "")
+
+
 def summary_markdown(report: dict) -> str:
     q = report.get("queries", [])
     n_ok = sum(r["verdict"] == "unsat" for r in q)
@@ -446,7 +461,8 @@ def summary_markdown(report: dict) -> str:
              f"({n_ok}/{len(q)} queries unsat; side conditions {'pass' if ch.get('ok') else 'FAIL'})",
              f"* cooperative couplings: {report.get('cooperative')}; seed {report.get('seed')}; "
              f"CEGIS rounds {report.get('rounds')}",
-             f"* times [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in report.get("times", {}).items()), "",
+             f"* times [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in report.get("times", {}).items()),
+             _budget_line(report.get("budgets") or {}), "",
              "| query | agent | condition | verdict | seconds | boxes | certified fraction | source |",
              "|---|---|---|---|---|---|---|---|"]
     for r in q:

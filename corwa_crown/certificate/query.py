@@ -137,7 +137,9 @@ class QueryResult:
     unknown, error, or (CEGIS only) deferred; source: 'verify', 'attack' (falsified by
     sampling / PGD without a verifier call), 'cached' (an earlier verdict of the identical
     function, ``reused_from`` names it) or 'skipped'; counterexample {x, y} for sat;
-    tags: scenario facts (e.g. a neighbour count); round: the CEGIS round."""
+    tags: scenario facts (e.g. a neighbour count); round: the CEGIS round; stopped_by:
+    'budget' (the box budget: the same on any machine), 'wall_cap' (a wall-clock safety
+    cap: this verdict depends on machine load) or 'search_limit'."""
 
     name: str
     kind: str
@@ -155,6 +157,7 @@ class QueryResult:
     reused_from: Optional[str] = None
     round: int = 0
     tags: Dict[str, Any] = field(default_factory=dict)
+    stopped_by: Optional[str] = None   # what ended an unfinished search: budget | wall_cap | search_limit
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -168,7 +171,7 @@ def _result_from(q, r, fp: str) -> QueryResult:
     return QueryResult(q.name, q.kind, r.verdict, float(r.time_s), float(r.certified_fraction), int(r.boxes),
                        getattr(q, "agent", None), r.message, "verify", fp,
                        None if mlb is None else float(mlb), cex, len(getattr(r, "counterexamples", []) or []),
-                       tags=dict(getattr(q, "tags", {}) or {}))
+                       tags=dict(getattr(q, "tags", {}) or {}), stopped_by=getattr(r, "stopped_by", None))
 
 
 def verify_query(q, timeout: float, config=None, fingerprint: Optional[str] = None) -> Tuple[QueryResult, Any]:

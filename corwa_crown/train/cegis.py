@@ -131,6 +131,7 @@ class Cegis:
         self.round = 0
         self.records: Dict[str, QueryRecord] = {}
         self.proofs: Dict[str, QueryRecord] = {}   # fingerprint -> unsat record
+        self.wall_caps: List[str] = []               # queries a wall-clock cap (not a budget) stopped
         self.history: List[dict] = []
         self.train_seconds = 0.0
         self.verify_seconds = 0.0
@@ -265,7 +266,9 @@ class Cegis:
                 self.buffer.add(cond, bad)
                 return _record(cond, "sat", time.monotonic() - t0, 0, 0.0, self.round, "attack", fp,
                                int(bad.shape[0]), "falsified by sampling/PGD")
-        rec, res = verify_query(cond, max(1.0, timeout), self.verify_config, fp)
+        rec, res = verify_query(cond, max(1.0, timeout), self._verify_config(final=not allow_attack), fp)
+        if getattr(res, "stopped_by", None) == "wall_cap":
+            self.wall_caps.append(cond.name)
         rec.round = self.round
         if res is not None and res.counterexamples:
             xs = torch.as_tensor(np.stack([np.asarray(c.x, dtype=np.float64) for c in res.counterexamples]),
@@ -274,6 +277,19 @@ class Cegis:
         if rec.verdict == "unsat":
             self.proofs[fp] = rec
         return rec
+
+    def _verify_config(self, final: bool):
+        """The verifier settings with this pass's box budget (train.verify_max_boxes in
+        the rounds, final_max_boxes in the final pass; None leaves the search unbudgeted)."""
+        import dataclasses
+
+        from ..verify.api import VerifyConfig
+
+        base = self.verify_config if self.verify_config is not None else VerifyConfig(threads=1)
+        budget = self.cfg.final_max_boxes if final else self.cfg.verify_max_boxes
+        if budget is None:
+            return self.verify_config
+        return dataclasses.replace(base, bab=dataclasses.replace(base.bab, max_boxes=int(budget)))
 
     def verify_all(self, timeout: float, deadline: Optional[float] = None,
                    allow_attack: bool = True) -> Dict[str, QueryRecord]:
@@ -311,7 +327,9 @@ class Cegis:
                 continue
             left = timeout if deadline is None else min(timeout, deadline - time.monotonic())
             if left <= 0 and fp not in self.proofs:
-                out[c.name] = _record(c, "timeout", 0.0, 0, 0.0, self.round, "skipped", fp, 0, "time budget exhausted")
+                out[c.name] = _record(c, "timeout", 0.0, 0, 0.0, self.round, "skipped", fp, 0,
+                                      "wall-clock safety cap: time budget exhausted before this query")
+                self.wall_caps.append(c.name)
                 continue
             out[c.name] = self.verify_condition(c, left, allow_attack and not self.cfg.lazy_verify)
         self.verify_seconds += time.monotonic() - t0

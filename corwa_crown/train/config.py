@@ -7,7 +7,7 @@ one-step differences, i.e. already multiplied by T).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict
+from typing import Optional, Dict
 
 from ..certificate.conditions import KINDS
 
@@ -77,7 +77,8 @@ class TrainConfig:
     freeze_certified: once all conditions of an agent and of every agent it reads
     are proven, that agent's nets and coupling row stop changing (its proofs then
     stay valid and are not re-run).  Time limits: verify_timeout per query,
-    time_budget for the whole loop (s)."""
+    time_budget for the whole loop (s); box budgets: verify_max_boxes per query in the
+    rounds, final_max_boxes in the final pass (deterministic: the timeouts become caps)."""
 
     seed: int = 0
     n_samples: int = 4000
@@ -96,6 +97,11 @@ class TrainConfig:
     attack_restarts: int = 16
     attack_steps: int = 30
     verify_timeout: float = 30.0
+    # Work budgets in bounded boxes per query (None: unlimited).  With a budget the
+    # verdicts are the same on a quiet or a busy machine; the timeouts and time budgets
+    # then only act as wall-clock safety caps, reported as such (report.json).
+    verify_max_boxes: Optional[int] = None
+    final_max_boxes: Optional[int] = None
     final_timeout: float = 60.0      # per-query timeout of the last verification pass
     final_budget: float = 300.0      # total seconds of the last verification pass
     time_budget: float = 600.0       # defaults sized for a small system (a few agents, 2-4 states)

@@ -86,34 +86,40 @@ def _fingerprint(q: BandQuery) -> str:
     return query_fingerprint(q)
 
 
-def band_verify_config(threads: int = 1):
+BAND_MAX_BOXES = 400_000   # per query; the source's hardest query (band_lyapunov_2) needs about 41,000
+
+
+def band_verify_config(threads: int = 1, max_boxes: Optional[int] = BAND_MAX_BOXES):
     """Verifier settings for the band queries: float64 search (margins of 1e-8),
     up to 4 extra split levels per bound call and sampling attacks every 8 batches.
     Measured on band_lyapunov_2: 22.9 s with the plain float64 search, 5.5 s with
     max_multi_split 4 alone, 4.9 s with both settings in a source run (the searches
-    are mostly small boxes near isolated tight points, so fewer, larger bound calls pay)."""
+    are mostly small boxes near isolated tight points, so fewer, larger bound calls pay).
+    max_boxes: the work budget per query (deterministic verdicts; None: unbudgeted)."""
     from ...verify.api import VerifyConfig
     from ...verify.bab import BabConfig
 
-    return VerifyConfig(threads=threads, bab=BabConfig(search_float64=True, max_multi_split=4, attack_every=8))
+    return VerifyConfig(threads=threads, bab=BabConfig(search_float64=True, max_multi_split=4, attack_every=8,
+                                                       max_boxes=max_boxes))
 
 
-def verify_band_queries(queries: List[BandQuery], timeout: float = 120.0, threads: int = 1,
-                        progress: bool = True, log: Optional[Callable[[str], None]] = None) -> List[dict]:
+def verify_band_queries(queries: List[BandQuery], timeout: float = 900.0, threads: int = 1,
+                        progress: bool = True, log: Optional[Callable[[str], None]] = None,
+                        max_boxes: Optional[int] = BAND_MAX_BOXES) -> List[dict]:
     """Verify every query (float64 search, see BabConfig.search_float64) through the
     one verify-queries loop (corwa_crown.certificate.query); a query whose module and
     boxes are identical to an earlier one gets that verdict, marked ``reused_from``.
     Returns one report record per query."""
     from ...certificate.query import verify_queries
 
-    results = verify_queries(queries, timeout, config=band_verify_config(threads), progress=progress,
+    results = verify_queries(queries, timeout, config=band_verify_config(threads, max_boxes), progress=progress,
                              desc="band queries", log=log)
     out = []
     for q, r in zip(queries, results):
         rec = {"name": q.name, "kind": q.kind, "follower": q.follower, "role": q.role, "inputs": list(q.labels),
                "n_boxes": len(q.boxes), "fingerprint": r.fingerprint or _fingerprint(q), "verdict": r.verdict,
                "time_s": round(r.seconds, 3), "bab_boxes": r.boxes, "min_lower_bound": r.min_lower_bound,
-               "certified_fraction": round(r.certified_fraction, 6)}
+               "certified_fraction": round(r.certified_fraction, 6), "stopped_by": r.stopped_by}
         if r.reused_from:
             rec["reused_from"] = r.reused_from
         else:
@@ -196,17 +202,20 @@ def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Optional[Path
                 r["message"] = "counterexample not reproduced by onnxruntime"
 
 
-def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = None, timeout: float = 120.0,
+def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = None, timeout: float = 900.0,
                  export: bool = False, progress: bool = True,
-                 log: Optional[Callable[[str], None]] = None) -> BandSource:
-    """Verify every query of the config's q-follower source; write ``out`` if given."""
+                 log: Optional[Callable[[str], None]] = None,
+                 max_boxes: Optional[int] = BAND_MAX_BOXES) -> BandSource:
+    """Verify every query of the config's q-follower source; write ``out`` if given.
+    max_boxes: the box budget per query that decides the verdicts (the same on a quiet
+    or a busy machine); timeout: a wall-clock safety cap per query [s], reported when hit."""
     if not (isinstance(timeout, (int, float)) and timeout > 0):
         raise ValueError(f"timeout must be a number of seconds > 0, got {timeout!r}")
     t0 = time.perf_counter()
     p, b, raw = load_band_config(config)
     k = BandConstants.make(p, b)
     queries = build_band_queries(k, p.n_followers)
-    recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log)
+    recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log, max_boxes=max_boxes)
     if out is not None and export:
         _export(queries, Path(out), timeout)
     _confirm_onnx(queries, recs, Path(out) if out is not None and export else None)
@@ -222,7 +231,9 @@ def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = Non
         (d / "config.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
         rep = {"kind": KIND, "n_followers": p.n_followers, "all_unsat": src.all_unsat, "constants": asdict(k),
                "queries": recs, "times": {"total_s": round(total, 3)},
-               "verifier": {"search_float64": True, "timeout_s": timeout}}
+               "verifier": {"search_float64": True, "max_boxes": max_boxes, "wall_clock_cap_s": timeout,
+                            "deterministic": max_boxes is not None,
+                            "wall_clock_caps_hit": [r["name"] for r in recs if r.get("stopped_by") == "wall_cap"]}}
         write_report(d, rep)
     return src
 

@@ -19,7 +19,11 @@ DEFAULT = Path(__file__).resolve().parents[3] / "configs" / "platoon_band.yaml"
 def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=str(DEFAULT), help=f"YAML with sections system and band (default {DEFAULT.name})")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--timeout", type=float, default=120.0, help="seconds per query (default 120)")
+    p.add_argument("--max-boxes", type=int, default=None,
+                   help="box budget per query that decides the verdicts (default 400000; the same on a quiet "
+                        "or a busy machine)")
+    p.add_argument("--timeout", type=float, default=900.0,
+                   help="wall-clock safety cap per query in seconds (default 900; reported when it stops a query)")
     p.add_argument("--export", action="store_true", help="also write every query as ONNX + VNN-LIB under DIR/queries")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -29,8 +33,10 @@ def _run(args) -> int:
     from .certify import certify_band
 
     try:
+        from .certify import BAND_MAX_BOXES
         src = certify_band(args.config, out=args.out, timeout=args.timeout, export=args.export,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress,
+                           max_boxes=BAND_MAX_BOXES if args.max_boxes is None else args.max_boxes)
     except (OSError, ValueError, ConfigError) as e:
         print(f"corwa band-certify: error: {e}", file=sys.stderr)
         return 2
