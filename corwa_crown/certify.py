@@ -258,6 +258,14 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
             apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
         elif cfg.prior.lyapunov:
             apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
+    if cfg.certificate.levels == "fixed" and cfg.certificate.level_values is None:
+        # "fixed" levels: b from the prior by the "init" rule, then constant while the
+        # networks train (written to config.yaml, so the certificate reloads with them)
+        from .certificate.levels import init_rule_levels
+        b0 = init_rule_levels(system, nets, nets.Lambda.numpy(), nets.delta.numpy(), cfg.certificate.init_factor,
+                              cfg.certificate.init_grid)
+        cfg = dataclasses.replace(cfg, certificate=dataclasses.replace(
+            cfg.certificate, level_values=[float(v) for v in b0]))
     outp = Path(out) if out is not None else None
     if outp is not None:
         outp.mkdir(parents=True, exist_ok=True)

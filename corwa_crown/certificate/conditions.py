@@ -82,7 +82,10 @@ class CertificateConfig:
 
     beta: float = 4.0
     guard: bool = True
-    levels: str = "beta"        # "beta": b = beta c; "init": certificate.levels (b from X_I and S3)
+    levels: str = "beta"        # "beta": b = beta c; "init": certificate.levels (b from X_I and S3);
+                                # "fixed": b = level_values (constant while training; certify fills it in
+                                # from the prior with the "init" rule when it is null)
+    level_values: Optional[List[float]] = None
     init_factor: float = 1.05   # "init": b_i >= init_factor * max V_i on a lattice of X_I
     init_grid: int = 33         # "init": lattice points per dimension
     # goal level c_hat = goal_factor * c (>= c is all the theorem needs); > 1 keeps a
@@ -95,6 +98,9 @@ class CertificateConfig:
     # "modal": lyapunov / barrier / domain queries over modal coordinates of the
     # certified agents' states (certificate/modal.py; needs the modal vector V)
     coordinates: str = "state"
+    # modal goal query: "inclusion" (the parallelogram {|y| <= c_hat} inside the goal box)
+    # or "reach" (inside the goal box or some V component above its level; certificate/goal_reach.py)
+    goal_form: str = "inclusion"
 
     def __post_init__(self) -> None:
         if self.beta < 1.0:
@@ -104,8 +110,12 @@ class CertificateConfig:
             raise ValueError(f"goal_factor must be >= 1 (c_hat >= c), got {self.goal_factor}")
         if self.coordinates not in ("state", "modal"):
             raise ValueError(f"coordinates must be 'state' or 'modal', got {self.coordinates!r}")
-        if self.levels not in ("beta", "init"):
-            raise ValueError(f"levels must be 'beta' or 'init', got {self.levels!r}")
+        if self.goal_form not in ("inclusion", "reach"):
+            raise ValueError(f"goal_form must be 'inclusion' or 'reach', got {self.goal_form!r}")
+        if self.levels not in ("beta", "init", "fixed"):
+            raise ValueError(f"levels must be 'beta', 'init' or 'fixed', got {self.levels!r}")
+        if self.level_values is not None and (self.levels != "fixed" or min(self.level_values) <= 0):
+            raise ValueError(f"level_values needs levels 'fixed' and values > 0, got {self.level_values}")
         if self.levels == "init" and self.init_factor <= 1.0:
             raise ValueError(f"init_factor must be > 1, got {self.init_factor}")
         bad = [k for k in self.kinds if k not in KINDS]
@@ -183,6 +193,12 @@ class LiveCoefficients:
 
 def level_rule(system: InterconnectedSystem, cfg: CertificateConfig):
     """None for b = beta c, else a function nets -> b (q,) numpy (certificate.levels)."""
+    if cfg.levels == "fixed":
+        if cfg.level_values is None:
+            raise ValueError("certificate.levels 'fixed' needs certificate.level_values (certify fills them in "
+                             "from the prior)")
+        b_fixed = np.asarray(cfg.level_values, dtype=np.float64)
+        return lambda nets: b_fixed.copy()
     if cfg.levels != "init":
         return None
     from .levels import init_rule_levels
@@ -553,7 +569,7 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
             raise ValueError("live coefficients use the config's level rule; pass b / c only with live=False")
         coeffs = LiveCoefficients(nets, cfg.beta, level_rule(system, cfg), cfg.goal_factors(system.q))
     else:
-        if b is None and cfg.levels == "init":
+        if b is None and cfg.levels in ("init", "fixed"):
             b = level_rule(system, cfg)(nets)
         gf = np.repeat(cfg.goal_factors(system.q), getattr(nets, "m", 1))
         if c is None and np.any(gf != 1.0):
@@ -592,7 +608,11 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
             mod = cls(system, nets, i, lay, coeffs, m, guard)
             if cfg.coordinates == "modal" and kind == "goal":
                 lay = state_layout(system, i, [system.goal_box(i)])  # placeholder box, replaced below
-                mod = GoalInclusion(system, nets, i, lay, coeffs, m, False)
+                if cfg.goal_form == "reach":
+                    from .goal_reach import GoalReach
+                    mod = GoalReach(system, nets, i, lay, coeffs, m, False)
+                else:
+                    mod = GoalInclusion(system, nets, i, lay, coeffs, m, False)
             cond = Condition(f"{kind}_{i + 1}", kind, i, mod, lay.pairs(), lay.names)
             if cfg.coordinates == "modal" and (kind in MODAL_KINDS or kind == "goal"):
                 lv = coeffs.get()["c" if kind == "goal" else "b"]

@@ -71,15 +71,15 @@ def query_cost(cond: Condition) -> tuple:
     return (cond.n_in, len(cond.boxes), cond.n_out, cond.agent)
 
 
-def attack(cond: Condition, cfg: TrainConfig, seed: int = 0) -> torch.Tensor:
-    """Points (k, n_in) where the frozen condition fails (min output <= 0), the
-    worst first (at most cfg.cex_per_query); empty if none found."""
+def attack(cond: Condition, cfg: TrainConfig, seed: int = 0, threshold: float = 0.0) -> torch.Tensor:
+    """Points (k, n_in) where the frozen condition fails (min output <= threshold; 0:
+    a real violation), the worst first (at most cfg.cex_per_query); empty if none found."""
     from ..verify.attack import pgd_minimize
 
     g = torch.Generator().manual_seed(seed)
 
     def fn(x: torch.Tensor) -> torch.Tensor:
-        return cond.module(x).min(dim=1).values
+        return cond.module(x).min(dim=1).values - threshold
 
     los, his, starts, bad_x, bad_f = [], [], [], [], []
     R = int(cfg.attack_restarts)
@@ -133,6 +133,11 @@ class Cegis:
             # certify a given controller: only V, h and the couplings are trained
             for p in nets.pi.parameters():
                 p.requires_grad_(False)
+        if cfg.fixed_parameters:
+            import fnmatch
+            for name, p in nets.named_parameters():
+                if any(fnmatch.fnmatchcase(name, pat) for pat in cfg.fixed_parameters):
+                    p.requires_grad_(False)
         self.params = [p for p in nets.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
         self.round = 0
@@ -307,6 +312,14 @@ class Cegis:
                     continue
                 t1 = time.monotonic()
                 bad = attack(c, self.cfg, seed=self.cfg.seed + self.round)
+                if not bad.shape[0] and self.cfg.near_margin > 0:
+                    # no violation, but points closer to it than a fraction of the training
+                    # margin: the verifier needs that room, so they go to the buffer (the
+                    # verdict is still decided by the verifier below)
+                    near = attack(c, self.cfg, seed=self.cfg.seed + self.round,
+                                  threshold=self.cfg.near_margin * self.cfg.loss.margin(c.kind))
+                    if near.shape[0]:
+                        self.buffer.add(c, near)
                 if bad.shape[0]:
                     self.buffer.add(c, bad)
                     failing_agents.add(c.agent)

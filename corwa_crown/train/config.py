@@ -7,7 +7,7 @@ one-step differences, i.e. already multiplied by T).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict
+from typing import Dict, List
 
 from ..certificate.conditions import KINDS
 
@@ -109,6 +109,12 @@ class TrainConfig:
     lazy_verify: bool = True         # run the verifier only for agents that survive the attacks
     threads: int = 1
     progress: bool = True
+    # parameters kept at their initial (prior / designed) values: fnmatch patterns over
+    # CertificateNets.named_parameters(), e.g. "Lambda.*", "delta.*", "V.*.R.weight"
+    fixed_parameters: List[str] = field(default_factory=list)
+    # > 0: attacked queries without a violation still add their points with output below
+    # near_margin x (the kind's loss margin) to the buffer (room for the verifier)
+    near_margin: float = 0.0
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -121,6 +127,8 @@ class TrainConfig:
             raise ValueError(f"train.val_fraction must be in [0, 1), got {self.val_fraction}")
         if not (self.lr > 0 and 0 < self.lr_decay <= 1):
             raise ValueError(f"train.lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}")
+        if self.near_margin < 0:
+            raise ValueError(f"train.near_margin must be >= 0, got {self.near_margin}")
         if self.cex_variants < 0 or self.cex_sigma < 0 or self.cex_per_query < 0:
             raise ValueError("train.cex_variants, cex_sigma, cex_per_query must be >= 0")
         if not (self.verify_timeout > 0 and self.final_timeout > 0 and self.time_budget > 0 and self.final_budget > 0):
