@@ -106,15 +106,19 @@ train:
   attack_restarts: 16
   attack_steps: 30
   verify_first: false # round 0 (learned parts zero) is verified separately (platoon_learned.round_zero)
-  verify_timeout: 120.0  # wall-clock safety caps (BabConfig has no box budget on this branch)
-  final_timeout: 200.0
-  final_budget: 900.0
-  time_budget: 1200.0
+  verify_timeout: 150.0  # wall-clock safety caps (BabConfig has no box budget on this branch)
+  final_timeout: 300.0
+  final_budget: 1200.0
+  time_budget: 1500.0
   cooperative: true
   train_policy: true
   # designed parts kept: modal rows, Lambda, delta (levels are fixed above)
   fixed_parameters: ['V.*.R.weight', 'Lambda.*', 'delta.*']
-  near_margin: 0.5    # points with output < 0.5 x margin also go to the buffer
+  near_margin: 1.0    # attacked queries also add their points with output < the loss margin to the buffer
+  # verifier search: up to 4 extra split levels per call while the frontier is small and
+  # sparser attacks (measured on a trained lyapunov_2: timeout at 150 s with the defaults,
+  # unsat in 88 s / 16.9k boxes with these, both on a loaded 2-core machine)
+  bab: {max_multi_split: 4, attack_every: 8}
   freeze_certified: true
   early_stop: true
   threads: 1

@@ -17,11 +17,18 @@ continuity) > mu'/2 on a slightly larger parallelogram, so {V_i < c_hat_i + mu}
 lies in int G_i for mu = min(that enlargement, mu'/2): the same conclusion as
 GoalInclusion, from a weaker hypothesis wherever rest_k > 0.
 One output (N, 1); written with ReLUs only (max(a, b) = b + relu(a - b)).
+
+Component k of V is taken as V @ e_k (a constant one-hot column), not as the slice
+V[:, k:k+1]: with the slice, auto_LiRPA 0.3's CROWN bound of max(V_1 - c_1, V_2 - c_2)
+came out as the bound of the smaller term (measured on a trained goal_3: lower bound
+-0.51 where every value is >= 0.14, the same on boxes 8x smaller, so branch-and-bound
+never closed); the matmul form gives 0.136 on the same box.
 """
 from __future__ import annotations
 
 import torch
 
+from ..nets.mlp import frozen
 from ..systems.base import Box
 from .conditions import ConditionModule
 
@@ -42,6 +49,8 @@ class GoalReach(ConditionModule):
         box: Box = self.system.goal_box(self.i)
         self.lo = [float(v) for v in box.lo]
         self.hi = [float(v) for v in box.hi]
+        eye = torch.eye(self.m)
+        self.unit = torch.nn.ParameterList([frozen(eye[:, a:a + 1]) for a in range(self.m)])
 
     def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         x = self.col(z, "x")
@@ -53,6 +62,6 @@ class GoalReach(ConditionModule):
         C, i, m = self._coef(), self.i, self.m
         excess = None
         for a in range(m):
-            t = v[:, a:a + 1] - self.coeffs.scalar(C["c"][i * m + a])
+            t = v @ self.unit[a] - self.coeffs.scalar(C["c"][i * m + a])
             excess = t if excess is None else _max(excess, t)
         return _max(inside, excess) - self.margins.goal

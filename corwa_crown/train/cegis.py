@@ -119,6 +119,10 @@ class Cegis:
                  log: Optional[Callable[[str], None]] = None) -> None:
         self.system, self.nets, self.cert, self.cfg = system, nets, cert, cfg
         self.out = Path(out) if out is not None else None
+        if verify_config is None and cfg.bab:
+            from ..verify.api import VerifyConfig
+            from ..verify.bab import BabConfig
+            verify_config = VerifyConfig(bab=BabConfig(**cfg.bab))
         self.verify_config = verify_config
         self.log = log or (lambda s: None)
         # set by the caller (certify: a hash of the whole run config); a checkpoint

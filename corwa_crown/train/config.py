@@ -115,6 +115,9 @@ class TrainConfig:
     # > 0: attacked queries without a violation still add their points with output below
     # near_margin x (the kind's loss margin) to the buffer (room for the verifier)
     near_margin: float = 0.0
+    # verifier search settings for the CEGIS and final passes (fields of verify.bab.BabConfig,
+    # e.g. max_multi_split, attack_every); empty: the verifier's defaults
+    bab: Dict[str, float] = field(default_factory=dict)
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -127,6 +130,10 @@ class TrainConfig:
             raise ValueError(f"train.val_fraction must be in [0, 1), got {self.val_fraction}")
         if not (self.lr > 0 and 0 < self.lr_decay <= 1):
             raise ValueError(f"train.lr must be > 0 and lr_decay in (0, 1], got {self.lr}, {self.lr_decay}")
+        from ..verify.bab import BabConfig
+        bad = sorted(set(self.bab) - set(BabConfig.__dataclass_fields__))
+        if bad:
+            raise ValueError(f"train.bab: unknown BabConfig fields {bad}")
         if self.near_margin < 0:
             raise ValueError(f"train.near_margin must be >= 0, got {self.near_margin}")
         if self.cex_variants < 0 or self.cex_sigma < 0 or self.cex_per_query < 0:
