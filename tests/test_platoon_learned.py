@@ -130,11 +130,14 @@ def test_pipeline_end_to_end_reduced(tmp_path):
     tr = dataclasses.replace(cfg.train, n_samples=400, batch_size=200, epochs=2, max_rounds=1,
                              attack_samples=256, attack_restarts=2, attack_steps=5, verify_timeout=2.0,
                              final_timeout=2.0, final_budget=30.0, time_budget=60.0, progress=False)
-    cfg = dataclasses.replace(cfg, train=tr, export=dataclasses.replace(cfg.export, instance_timeout=5.0))
+    kinds = ["lyapunov", "init_level", "goal"]  # fewer queries per agent: the pipeline, not the verdicts
+    cfg = dataclasses.replace(cfg, train=tr, export=dataclasses.replace(cfg.export, instance_timeout=5.0),
+                              certificate=dataclasses.replace(cfg.certificate, kinds=kinds))
     rep = run_learned(tmp_path, config=cfg, ablation_timeout=20.0, ablation_names=["goal_3"])
     assert (tmp_path / "learned_report.json").is_file()
     assert (tmp_path / "certificate" / "report.json").is_file()
-    assert len(rep["final"]) == 21 and set(rep["final"].values()) <= VERDICTS
+    assert (tmp_path / "zeroed" / "onnx" / "goal_3.onnx").is_file()
+    assert len(rep["final"]) == 9 and set(rep["final"].values()) <= VERDICTS
     assert rep["rounds"] == 1
     assert rep["zeroed"]["goal_3"]["verdict"] == "sat"
     assert rep["zeroed_refuted_confirmed_by_onnxruntime"] == ["goal_3"]
