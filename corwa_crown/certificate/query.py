@@ -192,32 +192,50 @@ def verify_query(q, timeout: float, config=None, fingerprint: Optional[str] = No
 Cache = Dict[str, Tuple[QueryResult, float]]
 
 
+def _verify_job(job):
+    """One verifier call in a worker (module level: executors import it by name)."""
+    from ..verify.api import verify
+
+    module, spec, timeout, config = job
+    return verify(module, spec, timeout=timeout, config=config)
+
+
+def _cached(q, hit: Tuple[QueryResult, float]) -> QueryResult:
+    r0 = hit[0]
+    return dataclasses.replace(r0, name=q.name, kind=q.kind, agent=getattr(q, "agent", None),
+                               source="cached", seconds=0.0, boxes=0, reused_from=r0.name,
+                               tags=dict(getattr(q, "tags", {}) or {}),
+                               message=(r0.message + "; " if r0.message else "")
+                               + f"reused: identical query {r0.name} verified earlier")
+
+
 def verify_queries(queries: Sequence, timeout: float, config=None, cache: Optional[Cache] = None,
                    deadline: Optional[float] = None, timeout_for: Optional[Callable[[Any], float]] = None,
                    config_for: Optional[Callable[[Any], Any]] = None, progress: bool = False, desc: str = "queries",
-                   log: Optional[Callable[[str], None]] = None) -> List[QueryResult]:
-    """Verify every query in order; one record each.
+                   log: Optional[Callable[[str], None]] = None, executor=None) -> List[QueryResult]:
+    """Verify every query; one record each, in the order of ``queries``.
 
     cache {fingerprint: (record, timeout it ran under)}: a query identical to one verified
     before gets that verdict (source 'cached', ``reused_from`` its name) if it was unsat or
     sat, or a timeout / unknown under at least the timeout it would get now.  deadline
     (time.monotonic()): past it the remaining queries are 'timeout' without a run.
-    timeout_for / config_for: per-query timeout and VerifyConfig (default timeout, config)."""
+    timeout_for / config_for: per-query timeout and VerifyConfig (default timeout, config).
+    executor (corwa_crown.verify.executor, e.g. ``make_executor("ray", ...)``): the verifier
+    calls fan out over its workers, one job per distinct fingerprint (the verdicts are the
+    same as in this process: the same function, boxes and settings; times differ); a job
+    whose worker died past its retries becomes an 'error' record, never a verdict."""
+    cache = {} if cache is None else cache
+    if executor is not None:
+        return _verify_parallel(queries, timeout, config, cache, timeout_for, config_for, log, executor)
     from ..progress import progress_bar
 
-    cache = {} if cache is None else cache
     out = []
     for q in progress_bar(queries, desc=desc, disable=not progress):
         fp = query_fingerprint(q)
         tq = float(timeout_for(q)) if timeout_for is not None else float(timeout)
         hit = cache.get(fp)
         if hit is not None and (hit[0].verdict in ("unsat", "sat") or hit[1] >= tq):
-            r0 = hit[0]
-            res = dataclasses.replace(r0, name=q.name, kind=q.kind, agent=getattr(q, "agent", None),
-                                      source="cached", seconds=0.0, boxes=0, reused_from=r0.name,
-                                      tags=dict(getattr(q, "tags", {}) or {}),
-                                      message=(r0.message + "; " if r0.message else "")
-                                      + f"reused: identical query {r0.name} verified earlier")
+            res = _cached(q, hit)
         elif deadline is not None and time.monotonic() >= deadline:
             res = QueryResult(q.name, q.kind, "timeout", agent=getattr(q, "agent", None), source="skipped",
                               fingerprint=fp, message="budget spent before this query",
@@ -231,4 +249,48 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
         if log:
             log(f"{q.name}: {res.verdict} ({res.seconds:.1f} s" +
                 (f", same as {res.reused_from})" if res.reused_from else ")"))
+    return out
+
+
+def _verify_parallel(queries, timeout, config, cache, timeout_for, config_for, log, executor) -> List[QueryResult]:
+    from ..verify.executor import JobFailed
+
+    fps = [query_fingerprint(q) for q in queries]
+    tqs = [float(timeout_for(q)) if timeout_for is not None else float(timeout) for q in queries]
+    first: Dict[str, int] = {}
+    jobs, owners = [], []
+    for k, (q, fp, tq) in enumerate(zip(queries, fps, tqs)):
+        hit = cache.get(fp)
+        if (hit is not None and (hit[0].verdict in ("unsat", "sat") or hit[1] >= tq)) or fp in first:
+            continue
+        first[fp] = k
+        jobs.append((q.module, query_spec(q), tq, config_for(q) if config_for is not None else config))
+        owners.append(k)
+    for j, outcome in executor.imap_unordered(_verify_job, jobs):
+        k = owners[j]
+        q = queries[k]
+        if isinstance(outcome, JobFailed):
+            res = QueryResult(q.name, q.kind, "error", agent=getattr(q, "agent", None), fingerprint=fps[k],
+                              message=f"worker failed: {outcome.reason}", tags=dict(getattr(q, "tags", {}) or {}))
+        else:
+            res = _result_from(q, outcome, fps[k])
+            cache[fps[k]] = (res, tqs[k])
+        if log:
+            log(f"{q.name}: {res.verdict} ({res.seconds:.1f} s)")
+        if res.verdict == "error":
+            cache.pop(fps[k], None)
+            cache[f"error:{fps[k]}"] = (res, tqs[k])
+    out = []
+    for k, (q, fp) in enumerate(zip(queries, fps)):
+        if first.get(fp) == k and fp in cache:
+            r = cache[fp][0]
+            out.append(dataclasses.replace(r, name=q.name))
+        elif first.get(fp) == k:
+            out.append(dataclasses.replace(cache[f"error:{fp}"][0]))
+        elif fp in cache:
+            out.append(_cached(q, cache[fp]))
+        else:  # its twin's job failed
+            out.append(dataclasses.replace(cache[f"error:{fp}"][0], name=q.name, kind=q.kind))
+    for key in [k for k in cache if k.startswith("error:")]:
+        del cache[key]
     return out

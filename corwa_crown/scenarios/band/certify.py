@@ -105,7 +105,7 @@ def band_verify_config(threads: int = 1, max_boxes: Optional[int] = BAND_MAX_BOX
 
 def verify_band_queries(queries: List[BandQuery], timeout: float = 900.0, threads: int = 1,
                         progress: bool = True, log: Optional[Callable[[str], None]] = None,
-                        max_boxes: Optional[int] = BAND_MAX_BOXES) -> List[dict]:
+                        max_boxes: Optional[int] = BAND_MAX_BOXES, executor=None) -> List[dict]:
     """Verify every query (float64 search, see BabConfig.search_float64) through the
     one verify-queries loop (corwa_crown.certificate.query); a query whose module and
     boxes are identical to an earlier one gets that verdict, marked ``reused_from``.
@@ -113,7 +113,7 @@ def verify_band_queries(queries: List[BandQuery], timeout: float = 900.0, thread
     from ...certificate.query import verify_queries
 
     results = verify_queries(queries, timeout, config=band_verify_config(threads, max_boxes), progress=progress,
-                             desc="band queries", log=log)
+                             desc="band queries", log=log, executor=executor)
     out = []
     for q, r in zip(queries, results):
         rec = {"name": q.name, "kind": q.kind, "follower": q.follower, "role": q.role, "inputs": list(q.labels),
@@ -205,17 +205,20 @@ def _confirm_onnx(queries: List[BandQuery], recs: List[dict], out: Optional[Path
 def certify_band(config: Union[str, Path], out: Optional[Union[str, Path]] = None, timeout: float = 900.0,
                  export: bool = False, progress: bool = True,
                  log: Optional[Callable[[str], None]] = None,
-                 max_boxes: Optional[int] = BAND_MAX_BOXES) -> BandSource:
+                 max_boxes: Optional[int] = BAND_MAX_BOXES, executor=None) -> BandSource:
     """Verify every query of the config's q-follower source; write ``out`` if given.
     max_boxes: the box budget per query that decides the verdicts (the same on a quiet
-    or a busy machine); timeout: a wall-clock safety cap per query [s], reported when hit."""
+    or a busy machine); timeout: a wall-clock safety cap per query [s], reported when hit;
+    executor (corwa_crown.verify.executor): fan the queries out over its workers (a process
+    pool or a Ray cluster; same verdicts)."""
     if not (isinstance(timeout, (int, float)) and timeout > 0):
         raise ValueError(f"timeout must be a number of seconds > 0, got {timeout!r}")
     t0 = time.perf_counter()
     p, b, raw = load_band_config(config)
     k = BandConstants.make(p, b)
     queries = build_band_queries(k, p.n_followers)
-    recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log, max_boxes=max_boxes)
+    recs = verify_band_queries(queries, timeout=timeout, progress=progress, log=log, max_boxes=max_boxes,
+                               executor=executor)
     if out is not None and export:
         _export(queries, Path(out), timeout)
     _confirm_onnx(queries, recs, Path(out) if out is not None and export else None)

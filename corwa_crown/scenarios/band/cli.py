@@ -26,20 +26,35 @@ def _add_args(p: argparse.ArgumentParser) -> None:
                    help="wall-clock safety cap per query in seconds (default 900; reported when it stops a query)")
     p.add_argument("--export", action="store_true", help="also write every query as ONNX + VNN-LIB under DIR/queries")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=int, default=1,
+                   help="verify the queries in this many worker processes (default 1: in this process)")
+    p.add_argument("--backend", choices=["process", "ray"], default="process",
+                   help="process pool (default) or Ray tasks (pip install 'corwa-crown[ray]')")
+    p.add_argument("--address", default=None, help="with --backend ray: 'auto' or HOST:PORT of a running cluster")
 
 
 def _run(args) -> int:
     from ...systems.configio import ConfigError
     from .certify import certify_band
 
+    from ...verify.executor import ExecutorError, make_executor
+    from .certify import BAND_MAX_BOXES
+
     try:
-        from .certify import BAND_MAX_BOXES
+        ex = make_executor(args.backend, args.workers, args.address)
+    except (ExecutorError, ValueError) as e:
+        print(f"corwa band-certify: error: {e}", file=sys.stderr)
+        return 2
+    try:
         src = certify_band(args.config, out=args.out, timeout=args.timeout, export=args.export,
                            progress=not args.no_progress,
-                           max_boxes=BAND_MAX_BOXES if args.max_boxes is None else args.max_boxes)
+                           max_boxes=BAND_MAX_BOXES if args.max_boxes is None else args.max_boxes,
+                           executor=ex if (args.workers > 1 or args.backend == "ray") else None)
     except (OSError, ValueError, ConfigError) as e:
         print(f"corwa band-certify: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        ex.close()
     counts = {}
     for v in src.verdicts.values():
         counts[v] = counts.get(v, 0) + 1
