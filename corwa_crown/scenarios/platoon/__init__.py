@@ -10,7 +10,7 @@ SCENARIO = Scenario(
     system="corwa_crown.scenarios.platoon.system:platoon_factory",
     demo="corwa_crown.scenarios.platoon.cli:run_demo_cli",
     demo_options=(
-        Option(("--config",), {"default": None, "help": "training config YAML (default configs/train_platoon.yaml, "
+        Option(("--config",), {"default": None, "help": "training config YAML (default configs/train_platoon_learned.yaml, "
                                                         "or _ci with --quick)"}),
         Option(("--no-sim",), {"action": "store_true", "help": "skip the closed-loop simulation table"}),
         Option(("--noncoop",), {"action": "store_true", "help": "also train the non-cooperative baseline "

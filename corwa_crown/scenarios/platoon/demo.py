@@ -1,7 +1,10 @@
 """``corwa demo``: certify the 3-follower platoon end to end and simulate it.
 
-run_demo(out) = load the demo config (configs/train_platoon.yaml; with
-quick=True configs/train_platoon_ci.yaml), train + verify the cooperative
+run_demo(out) = load the demo config (configs/train_platoon_learned.yaml, the
+certified-learning run: trained policy residuals, V and h networks on the modal
+prior, for a leader band the prior alone does not prove; with quick=True
+configs/train_platoon_ci.yaml; configs/train_platoon.yaml is the designed
+certificate of the narrower band), train + verify the cooperative
 certificate (corwa_crown.certify), write the certificate directory to ``out``,
 then roll out nominal vs certified controllers (corwa_crown.scenarios.platoon.sim) and add the
 table to report.json / summary.md.  Returns a JSON-able dict; "ok" is true iff
@@ -16,7 +19,7 @@ from pathlib import Path
 from typing import Optional
 
 CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs"
-DEFAULT_CONFIG = "train_platoon.yaml"
+DEFAULT_CONFIG = "train_platoon_learned.yaml"
 QUICK_CONFIG = "train_platoon_ci.yaml"
 
 
