@@ -73,6 +73,11 @@ class SlotLayout:
         a = self.in_dim - self.ctx_dim
         return y[:, a:]
 
+    def ctx_parts(self, y: torch.Tensor) -> list:
+        """[ctx(y)], or [] without context: an empty slice exports as an ONNX Slice that selects
+        no columns, which the standardiser refuses."""
+        return [self.ctx(y)] if self.ctx_dim else []
+
     def normalisation(self, self_centre=None, self_scale=None, slot_centre=None, slot_scale=None,
                       ctx_centre=None, ctx_scale=None) -> Normalize:
         """One Normalize over y: per-part centre/scale, slots sharing theirs, mask untouched."""
@@ -88,7 +93,7 @@ class SlotLayout:
         """y with slots (and their masks) reordered: new slot k = old slot perm[k]."""
         if sorted(perm) != list(range(self.n_slots)):
             raise ValueError(f"perm must be a permutation of 0..{self.n_slots - 1}, got {list(perm)}")
-        parts = [self.own(y)] + [self.slot(y, p) for p in perm] + [self.mask(y, p) for p in perm] + [self.ctx(y)]
+        parts = [self.own(y)] + [self.slot(y, p) for p in perm] + [self.mask(y, p) for p in perm] + self.ctx_parts(y)
         return torch.cat(parts, dim=1)
 
 
@@ -112,7 +117,7 @@ class MLPEncoder(_SlotEncoder):
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         L, z = self.layout, self.norm(y)
-        parts = [L.own(z)] + [L.slot(z, k) * L.mask(z, k) for k in range(L.n_slots)] + [L.masks(z), L.ctx(z)]
+        parts = [L.own(z)] + [L.slot(z, k) * L.mask(z, k) for k in range(L.n_slots)] + [L.masks(z)] + L.ctx_parts(z)
         return self.net(torch.cat(parts, dim=1))
 
 
@@ -134,7 +139,7 @@ class DeepSetsEncoder(_SlotEncoder):
             agg = t if agg is None else agg + t
         if agg is None:  # no slots at all: an empty sum
             agg = torch.zeros((z.shape[0], self.phi.out_dim), dtype=z.dtype, device=z.device)
-        return self.rho(torch.cat([own, agg, L.ctx(z)], dim=1))
+        return self.rho(torch.cat([own, agg] + L.ctx_parts(z), dim=1))
 
 
 class GNNEncoder(_SlotEncoder):
@@ -182,7 +187,7 @@ class GNNEncoder(_SlotEncoder):
                     m = torch.zeros_like(h[v])
                 new.append(self.upd[r](torch.cat([h[v], m], dim=1)))
             h = new
-        return self.readout(torch.cat([h[0], L.ctx(z)], dim=1))
+        return self.readout(torch.cat([h[0]] + L.ctx_parts(z), dim=1))
 
 
 ENCODERS: Dict[str, Callable[..., _SlotEncoder]] = {

@@ -74,6 +74,11 @@ class RobotCegisConfig:
     agnostic_barrier: bool = True
     train_V: bool = False
     barrier_timeout_s: Optional[float] = None
+    # issue #16: add the inter-robot DL-VCBF queries (scenarios.robots.pair_barrier), trained with
+    # the same hinge loss and verified with the rest; off by default (see that module's docstring
+    # for what they prove and the README note for their cost)
+    pair_barrier: bool = False
+    pair_timeout_s: Optional[float] = None
     cert: RobotCertConfig = field(default_factory=RobotCertConfig)
 
 
@@ -159,7 +164,8 @@ def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
 
 def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples: int = 1 << 13,
                    deadline: Optional[float] = None, cache: Optional[dict] = None,
-                   barrier_timeout: Optional[float] = None) -> List[QueryResult]:
+                   barrier_timeout: Optional[float] = None,
+                   pair_timeout: Optional[float] = None) -> List[QueryResult]:
     """Verify each query through the one verify-queries loop (corwa_crown.certificate.query);
     past ``deadline`` (time.monotonic()) the remaining queries are reported 'timeout'
     without a run.  cache: {fingerprint: (result, timeout used)} (see verify_queries)."""
@@ -169,13 +175,39 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
     vcfgs = {m: VerifyConfig(bab=BabConfig(method=m, batch_size=2048, attack_every=8, attack_samples=2048),
                              probe_samples=int(probe_samples)) for m in ("crown", "crown+ibp")}
     lyap = ("lyap_leader", "lyap_follower", "lyap_reach")
-    return run(queries, timeout, cache=cache, deadline=deadline,
-               timeout_for=lambda q: barrier_timeout if (barrier_timeout is not None and q.kind == "barrier") else timeout,
-               config_for=lambda q: vcfgs["crown" if q.kind in lyap else "crown+ibp"])
+
+    def timeout_for(q):
+        if barrier_timeout is not None and q.kind == "barrier":
+            return barrier_timeout
+        if pair_timeout is not None and q.kind == "pair_barrier":
+            return pair_timeout
+        return timeout
+
+    return run(queries, timeout, cache=cache, deadline=deadline, timeout_for=timeout_for,
+               config_for=lambda q: vcfgs["crown" if q.kind in lyap + ("pair_barrier", "pair_far") else "crown+ibp"])
+
+
+def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig) -> List[RobotQuery]:
+    """The queries a CEGIS run trains and verifies: :func:`build_queries`, plus the pair-barrier
+    queries when ``cfg.pair_barrier``."""
+    qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
+    if cfg.pair_barrier:
+        from .pair_barrier import build_pair_queries
+        qs = qs + build_pair_queries(cert)
+    return qs
+
+
+def depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
+    """Does q's output depend on a parameter this run trains?"""
+    return _depends_on_training(q, cfg)
 
 
 def _depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
     m = q.module
+    if q.kind == "pair_far":
+        return False
+    if q.kind == "pair_barrier":
+        return not cfg.blind   # through the encoder (a blind policy's encoder still sees p, e^)
     if q.kind in ("barrier_unsafe", "barrier_safe", "barrier_hmax"):
         return cfg.train_h
     if q.kind in ("lyap_level", "lyap_goal", "lyap_reach_level"):
@@ -197,7 +229,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
     torch.manual_seed(cfg.seed)
     cert = RobotCertificate(system, cfg.cert, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
                             blind=cfg.blind, h_net_scale=cfg.h_net_scale)
-    queries = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
+    queries = robot_queries(cert, cfg)
     # queries whose output depends on a trained parameter (the others are fixed functions:
     # training cannot change them, so they get no hinge term and no PGD)
     trained = [q for q in queries if _depends_on_training(q, cfg)]
@@ -250,7 +282,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
             break
         t0 = time.monotonic()
         results = verify_queries(queries, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
-                                 barrier_timeout=cfg.barrier_timeout_s)
+                                 barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s)
         verify_s += time.monotonic() - t0
         n_cex = 0
         for q, r in zip(queries, results):

@@ -13,7 +13,7 @@ without the query code.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -103,6 +103,12 @@ class RobotCertConfig:
     k_prior: float = 5.0
     gate: Optional[List[float]] = field(default_factory=lambda: [16.0, 23.0, -4.0, 4.0])
     gate_ramp: float = 1.0
+    # inter-robot DL-VCBF (scenarios.robots.pair_barrier): h_ij = |p_j - p_i|^2 - pair_distance^2,
+    # decay a_pair [1/s]; pair_region: where its queries take p: 'push_free' (every obstacle / wall
+    # push 0), 'X', or boxes [[x_lo, x_hi, y_lo, y_hi], ...]
+    pair_distance: float = 0.3
+    a_pair: float = 18.0
+    pair_region: Union[str, List[List[float]], None] = "push_free"
 
     def __post_init__(self) -> None:
         for k in ("v_box", "omega_max", "leader_scale", "e_clamp", "push_gain", "push_band", "wall",
@@ -132,6 +138,8 @@ class RobotCertConfig:
         if self.gate is not None and (len(self.gate) != 4 or not (self.gate[0] < self.gate[1] and
                                                                   self.gate[2] < self.gate[3])):
             raise ValueError(f"gate must be [x_lo, x_hi, y_lo, y_hi] with lo < hi, got {self.gate}")
+        if not self.pair_distance > 0 or self.a_pair < 0:
+            raise ValueError("pair_distance must be > 0 and a_pair >= 0")
         if self.gate is not None and not self.gate_ramp > 0:
             raise ValueError("gate_ramp must be > 0")
 

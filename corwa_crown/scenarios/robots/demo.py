@@ -34,8 +34,8 @@ from ...report import write_report
 from .system import RobotTeamConfig, RobotTeamSystem
 from .continuous import SampledRobotTeam
 from .nominal import policies_controller
-from .queries import build_queries, initial_positions_safe
-from .cegis import RobotCegisConfig, run_robots_cegis, verify_queries
+from .queries import initial_positions_safe
+from .cegis import RobotCegisConfig, robot_queries, run_robots_cegis, verify_queries
 
 METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
            "final_formation_error", "leader_final_distance")
@@ -174,9 +174,9 @@ def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotC
     cert = RobotCertificate(system, trained.cfg, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
                             blind=cfg.blind, h_net_scale=cfg.h_net_scale)
     cert.load_state_dict(trained.state_dict())
-    qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
+    qs = robot_queries(cert, cfg)
     res = verify_queries(qs, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
-                         barrier_timeout=cfg.barrier_timeout_s)
+                         barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s)
     n_unsat = sum(r.verdict == "unsat" for r in res)
     safe0 = initial_positions_safe(system, cert)
     cpl = coupling_report(system, cert.cfg)
@@ -192,9 +192,13 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  query_timeout: Optional[float] = None, budget_per_variant: Optional[float] = None,
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
-                 margins: str = "sampled", train_seeds: int = 1) -> dict:
+                 margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = False,
+                 pair_timeout: Optional[float] = None) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
     report.json under out_dir and return it.  margins: see :func:`model_error_section`.
+    pair_barrier: also train and verify the inter-robot DL-VCBF queries
+    (:mod:`corwa_crown.scenarios.robots.pair_barrier`; pair_timeout: their timeout, default the
+    query timeout).
     train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
     train_seeds - 1 and every one is verified; the tables pool the runs of all of them
     (mean +- std over training seeds x initial states); plots, the verdict table and the
@@ -233,7 +237,8 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         cc = base_cc if not v["blind"] else dataclasses.replace(base_cc, mu_c=0.0)
         cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
                                query_timeout_s=qt, barrier_timeout_s=bt, time_budget_s=budget, cert=cc,
-                               imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100)
+                               imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100,
+                               pair_barrier=bool(pair_barrier), pair_timeout_s=pair_timeout)
         runs, runs_c = [], []
         for ts in range(int(train_seeds)):
             cfg_s = dataclasses.replace(cfg, seed=train_seed + ts)

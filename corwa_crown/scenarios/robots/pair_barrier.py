@@ -1,0 +1,233 @@
+"""Inter-robot safety through the learned policy (issue #16): a DL-VCBF over the padded
+Top-(M-1) neighbour slots, split into one local query per robot and mask pattern.
+
+The barrier (one component per potential-communication pair {i, j}, r = p_j - p_i [m]):
+
+    h_ij(r) = |r|^2 - d^2,        d = ``pair_distance`` (centre distance, m),
+
+convex in r, so with r+ = r + T Delta (Delta = relative period-mean velocity)
+
+    h_ij(r+) = h_ij(r) + 2 T r.Delta + T^2 |Delta|^2  >=  h_ij(r) + 2 T r.Delta.
+
+**Local query** (robot i, k present slots, neighbour j in slot l, r_l = p_j - p_i), through the
+full shared policy v_i = core(feat_i, s) (learned encoder, gate, obstacle push, neighbour push):
+
+    c_il = -2 r_l.v_i - 2 D_k |r_l|_1 + (a_pair / 2) h(r_l) > 0     wherever h(r_l) >= 0
+
+(guarded: output max(c_il, -h(r_l))), D_k = (k - 1) gain + eta the per-axis bound of the
+part of robot i's interaction drift that can push it towards neighbour l, plus the
+sampled-data deviation (:func:`pair_drift`; -2 r.w >= -2 D_k |r|_1 for every |w|_inf <= D_k,
+the exact worst case, which removes w from the inputs).  Inputs z = (p (2), e^ (2), r_1..r_k (2k), s (1)); outputs
+(N, k), one per present slot.  The padded slots enter as the constants the observation
+gives them (r = 0, mask 0), and the mask pattern is fixed per query: the Top-(M-1) rule
+sorts present slots first, so the patterns the slots allow are the k prefixes, k = 1..K
+(k = 0 has no pair to protect); the test suite checks that the system only produces
+prefix patterns.
+
+**Assembly (Upsilon over the potential-communication graph).**  For a pair that is present
+in both robots' slots, c_il(r) + c_jm(-r) > 0 gives (|w_i|, |w_j| <= D per axis)
+
+    2 r.Delta >= 2 r.(v_j - v_i) - 4 D |r|_1 > -a_pair h_ij,   so  h_ij(r+) >= (1 - T a_pair) h_ij(r),
+
+(D is each robot's own D_k, the argument goes through with the two different values), i.e.
+the vector barrier (h_ij) over the pairs of the potential-communication graph has
+Upsilon_pair = -a_pair I (no off-diagonal coupling; a pair's condition is split evenly
+between its two robots).  :func:`pair_coupling_report` checks 0 <= T a_pair <= 1 and that every
+potential edge is mutual (a one-way edge cannot be split: it is reported, and such a pair
+is not covered).
+
+**What an all-unsat set of pair queries proves** (any encoder weights the verdicts were
+computed for; forward-Euler plant, or the continuous plant at the samples when
+plant_model is 'sampled'): if every pair starts with |r| >= d, then at every sample step
+every pair has |r| >= d, provided that (A1) every robot stays inside the box the p input
+ranges over (the operating box X: the obstacle barrier keeps it in X_in), and (A2) every
+pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (then the local
+conditions apply; a pair at distance >= d + 2 step_reach cannot reach distance < d in one
+step).  (A2) holds whenever no robot has more than K = M-1 other robots within
+d + 2 step_reach; it is *checked in simulation*, not proven.  Between samples (sampled
+plant) the distance is >= d - 2 step_reach.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .certificate import RobotCertificate
+from .margins import sampled_data_bound
+from .policy import _absd, _max
+from .queries import RobotQuery, _Query, _cat_boxes
+from ...systems.base import Box
+
+
+class PairBarrierQuery(_Query):
+    """z = (p, e^, r_1..r_k, s) (N, 5 + 2k) -> (N, 1) for the slot ``slot`` (0-based) of k present:
+    max(-2 r_l.v - 2 D |r_l|_1 + (a_pair / 2)(|r_l|^2 - d^2), d^2 - |r_l|^2),
+    v = core(feat(p, e^, r_1..r_k, mask = prefix k), s) the full shared policy."""
+
+    def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float) -> None:
+        if not 0 <= slot < k:
+            raise ValueError(f"slot must be in 0..{k - 1}, got {slot}")
+        super().__init__(cert, k)
+        self.slot, self.drift = int(slot), float(drift)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c, k = self.cfg, self.k
+        p, e = z[:, 0:2], z[:, 2:4]
+        rs = self.rs(z, 4)
+        s = z[:, 4 + 2 * k:5 + 2 * k]
+        v = self.twist(p, e, rs, s)
+        r = rs[self.slot]
+        rx, ry = r[:, 0:1], r[:, 1:2]
+        h = rx * rx + ry * ry - float(c.pair_distance) ** 2
+        l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
+        cond = (-2.0) * (rx * v[:, 0:1] + ry * v[:, 1:2]) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+        return _max(cond, -h)
+
+
+class PairFarQuery(_Query):
+    """z = (r, v) (N, 4) -> (N, 1): -2 r.v - 2 D_K |r|_1 + (a_pair / 2)(|r|^2 - d^2), for r in the
+    outer ring and every twist v in [-v_box, v_box]^2 (policy-free)."""
+    policy_free = True
+
+    def __init__(self, cert: RobotCertificate, drift: float) -> None:
+        super().__init__(cert, 0)
+        self.drift = float(drift)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c = self.cfg
+        rx, ry, vx, vy = z[:, 0:1], z[:, 1:2], z[:, 2:3], z[:, 3:4]
+        h = rx * rx + ry * ry - float(c.pair_distance) ** 2
+        l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
+        return (-2.0) * (rx * vx + ry * vy) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+
+
+@dataclass
+class PairQuery(RobotQuery):
+    """A pair-barrier query; tags carry the mask pattern and the slot."""
+
+    @property
+    def tags(self) -> dict:
+        m = self.module
+        if isinstance(m, PairBarrierQuery):
+            return {"k": self.k, "slot": m.slot, "mask": [1] * m.k + [0] * (m.K - m.k)}
+        return {"k": None}
+
+
+def pair_far(cert: RobotCertificate) -> float:
+    """rho_far [m]: the smallest L-inf radius (on a 1 mm grid, up to R_c) from which the local
+    condition holds for *every* twist |v|_inf <= v_box: with |r|_1 <= 2 rho and |r|_2 >= rho,
+    c >= -4 rho (v_box + D_K) + (a_pair / 2)(rho^2 - d^2), increasing in rho beyond its root.
+    That outer part is then proven policy-free (``pair_far``), the inner ring through the policy."""
+    c = cert.cfg
+    Rc = float(cert.system.cfg.sensing_radius)
+    D = pair_drift(cert, cert.K)
+    for rho in np.arange(c.pair_distance, Rc + 1e-9, 1e-3):
+        lo = -4.0 * rho * (c.v_box + D) + 0.5 * c.a_pair * (rho * rho - c.pair_distance ** 2)
+        if lo > 0.0 and 0.5 * c.a_pair * 2 * rho > 4.0 * (c.v_box + D):
+            return float(np.ceil(rho * 100.0) / 100.0)
+    return Rc
+
+
+def pair_ring(cert: RobotCertificate, inner: bool = True) -> List[Box]:
+    """Boxes of one present slot's r.  inner: [-rho_far, rho_far]^2 minus the open square of
+    half-width d / sqrt(2) (inside the disc |r| < d, where the guard holds anyway); else the
+    outer ring [-R_c, R_c]^2 minus the open square of half-width rho_far."""
+    Rc = float(cert.system.cfg.sensing_radius)
+    far = min(pair_far(cert), Rc)
+    if inner:
+        hole, outer = float(cert.cfg.pair_distance) / np.sqrt(2.0) * 0.999, far
+    else:
+        hole, outer = far, Rc
+    ob = Box(np.full(2, -outer), np.full(2, outer))
+    if hole >= outer:
+        return []
+    return [b for b in ob.minus_interior(Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
+
+
+def pair_drift(cert: RobotCertificate, k: int) -> float:
+    """D_k [m/s] = (k - 1) gain + eta: per-axis bound of the part of robot i's interaction drift
+    that can push it towards the neighbour in slot l, plus (sampled plant) the period-mean
+    deviation eta.  The paper's f_i = gain sum_j (p_i - p_j) / (|p_i - p_j| + eps) is repulsive:
+    slot l's own term f_l = -gain r_l / (|r_l| + eps) gives -2 r_l.f_l >= 0, so it only helps and
+    is dropped; the other k - 1 terms are bounded by gain each.  On the continuous plant the
+    selection is held over the period (continuous.py), so slot l's term acts throughout it, with
+    r_l(t) within 2 step_reach (0.08 m) of r_l, and r_l.r_l(t) > 0 wherever the claim is made
+    (|r_l| >= d > 2 step_reach, checked by :func:`pair_coupling_report`), so its period mean
+    still has r_l.fbar_l <= 0."""
+    c, sysm = cert.cfg, cert.system
+    eta = sampled_data_bound(sysm, c).eta if c.plant_model == "sampled" else 0.0
+    return (k - 1) * float(sysm.cfg.interaction_gain) + eta
+
+
+def pair_p_boxes(cert: RobotCertificate) -> List[Box]:
+    """The p boxes of the pair queries.  ``pair_region``: 'push_free' (default): the boxes
+    where every obstacle and wall push is exactly 0 (X_in shrunk by push_band minus every square
+    grown by push_band, i.e. RobotGeometry.safe_boxes(push_band)); 'X': the operating box;
+    or boxes [[x_lo, x_hi, y_lo, y_hi], ...].  (A1) needs the robots inside them."""
+    reg = cert.cfg.pair_region
+    if reg is None or reg == "push_free":
+        return cert.geom.safe_boxes(cert.cfg.push_band)
+    if reg == "X":
+        return [cert.geom.X]
+    return [Box(np.array([b[0], b[2]], float), np.array([b[1], b[3]], float)) for b in reg]
+
+
+def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None) -> List[PairQuery]:
+    """Per mask pattern (prefix k = 1..K present slots) and present slot l: ``pair_n{k}_s{l}``
+    through the policy, slot l's r on the inner ring, the other present slots on the sensing
+    square minus the hole |r|_inf < d / sqrt(2); and one policy-free ``pair_far`` on the outer ring (any k: D_K >= D_k)."""
+    import itertools
+
+    c, K = cert.cfg, cert.K
+    Rc = float(cert.system.cfg.sensing_radius)
+    Ec = ([-c.e_clamp] * 2, [c.e_clamp] * 2)
+    S = ([c.leader_scale], [1.0])
+    inner = [(b.lo, b.hi) for b in pair_ring(cert, True)]
+    # the other present slots: anywhere in the sensing square outside the hole |r|_inf < d / sqrt(2)
+    # (under the induction every pair has |r| >= d, so those states are unreachable)
+    hole = float(c.pair_distance) / np.sqrt(2.0) * 0.999
+    full = [(b.lo, b.hi) for b in Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(
+        Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
+    P = [(b.lo, b.hi) for b in pair_p_boxes(cert)]
+    out: List[PairQuery] = []
+    for k in (ks if ks is not None else range(1, K + 1)):
+        if not 1 <= k <= K:
+            raise ValueError(f"k must be in 1..{K}, got {k}")
+        names = ["p_x", "p_y", "e_x", "e_y"] + [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["s"]
+        for l in range(k):
+            slots = [inner if j == l else full for j in range(k)]
+            boxes = [_cat_boxes([pb, Ec] + list(rb) + [S]) for pb in P for rb in itertools.product(*slots)]
+            out.append(PairQuery(f"pair_n{k}_s{l}", "pair_barrier", k,
+                                 PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
+    outer = pair_ring(cert, False)
+    if outer:
+        V = ([-c.v_box] * 2, [c.v_box] * 2)
+        out.append(PairQuery("pair_far", "pair_far", None, PairFarQuery(cert, pair_drift(cert, K)),
+                             [_cat_boxes([(b.lo, b.hi), V]) for b in outer], ["r_x", "r_y", "v_x", "v_y"]))
+    return out
+
+
+def pair_coupling_report(cert: RobotCertificate) -> dict:
+    """Upsilon_pair = -a_pair I over the potential-communication pairs: T a_pair in [0, 1], and
+    the one-way potential edges (a pair's condition is split between its two robots, so a pair
+    that only one of them can see is not covered)."""
+    sysm, c = cert.system, cert.cfg
+    comm = sysm.comm.numpy().astype(bool) & ~np.eye(sysm.q, dtype=bool)
+    pairs = [(i, j) for i in range(sysm.q) for j in range(i + 1, sysm.q) if comm[i, j] and comm[j, i]]
+    one_way = [(i, j) for i in range(sysm.q) for j in range(sysm.q) if i != j and comm[i, j] and not comm[j, i]]
+    Ta = sysm.dt * c.a_pair
+    sd = sampled_data_bound(sysm, c) if c.plant_model == "sampled" else None
+    reach = sd.step_reach if sd is not None else sysm.dt * (np.sqrt(2.0) * c.v_box + cert.K * sysm.cfg.interaction_gain)
+    return {"pairs": len(pairs), "one_way_edges": one_way, "T_a_pair": Ta, "Upsilon_pair_diag": -c.a_pair,
+            "pair_distance": c.pair_distance, "between_samples_distance": c.pair_distance - 2 * reach,
+            "slot_assumption_distance": c.pair_distance + 2 * reach,
+            "ok": bool(0.0 <= Ta <= 1.0 and not one_way and c.pair_distance > 2 * reach)}
+
+
+def pair_condition_reference(v: np.ndarray, r: np.ndarray, d: float, a_pair: float, drift: float) -> np.ndarray:
+    """Plain-numpy c(r, v) (N,) of one slot, unguarded: -2 r.v - 2 D |r|_1 + (a/2)(|r|^2 - d^2)."""
+    h = np.sum(r * r, axis=1) - d * d
+    return -2.0 * np.sum(r * v, axis=1) - 2.0 * drift * np.abs(r).sum(axis=1) + 0.5 * a_pair * h

@@ -1,0 +1,199 @@
+"""Inter-robot DL-VCBF (issue #16): the pair queries evaluate the deployed policy on real
+neighbourhoods, their local conditions assemble into the pair barrier's decrease, the
+policy-free outer part is proven and never violated by dense sampling, and a corrupted encoder
+gets the through-the-policy query refuted with a counterexample that re-evaluates in float64
+torch and in onnxruntime."""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
+from corwa_crown.scenarios.robots.cegis import RobotCegisConfig, depends_on_training, robot_queries, verify_queries
+from corwa_crown.scenarios.robots.pair_barrier import (build_pair_queries, pair_condition_reference,
+                                                       pair_coupling_report, pair_drift, pair_far)
+from corwa_crown.scenarios.robots.policy import robot_features
+from corwa_crown.scenarios.robots.system import RobotTeamSystem
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def system():
+    return RobotTeamSystem()
+
+
+def _random_team(system, n, gen, spread=1.2):
+    """(n, q, 3) joint states: a cluster of q robots within +-spread of a random centre in X_in."""
+    c = torch.stack([torch.rand(n, generator=gen) * 20.0 - 2.0, torch.rand(n, generator=gen) * 6.0 - 3.0], 1)
+    p = c.unsqueeze(1) + (torch.rand((n, system.q, 2), generator=gen) * 2 - 1) * spread
+    th = (torch.rand((n, system.q, 1), generator=gen) * 2 - 1) * 0.5
+    return torch.cat([p, th], 2).double()
+
+
+def _local(system, cert, x):
+    """Per robot i: (p, e^, slots r (N, K, 2), mask (N, K), twist v (N, 2), scale) from the real pipeline."""
+    ws = system.observations(x.float())
+    out = []
+    for i in range(system.q):
+        y = torch.cat([x[:, i].float(), ws[i]], 1)
+        feat = robot_features(system, i, y, cert.cfg)
+        K = cert.K
+        s = cert.cfg.leader_scale if i == 0 else 1.0
+        with torch.no_grad():
+            v = cert.policies()[i].twist(y)[:, :2].double()
+        out.append((feat[:, 0:2], feat[:, 2:4], feat[:, 4:4 + 2 * K].reshape(-1, K, 2), feat[:, 4 + 2 * K:], v, s))
+    return out
+
+
+def test_masks_are_prefixes(system):
+    """The Top-(M-1) slots are nearest-first, present before padded: the prefix patterns the
+    queries enumerate are every pattern the system produces (random clusters of all densities)."""
+    g = torch.Generator().manual_seed(0)
+    seen = set()
+    for spread in (0.3, 1.0, 2.5, 6.0):
+        x = _random_team(system, 3000, g, spread)
+        m = system.neighbourhood(x).slot_mask(torch.float64)
+        assert torch.all(m[..., 1:] <= m[..., :-1])
+        seen |= {tuple(int(v) for v in row) for row in m.reshape(-1, system.n_slots).tolist()}
+    assert seen == {tuple([1] * k + [0] * (system.n_slots - k)) for k in range(system.n_slots + 1)}
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "deepsets", "gnn"])
+def test_pair_query_is_the_deployed_policy(system, encoder):
+    """Dense check over random neighbourhoods and masks: each pair query's output at the
+    observed (p, e^, r, s) equals the plain formula with the policy's own twist."""
+    cert = RobotCertificate(system, RobotCertConfig(), encoder=encoder, seed=3)
+    qs = {(q.k, q.module.slot): q for q in build_pair_queries(cert) if q.kind == "pair_barrier"}
+    g = torch.Generator().manual_seed(1)
+    x = _random_team(system, 2000, g, 1.5)
+    n_checked = 0
+    for i, (p, e, r, mask, v, s) in enumerate(_local(system, cert, x)):
+        k = mask.sum(1).long()
+        for kk in range(1, cert.K + 1):
+            rows = k == kk
+            if not rows.any():
+                continue
+            z = torch.cat([p[rows], e[rows], r[rows, :kk].reshape(-1, 2 * kk),
+                           torch.full((int(rows.sum()), 1), s)], 1)
+            for l in range(kk):
+                with torch.no_grad():
+                    got = qs[(kk, l)].module(z).double().numpy()[:, 0]
+                rl = r[rows, l].double().numpy()
+                c = pair_condition_reference(v[rows].numpy(), rl, cert.cfg.pair_distance, cert.cfg.a_pair,
+                                             pair_drift(cert, kk))
+                want = np.maximum(c, -(np.sum(rl * rl, 1) - cert.cfg.pair_distance ** 2))
+                np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4, err_msg=f"robot {i} k {kk} slot {l}")
+                n_checked += len(got)
+    assert n_checked > 3000
+
+
+def test_local_conditions_assemble_into_the_pair_decrease(system):
+    """For every mutual pair with both local conditions > 0 (and h >= 0), the forward-Euler step of
+    the closed loop gives h_ij(r+) >= (1 - T a_pair) h_ij(r): the Upsilon_pair = -a_pair I assembly."""
+    cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets", seed=0)
+    c = cert.cfg
+    rep = pair_coupling_report(cert)
+    assert rep["ok"] and rep["pairs"] == system.q * (system.q - 1) // 2
+    g = torch.Generator().manual_seed(2)
+    x = _random_team(system, 4000, g, 0.8)
+    loc = _local(system, cert, x)
+    nbh = system.neighbourhood(x)
+    pols = cert.policies()
+    ws = system.observations(x.float())
+    with torch.no_grad():
+        u = torch.stack([pols[i](torch.cat([x[:, i].float(), ws[i]], 1)).double() for i in range(system.q)], 1)
+    x1 = system.step(x, None, u)
+    idx = nbh.index
+    tested = 0
+    for i in range(system.q):
+        for j in range(i + 1, system.q):
+            mutual = (idx[:, i] == j).any(1) & (idx[:, j] == i).any(1)
+            r = (x[:, j, :2] - x[:, i, :2]).numpy()
+            h = np.sum(r * r, 1) - c.pair_distance ** 2
+            ki, kj = loc[i][3].sum(1).long().numpy(), loc[j][3].sum(1).long().numpy()
+            ci = pair_condition_reference(loc[i][4].numpy(), r, c.pair_distance, c.a_pair, 0.0) \
+                - 2.0 * np.abs(r).sum(1) * np.array([pair_drift(cert, int(k)) for k in ki])
+            cj = pair_condition_reference(loc[j][4].numpy(), -r, c.pair_distance, c.a_pair, 0.0) \
+                - 2.0 * np.abs(r).sum(1) * np.array([pair_drift(cert, int(k)) for k in kj])
+            ok = mutual.numpy() & (ci > 0) & (cj > 0) & (h >= 0)
+            r1 = (x1[:, j, :2] - x1[:, i, :2]).numpy()
+            h1 = np.sum(r1 * r1, 1) - c.pair_distance ** 2
+            assert np.all(h1[ok] >= (1 - system.dt * c.a_pair) * h[ok] - 1e-9), (i, j)
+            tested += int(ok.sum())
+    assert tested > 1000
+
+
+def test_pair_far_is_proven_and_dense_sampling_agrees(system):
+    cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets")
+    q = [q for q in build_pair_queries(cert) if q.kind == "pair_far"][0]
+    assert 0.3 < pair_far(cert) < float(system.cfg.sensing_radius)
+    z = q.sample(200000, torch.Generator().manual_seed(0)).double()
+    with torch.no_grad():
+        assert float(q.module(z).min()) > 0.0
+    r = verify_queries([q], 60.0)[0]
+    assert r.verdict == "unsat", r.message
+
+
+def test_pair_queries_depend_on_the_encoder(system):
+    cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets")
+    cfg = RobotCegisConfig(pair_barrier=True)
+    qs = robot_queries(cert, cfg)
+    dep = [q.name for q in qs if depends_on_training(q, cfg)]
+    assert {q.name for q in qs if q.kind == "pair_barrier"} <= set(dep)
+    assert "pair_far" not in dep
+    # the fingerprint sees the encoder's weights: a changed encoder is a different query
+    from corwa_crown.certificate.query import query_fingerprint
+    q = [q for q in qs if q.name == "pair_n1_s0"][0]
+    fp0 = query_fingerprint(q)
+    with torch.no_grad():
+        next(cert.core.enc.parameters()).add_(0.1)
+    assert query_fingerprint(q) != fp0
+
+
+def _toward_neighbour_encoder(cert, gain=50.0):
+    """Corrupt the learned encoder: its output is a large multiple of slot 0's r (towards the
+    neighbour), added after the encoder through a wrapper with the same interface."""
+    class Toward(torch.nn.Module):
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, feat):
+            return self.inner(feat) * 0.0 + gain * feat[:, 4:6]
+
+    cert.core.enc = Toward(cert.core.enc)
+    return cert
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "deepsets", "gnn"])
+def test_corrupted_encoder_is_refuted_with_a_confirmed_counterexample(system, tmp_path, encoder):
+    """An encoder that steers towards the neighbour: the pair query through the policy gets 'sat',
+    and the counterexample re-evaluates <= 0 in float64 torch and in onnxruntime.  With half the
+    default neighbour push (agent_gain 2) the encoder decides: dense sampling of the same query with
+    the freshly initialised encoder finds no violation (the default push, 4, is strong enough to
+    hold the k = 1 condition for every encoder output in this region: there it does not decide)."""
+    # free space, gate = 1, no obstacle push
+    cfg = RobotCertConfig(pair_region=[[1.0, 4.0, -3.0, 3.0]], agent_gain=2.0)
+    fresh = RobotCertificate(system, cfg, encoder=encoder, seed=5)
+    q0 = [q for q in build_pair_queries(fresh, ks=[1]) if q.kind == "pair_barrier"][0]
+    with torch.no_grad():
+        assert float(q0.module(q0.sample(100000, torch.Generator().manual_seed(0))).min()) > 0.0
+    cert = _toward_neighbour_encoder(RobotCertificate(system, cfg, encoder=encoder, seed=5))
+    q = [q for q in build_pair_queries(cert, ks=[1]) if q.kind == "pair_barrier"][0]
+    r = verify_queries([q], 60.0)[0]
+    assert r.verdict == "sat", r.message
+    x = np.asarray(r.counterexample["x"], dtype=np.float64)
+    lo, hi = np.min([b[0] for b in q.boxes], 0), np.max([b[1] for b in q.boxes], 0)
+    assert np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9)
+    m64 = copy.deepcopy(q.module).double()
+    with torch.no_grad():
+        assert float(m64(torch.as_tensor(x).reshape(1, -1)).min()) <= 0.0
+    from corwa_crown.benchmark import export_condition
+    from corwa_crown.spec.ort import run_onnx
+    path = tmp_path / "pair.onnx"
+    export_condition(copy.deepcopy(q.module).float(), q.n_in, path, q.boxes[:4])
+    assert float(np.min(run_onnx(str(path), x.reshape(1, -1)))) <= 1e-6
