@@ -14,7 +14,7 @@ full shared policy v_i = core(feat_i, s) (learned encoder, gate, obstacle push, 
 
     c_il = -2 r_l.v_i - 2 D_k |r_l|_1 + (a_pair / 2) h(r_l) > 0     wherever h(r_l) >= 0
 
-(guarded: output max(c_il, -h(r_l))), D_k = (k - 1) gain + eta the per-axis bound of the
+(guarded: output max(c_il, -GUARD h(r_l))), D_k = (k - 1) gain + eta the per-axis bound of the
 part of robot i's interaction drift that can push it towards neighbour l, plus the
 sampled-data deviation (:func:`pair_drift`; -2 r.w >= -2 D_k |r|_1 for every |w|_inf <= D_k,
 the exact worst case, which removes w from the inputs).  Inputs z = (p (2), e^ (2), r_1..r_k (2k), s (1)); outputs
@@ -62,9 +62,15 @@ from .queries import RobotQuery, _Query, _cat_boxes
 from ...systems.base import Box
 
 
+#: guard scale lambda: the output is max(c, -lambda h), positive iff c > 0 wherever h >= 0 (any
+#: lambda > 0).  A steep guard keeps the output's minimum just inside the circle |r| = d away from 0
+#: (with lambda = 1 it was ~0.01, which the search needed minutes to certify; 50 gives ~0.1)
+GUARD = 50.0
+
+
 class PairBarrierQuery(_Query):
     """z = (p, e^, r_1..r_k, s) (N, 5 + 2k) -> (N, 1) for the slot ``slot`` (0-based) of k present:
-    max(-2 r_l.v - 2 D |r_l|_1 + (a_pair / 2)(|r_l|^2 - d^2), d^2 - |r_l|^2),
+    max(-2 r_l.v - 2 D |r_l|_1 + (a_pair / 2)(|r_l|^2 - d^2), GUARD (d^2 - |r_l|^2)),
     v = core(feat(p, e^, r_1..r_k, mask = prefix k), s) the full shared policy."""
 
     def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float) -> None:
@@ -84,7 +90,7 @@ class PairBarrierQuery(_Query):
         h = rx * rx + ry * ry - float(c.pair_distance) ** 2
         l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
         cond = (-2.0) * (rx * v[:, 0:1] + ry * v[:, 1:2]) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
-        return _max(cond, -h)
+        return _max(cond, (-GUARD) * h)
 
 
 class PairFarQuery(_Query):
@@ -176,7 +182,8 @@ def pair_p_boxes(cert: RobotCertificate) -> List[Box]:
 
 
 def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None) -> List[PairQuery]:
-    """Per mask pattern (prefix k = 1..K present slots) and present slot l: ``pair_n{k}_s{l}``
+    """Per mask pattern (prefix k = 1..K present slots), present slot l and role:
+    ``pair_n{k}_s{l}_{leader|follower}``
     through the policy, slot l's r on the inner ring, the other present slots on the sensing
     square minus the hole |r|_inf < d / sqrt(2); and one policy-free ``pair_far`` on the outer ring (any k: D_K >= D_k)."""
     import itertools
@@ -184,7 +191,9 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
     c, K = cert.cfg, cert.K
     Rc = float(cert.system.cfg.sensing_radius)
     Ec = ([-c.e_clamp] * 2, [c.e_clamp] * 2)
-    S = ([c.leader_scale], [1.0])
+    # one query per role: s is the leader's scale or the followers' 1 (a zero-width input, so the
+    # product s a is exact in the bounds instead of a bilinear relaxation)
+    roles = [("leader", c.leader_scale), ("follower", 1.0)] if c.leader_scale != 1.0 else [("all", 1.0)]
     inner = [(b.lo, b.hi) for b in pair_ring(cert, True)]
     # the other present slots: anywhere in the sensing square outside the hole |r|_inf < d / sqrt(2)
     # (under the induction every pair has |r| >= d, so those states are unreachable)
@@ -199,9 +208,11 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
         names = ["p_x", "p_y", "e_x", "e_y"] + [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["s"]
         for l in range(k):
             slots = [inner if j == l else full for j in range(k)]
-            boxes = [_cat_boxes([pb, Ec] + list(rb) + [S]) for pb in P for rb in itertools.product(*slots)]
-            out.append(PairQuery(f"pair_n{k}_s{l}", "pair_barrier", k,
-                                 PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
+            for role, sv in roles:
+                boxes = [_cat_boxes([pb, Ec] + list(rb) + [([sv], [sv])]) for pb in P
+                         for rb in itertools.product(*slots)]
+                out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k,
+                                     PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
     outer = pair_ring(cert, False)
     if outer:
         V = ([-c.v_box] * 2, [c.v_box] * 2)

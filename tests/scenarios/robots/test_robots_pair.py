@@ -13,7 +13,7 @@ import torch
 
 from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
 from corwa_crown.scenarios.robots.cegis import RobotCegisConfig, depends_on_training, robot_queries, verify_queries
-from corwa_crown.scenarios.robots.pair_barrier import (build_pair_queries, pair_condition_reference,
+from corwa_crown.scenarios.robots.pair_barrier import (GUARD, build_pair_queries, pair_condition_reference,
                                                        pair_coupling_report, pair_drift, pair_far)
 from corwa_crown.scenarios.robots.policy import robot_features
 from corwa_crown.scenarios.robots.system import RobotTeamSystem
@@ -67,7 +67,7 @@ def test_pair_query_is_the_deployed_policy(system, encoder):
     """Dense check over random neighbourhoods and masks: each pair query's output at the
     observed (p, e^, r, s) equals the plain formula with the policy's own twist."""
     cert = RobotCertificate(system, RobotCertConfig(), encoder=encoder, seed=3)
-    qs = {(q.k, q.module.slot): q for q in build_pair_queries(cert) if q.kind == "pair_barrier"}
+    qs = {(q.k, q.module.slot, q.boxes[0][0][-1]): q for q in build_pair_queries(cert) if q.kind == "pair_barrier"}
     g = torch.Generator().manual_seed(1)
     x = _random_team(system, 2000, g, 1.5)
     n_checked = 0
@@ -81,11 +81,11 @@ def test_pair_query_is_the_deployed_policy(system, encoder):
                            torch.full((int(rows.sum()), 1), s)], 1)
             for l in range(kk):
                 with torch.no_grad():
-                    got = qs[(kk, l)].module(z).double().numpy()[:, 0]
+                    got = qs[(kk, l, s)].module(z).double().numpy()[:, 0]
                 rl = r[rows, l].double().numpy()
                 c = pair_condition_reference(v[rows].numpy(), rl, cert.cfg.pair_distance, cert.cfg.a_pair,
                                              pair_drift(cert, kk))
-                want = np.maximum(c, -(np.sum(rl * rl, 1) - cert.cfg.pair_distance ** 2))
+                want = np.maximum(c, -GUARD * (np.sum(rl * rl, 1) - cert.cfg.pair_distance ** 2))
                 np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4, err_msg=f"robot {i} k {kk} slot {l}")
                 n_checked += len(got)
     assert n_checked > 3000
@@ -147,7 +147,7 @@ def test_pair_queries_depend_on_the_encoder(system):
     assert "pair_far" not in dep
     # the fingerprint sees the encoder's weights: a changed encoder is a different query
     from corwa_crown.certificate.query import query_fingerprint
-    q = [q for q in qs if q.name == "pair_n1_s0"][0]
+    q = [q for q in qs if q.name == "pair_n1_s0_follower"][0]
     fp0 = query_fingerprint(q)
     with torch.no_grad():
         next(cert.core.enc.parameters()).add_(0.1)
