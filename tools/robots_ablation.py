@@ -44,6 +44,8 @@ def main(argv=None) -> int:
                     help="train (and verify) every learned variant with this many seeds; the tables pool them")
     ap.add_argument("--pair-barrier", action="store_true",
                     help="also train and verify the inter-robot DL-VCBF queries through the learned policy (issue 16)")
+    ap.add_argument("--pair-agnostic", action="store_true",
+                    help="with --pair-barrier: their policy-agnostic form (every encoder output; push-free positions)")
     ap.add_argument("--pair-timeout", type=float, default=None, help="timeout of each pair-barrier query [s]")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
@@ -53,7 +55,8 @@ def main(argv=None) -> int:
                        noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
                        show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
-                       train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout)
+                       train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout,
+                       pair_agnostic=a.pair_agnostic)
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])

@@ -78,6 +78,7 @@ class RobotCegisConfig:
     # the same hinge loss and verified with the rest; off by default (see that module's docstring
     # for what they prove and the README note for their cost)
     pair_barrier: bool = False
+    pair_agnostic: bool = False   # the pair queries' policy-agnostic form (every encoder; push-free p)
     pair_timeout_s: Optional[float] = None
     cert: RobotCertConfig = field(default_factory=RobotCertConfig)
 
@@ -193,7 +194,7 @@ def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig) -> List[RobotQu
     qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
     if cfg.pair_barrier:
         from .pair_barrier import build_pair_queries
-        qs = qs + build_pair_queries(cert)
+        qs = qs + build_pair_queries(cert, agnostic=cfg.pair_agnostic)
     return qs
 
 
@@ -206,8 +207,8 @@ def _depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
     m = q.module
     if q.kind == "pair_far":
         return False
-    if q.kind == "pair_barrier":
-        return not cfg.blind   # through the encoder (a blind policy's encoder still sees p, e^)
+    if q.kind == "pair_barrier":   # through the encoder (a blind policy's encoder still sees p, e^)
+        return not getattr(m, "policy_free", False)
     if q.kind in ("barrier_unsafe", "barrier_safe", "barrier_hmax"):
         return cfg.train_h
     if q.kind in ("lyap_level", "lyap_goal", "lyap_reach_level"):

@@ -193,12 +193,12 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
                  margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = False,
-                 pair_timeout: Optional[float] = None) -> dict:
+                 pair_timeout: Optional[float] = None, pair_agnostic: bool = False) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
     report.json under out_dir and return it.  margins: see :func:`model_error_section`.
     pair_barrier: also train and verify the inter-robot DL-VCBF queries
     (:mod:`corwa_crown.scenarios.robots.pair_barrier`; pair_timeout: their timeout, default the
-    query timeout).
+    query timeout; pair_agnostic: their policy-agnostic form).
     train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
     train_seeds - 1 and every one is verified; the tables pool the runs of all of them
     (mean +- std over training seeds x initial states); plots, the verdict table and the
@@ -238,7 +238,8 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
                                query_timeout_s=qt, barrier_timeout_s=bt, time_budget_s=budget, cert=cc,
                                imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100,
-                               pair_barrier=bool(pair_barrier), pair_timeout_s=pair_timeout)
+                               pair_barrier=bool(pair_barrier), pair_timeout_s=pair_timeout,
+                               pair_agnostic=bool(pair_agnostic))
         runs, runs_c = [], []
         for ts in range(int(train_seeds)):
             cfg_s = dataclasses.replace(cfg, seed=train_seed + ts)

@@ -57,7 +57,7 @@ import torch
 
 from .certificate import RobotCertificate
 from .margins import sampled_data_bound
-from .policy import _absd, _max
+from .policy import _absd, _clamp, _max
 from .queries import RobotQuery, _Query, _cat_boxes
 from ...systems.base import Box
 
@@ -93,6 +93,33 @@ class PairBarrierQuery(_Query):
         return _max(cond, (-GUARD) * h)
 
 
+class PairAgnosticQuery(_Query):
+    """Policy-agnostic form of :class:`PairBarrierQuery` for p in the push-free boxes:
+    z = (r_1..r_k, t) (N, 2k + 2) -> (N, 1), the same output with v = clamp(s clamp(t + agent_push(r)))
+    and t a free input in [-v_box, v_box]^2 standing for v_box tanh(gate enc + (1 - gate) prior),
+    which lies there whatever the encoder weights, p and e^ (push(p) = 0 on those boxes, so this
+    is the policy's twist exactly).  A proof holds for every encoder."""
+    policy_free = True
+
+    def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float, scale: float) -> None:
+        super().__init__(cert, k)
+        self.slot, self.drift, self.scale = int(slot), float(drift), float(scale)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c, k = self.cfg, self.k
+        rs = self.rs(z, 0)
+        t = z[:, 2 * k:2 * k + 2]
+        ap = self.core.agent([] if self.blind else rs)
+        a = t if ap is None else _clamp(t + ap, -c.v_box, c.v_box)
+        v = _clamp(self.scale * a, -c.v_box, c.v_box)
+        r = rs[self.slot]
+        rx, ry = r[:, 0:1], r[:, 1:2]
+        h = rx * rx + ry * ry - float(c.pair_distance) ** 2
+        l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
+        cond = (-2.0) * (rx * v[:, 0:1] + ry * v[:, 1:2]) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+        return _max(cond, (-GUARD) * h)
+
+
 class PairFarQuery(_Query):
     """z = (r, v) (N, 4) -> (N, 1): -2 r.v - 2 D_K |r|_1 + (a_pair / 2)(|r|^2 - d^2), for r in the
     outer ring and every twist v in [-v_box, v_box]^2 (policy-free)."""
@@ -117,9 +144,19 @@ class PairQuery(RobotQuery):
     @property
     def tags(self) -> dict:
         m = self.module
-        if isinstance(m, PairBarrierQuery):
+        if isinstance(m, (PairBarrierQuery, PairAgnosticQuery)):
             return {"k": self.k, "slot": m.slot, "mask": [1] * m.k + [0] * (m.K - m.k)}
         return {"k": None}
+
+    def fingerprint_material(self) -> bytes:
+        """RobotQuery's material plus what only these modules hold: the slot, the drift bound, the
+        role scale (a zero-width box input elsewhere, a module constant in the agnostic form) and
+        the guard scale."""
+        import hashlib
+        m = self.module
+        extra = repr((type(m).__name__, getattr(m, "slot", None), getattr(m, "drift", None),
+                      getattr(m, "scale", None), GUARD))
+        return hashlib.sha256(super().fingerprint_material() + extra.encode()).digest()
 
 
 def pair_far(cert: RobotCertificate) -> float:
@@ -181,7 +218,8 @@ def pair_p_boxes(cert: RobotCertificate) -> List[Box]:
     return [Box(np.array([b[0], b[2]], float), np.array([b[1], b[3]], float)) for b in reg]
 
 
-def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None) -> List[PairQuery]:
+def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None,
+                       agnostic: bool = False) -> List[PairQuery]:
     """Per mask pattern (prefix k = 1..K present slots), present slot l and role:
     ``pair_n{k}_s{l}_{leader|follower}``
     through the policy, slot l's r on the inner ring, the other present slots on the sensing
@@ -201,6 +239,8 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
     full = [(b.lo, b.hi) for b in Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(
         Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
     P = [(b.lo, b.hi) for b in pair_p_boxes(cert)]
+    if agnostic and not (c.pair_region is None or c.pair_region == "push_free"):
+        raise ValueError("agnostic pair queries need pair_region 'push_free' (push(p) = 0 there)")
     out: List[PairQuery] = []
     for k in (ks if ks is not None else range(1, K + 1)):
         if not 1 <= k <= K:
@@ -209,6 +249,13 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
         for l in range(k):
             slots = [inner if j == l else full for j in range(k)]
             for role, sv in roles:
+                if agnostic:
+                    T = ([-c.v_box] * 2, [c.v_box] * 2)
+                    boxes = [_cat_boxes(list(rb) + [T]) for rb in itertools.product(*slots)]
+                    nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"]
+                    out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k,
+                                         PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv), boxes, nm))
+                    continue
                 boxes = [_cat_boxes([pb, Ec] + list(rb) + [([sv], [sv])]) for pb in P
                          for rb in itertools.product(*slots)]
                 out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k,

@@ -197,3 +197,33 @@ def test_corrupted_encoder_is_refuted_with_a_confirmed_counterexample(system, tm
     path = tmp_path / "pair.onnx"
     export_condition(copy.deepcopy(q.module).float(), q.n_in, path, q.boxes[:4])
     assert float(np.min(run_onnx(str(path), x.reshape(1, -1)))) <= 1e-6
+
+
+def test_pair_fingerprints_tell_roles_slots_and_forms_apart(system):
+    """Two pair queries that differ only in a module constant (role scale, slot, drift) must never
+    share a cached verdict."""
+    from corwa_crown.certificate.query import query_fingerprint
+    cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets")
+    qs = build_pair_queries(cert) + [q for q in build_pair_queries(cert, agnostic=True) if q.kind != "pair_far"]
+    fps = [query_fingerprint(q) for q in qs]
+    assert len(set(fps)) == len(fps)
+
+
+@pytest.mark.parametrize("gain,expect", [(4.0, "unsat"), (0.0, "sat")])
+def test_agnostic_single_neighbour_query(system, gain, expect):
+    """k = 1, policy-agnostic form (every encoder output): proven with the default neighbour push,
+    refuted without it; dense sampling agrees with the verdict, and the counterexample re-evaluates."""
+    cert = RobotCertificate(system, RobotCertConfig(agent_gain=gain), encoder="deepsets")
+    qs = [q for q in build_pair_queries(cert, ks=[1], agnostic=True) if q.kind == "pair_barrier"]
+    res = verify_queries(qs, 120.0)
+    assert [r.verdict for r in res] == [expect] * len(qs), [r.message for r in res]
+    for q, r in zip(qs, res):
+        z = q.sample(200000, torch.Generator().manual_seed(1)).double()
+        m64 = copy.deepcopy(q.module).double()
+        with torch.no_grad():
+            lo = float(m64(z).min())
+            if expect == "unsat":
+                assert lo > 0.0, q.name
+            else:
+                x = torch.as_tensor(r.counterexample["x"], dtype=torch.float64).reshape(1, -1)
+                assert float(m64(x).min()) <= 0.0
