@@ -8,6 +8,7 @@ Timings are wall-clock on whatever machine runs it (say how loaded it was when y
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -25,6 +26,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=60.0, help="verifier timeout per pair query [s] (0: no verification)")
     ap.add_argument("--samples", type=int, default=100000, help="dense samples per query")
     ap.add_argument("--agent-gain", type=float, default=None, help="override the neighbour push gain [1/s]")
+    ap.add_argument("--crowd", type=float, default=None,
+                    help="pair_crowd [m]: split multi-neighbour queries at this L-inf distance of the other neighbours")
     ap.add_argument("--agnostic", action="store_true", help="the policy-agnostic form of the pair queries")
     ap.add_argument("--only", default="", help="comma-separated query names (default: all pair queries)")
     ap.add_argument("--out", default=None, help="write the JSON here as well")
@@ -41,7 +44,9 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     system = RobotTeamSystem()
-    cc = RobotCertConfig() if a.agent_gain is None else RobotCertConfig(agent_gain=a.agent_gain)
+    cc = RobotCertConfig(pair_crowd=a.crowd)
+    if a.agent_gain is not None:
+        cc = dataclasses.replace(cc, agent_gain=a.agent_gain)
     cfg = RobotCegisConfig(encoder=a.encoder, seed=a.seed, cert=cc, pair_barrier=True, pair_agnostic=a.agnostic,
                            verify=False,
                            rounds=1, steps=max(1, a.train_steps), time_budget_s=1e9)

@@ -109,6 +109,9 @@ class RobotCertConfig:
     pair_distance: float = 0.3
     a_pair: float = 18.0
     pair_region: Union[str, List[List[float]], None] = "push_free"
+    # pair_crowd [m]: split each multi-neighbour pair query into 'every other present neighbour at
+    # L-inf distance >= pair_crowd' and separate '_crowded' queries for the rest (None: no split)
+    pair_crowd: Optional[float] = None
 
     def __post_init__(self) -> None:
         for k in ("v_box", "omega_max", "leader_scale", "e_clamp", "push_gain", "push_band", "wall",

@@ -145,7 +145,8 @@ class PairQuery(RobotQuery):
     def tags(self) -> dict:
         m = self.module
         if isinstance(m, (PairBarrierQuery, PairAgnosticQuery)):
-            return {"k": self.k, "slot": m.slot, "mask": [1] * m.k + [0] * (m.K - m.k)}
+            return {"k": self.k, "slot": getattr(m, "origin_slot", m.slot),
+                    "mask": [1] * int(self.k) + [0] * (m.K - int(self.k))}
         return {"k": None}
 
     def fingerprint_material(self) -> bytes:
@@ -238,6 +239,11 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
     hole = float(c.pair_distance) / np.sqrt(2.0) * 0.999
     full = [(b.lo, b.hi) for b in Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(
         Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
+    ring_of = lambda a, b: [(x.lo, x.hi) for x in Box(np.full(2, -b), np.full(2, b)).minus_interior(  # noqa: E731
+        Box(np.full(2, -a), np.full(2, a))) if np.all(x.width > 0)]
+    crowd = c.pair_crowd
+    if crowd is not None and not hole < crowd < Rc:
+        raise ValueError(f"pair_crowd must lie in ({hole:.3f}, {Rc}), got {crowd}")
     P = [(b.lo, b.hi) for b in pair_p_boxes(cert)]
     if agnostic and not (c.pair_region is None or c.pair_region == "push_free"):
         raise ValueError("agnostic pair queries need pair_region 'push_free' (push(p) = 0 there)")
@@ -247,19 +253,40 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
             raise ValueError(f"k must be in 1..{K}, got {k}")
         names = ["p_x", "p_y", "e_x", "e_y"] + [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["s"]
         for l in range(k):
-            slots = [inner if j == l else full for j in range(k)]
-            for role, sv in roles:
-                if agnostic:
-                    T = ([-c.v_box] * 2, [c.v_box] * 2)
-                    boxes = [_cat_boxes(list(rb) + [T]) for rb in itertools.product(*slots)]
-                    nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"]
-                    out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k,
-                                         PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv), boxes, nm))
-                    continue
-                boxes = [_cat_boxes([pb, Ec] + list(rb) + [([sv], [sv])]) for pb in P
-                         for rb in itertools.product(*slots)]
-                out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k,
-                                     PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
+            # slot combinations: [(suffix, [per-slot box lists])]; with pair_crowd the other slots are
+            # split into 'apart' (|r|_inf >= crowd) and, as separate '_crowded' queries, the rest
+            if crowd is None or k == 1:
+                parts = [("", [inner if j == l else full for j in range(k)])]
+            else:
+                apart, near = ring_of(crowd, Rc), ring_of(hole, crowd)
+                others = [j for j in range(k) if j != l]
+                parts = [("", [inner if j == l else apart for j in range(k)])]
+                for m in others:   # slot m near, the others before m apart, after m anything
+                    parts.append((f"_crowded{m}", [inner if j == l else near if j == m else
+                                                   apart if j < m else full for j in range(k)]))
+            for suffix, slots in parts:
+                for role, sv in roles:
+                    if agnostic and suffix == "" and k > 1 and crowd is not None and crowd >= c.agent_band:
+                        # exact reduction: every other slot at L-inf distance >= crowd >= agent_band
+                        # has neighbour push exactly 0, and the agnostic form sees the other slots
+                        # only through that push, so the query is slot l's alone (with D_k)
+                        T = ([-c.v_box] * 2, [c.v_box] * 2)
+                        m = PairAgnosticQuery(cert, 1, 0, pair_drift(cert, k), sv)
+                        m.origin_slot = l
+                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k, m,
+                                             [_cat_boxes([rb, T]) for rb in inner], ["r_x", "r_y", "t_x", "t_y"]))
+                        continue
+                    if agnostic:
+                        T = ([-c.v_box] * 2, [c.v_box] * 2)
+                        boxes = [_cat_boxes(list(rb) + [T]) for rb in itertools.product(*slots)]
+                        nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"]
+                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
+                                             PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv), boxes, nm))
+                        continue
+                    boxes = [_cat_boxes([pb, Ec] + list(rb) + [([sv], [sv])]) for pb in P
+                             for rb in itertools.product(*slots)]
+                    out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
+                                         PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
     outer = pair_ring(cert, False)
     if outer:
         V = ([-c.v_box] * 2, [c.v_box] * 2)

@@ -227,3 +227,23 @@ def test_agnostic_single_neighbour_query(system, gain, expect):
             else:
                 x = torch.as_tensor(r.counterexample["x"], dtype=torch.float64).reshape(1, -1)
                 assert float(m64(x).min()) <= 0.0
+
+
+def test_two_neighbours_apart_proven_crowded_refuted(system):
+    """k = 2, agnostic, pair_crowd = agent_band: with the other neighbour at L-inf distance >= 0.5
+    the slot-0 query (exactly reduced to slot 0 alone, drift D_2) is proven; the crowded remainder
+    (both neighbours within 0.5: a robot squeezed between two) is refuted for every policy, with a
+    counterexample that re-evaluates in float64."""
+    cert = RobotCertificate(system, RobotCertConfig(pair_crowd=0.5), encoder="deepsets")
+    qs = {q.name: q for q in build_pair_queries(cert, ks=[2], agnostic=True)}
+    assert {"pair_n2_s0_follower", "pair_n2_s0_follower_crowded1", "pair_n2_s1_leader_crowded0"} <= set(qs)
+    apart, crowded = qs["pair_n2_s0_follower"], qs["pair_n2_s0_follower_crowded1"]
+    assert apart.module.drift == pytest.approx(pair_drift(cert, 2))
+    ra, rc = verify_queries([apart, crowded], 120.0)
+    assert ra.verdict == "unsat", ra.message
+    assert rc.verdict == "sat", rc.message
+    x = torch.as_tensor(rc.counterexample["x"], dtype=torch.float64).reshape(1, -1)
+    with torch.no_grad():
+        assert float(copy.deepcopy(crowded.module).double()(x).min()) <= 0.0
+    with torch.no_grad():
+        assert float(copy.deepcopy(apart.module).double()(apart.sample(200000).double()).min()) > 0.0
