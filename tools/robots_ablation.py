@@ -46,6 +46,8 @@ def main(argv=None) -> int:
                     help="also train and verify the inter-robot DL-VCBF queries through the learned policy (issue 16)")
     ap.add_argument("--pair-agnostic", action="store_true",
                     help="with --pair-barrier: their policy-agnostic form (every encoder output; push-free positions)")
+    ap.add_argument("--pair-crowd", type=float, default=None,
+                    help="split multi-neighbour pair queries at this L-inf distance of the other neighbours [m]")
     ap.add_argument("--pair-timeout", type=float, default=None, help="timeout of each pair-barrier query [s]")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
                        show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
                        train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout,
-                       pair_agnostic=a.pair_agnostic)
+                       pair_agnostic=a.pair_agnostic, pair_crowd=a.pair_crowd)
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])

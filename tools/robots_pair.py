@@ -30,9 +30,13 @@ def main(argv=None) -> int:
                     help="pair_crowd [m]: split multi-neighbour queries at this L-inf distance of the other neighbours")
     ap.add_argument("--agnostic", action="store_true", help="the policy-agnostic form of the pair queries")
     ap.add_argument("--only", default="", help="comma-separated query names (default: all pair queries)")
+    ap.add_argument("--simulate", type=int, default=0,
+                    help="roll the (trained) team out from this many initial states and measure the assumptions")
+    ap.add_argument("--sim-steps", type=int, default=2400, help="steps per rollout (dt = 0.05 s)")
     ap.add_argument("--out", default=None, help="write the JSON here as well")
     a = ap.parse_args(argv)
 
+    import numpy as np
     import torch
 
     from corwa_crown.certificate.query import query_fingerprint
@@ -75,10 +79,20 @@ def main(argv=None) -> int:
             row.update(verdict=r.verdict, seconds=r.seconds, certified_fraction=r.certified_fraction,
                        boxes=r.boxes, message=r.message, counterexample=r.counterexample)
         rows.append(row)
+    sim = None
+    if a.simulate > 0:
+        from corwa_crown.scenarios.robots.metrics import robot_metrics, simulate
+        from corwa_crown.scenarios.robots.nominal import policies_controller
+        from corwa_crown.scenarios.robots.pair_barrier import pair_assumption_stats
+        xs = torch.stack([system.initial_states(1, torch.Generator().manual_seed(s))[0] for s in range(a.simulate)])
+        ro = simulate(system, policies_controller(system, cert.policies()), x0=xs, n_steps=a.sim_steps)
+        sim = pair_assumption_stats(system, ro.states, cert)
+        met = robot_metrics(system, ro)
+        sim["mean_speed"] = float(np.mean(met.mean_speed))
     rep = {"encoder": a.encoder, "seed": a.seed, "agent_gain": cc.agent_gain, "train": train,
            "n_queries_with_pair": len(qs), "depend_on_training": dep, "n_depend_on_training": len(dep),
            "pair_far_radius": pair_far(cert), "coupling": pair_coupling_report(cert),
-           "queries": rows, "seconds": time.monotonic() - t0}
+           "queries": rows, "simulation": sim, "seconds": time.monotonic() - t0}
     txt = json.dumps(rep, indent=1, default=float)
     print(txt)
     if a.out:

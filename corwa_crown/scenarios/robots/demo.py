@@ -193,12 +193,13 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
                  margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = False,
-                 pair_timeout: Optional[float] = None, pair_agnostic: bool = False) -> dict:
+                 pair_timeout: Optional[float] = None, pair_agnostic: bool = False,
+                 pair_crowd: Optional[float] = None) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
     report.json under out_dir and return it.  margins: see :func:`model_error_section`.
     pair_barrier: also train and verify the inter-robot DL-VCBF queries
     (:mod:`corwa_crown.scenarios.robots.pair_barrier`; pair_timeout: their timeout, default the
-    query timeout; pair_agnostic: their policy-agnostic form).
+    query timeout; pair_agnostic: their policy-agnostic form; pair_crowd: RobotCertConfig.pair_crowd).
     train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
     train_seeds - 1 and every one is verified; the tables pool the runs of all of them
     (mean +- std over training seeds x initial states); plots, the verdict table and the
@@ -213,6 +214,8 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     system = RobotTeamSystem()
     cont = SampledRobotTeam(system.cfg)
     base_cc, model_error = model_error_section(system, margins, quick)
+    if pair_crowd is not None:
+        base_cc = dataclasses.replace(base_cc, pair_crowd=float(pair_crowd))
     steps = steps if steps is not None else (150 if quick else 800)
     rounds = rounds if rounds is not None else (1 if quick else 2)
     qt = query_timeout if query_timeout is not None else (1.5 if quick else 30.0)

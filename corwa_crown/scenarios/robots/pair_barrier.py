@@ -316,3 +316,39 @@ def pair_condition_reference(v: np.ndarray, r: np.ndarray, d: float, a_pair: flo
     """Plain-numpy c(r, v) (N,) of one slot, unguarded: -2 r.v - 2 D |r|_1 + (a/2)(|r|^2 - d^2)."""
     h = np.sum(r * r, axis=1) - d * d
     return -2.0 * np.sum(r * v, axis=1) - 2.0 * drift * np.abs(r).sum(axis=1) + 0.5 * a_pair * h
+
+
+def pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -> dict:
+    """What the pair certificate assumes, measured on a rollout states (B, T+1, q, 3) [m, rad]:
+    min centre distance; the number of (run, step, robot) with two or more other robots at L-inf
+    distance < pair_crowd (the crowded neighbourhoods the split leaves unproven; None: not split);
+    (A2) violations: a pair closer than d + 2 step_reach that is not in both robots' slots; (A1):
+    robot-steps with p outside the push-free boxes."""
+    x = torch.as_tensor(states, dtype=torch.float64)
+    B, T1, q, _ = x.shape
+    flat = x.reshape(B * T1, q, 3)
+    p = flat[..., :2]
+    diff = p.unsqueeze(1) - p.unsqueeze(2)                       # (N, q, q, 2)
+    dist = diff.norm(dim=-1) + torch.eye(q, dtype=x.dtype) * 1e9
+    linf = diff.abs().amax(-1) + torch.eye(q, dtype=x.dtype) * 1e9
+    rep = pair_coupling_report(cert)
+    near = dist < rep["slot_assumption_distance"]
+    idx = system.neighbourhood(flat).index                       # (N, q, K)
+    seen = torch.zeros((B * T1, q, q), dtype=torch.bool)
+    for s in range(idx.shape[-1]):
+        j = idx[..., s]
+        ok = j >= 0
+        seen |= torch.nn.functional.one_hot(j.clamp(min=0), q).bool() & ok.unsqueeze(-1)
+    mutual = seen & seen.transpose(1, 2)
+    a2 = int((near & ~mutual).triu(1).sum())
+    crowd = cert.cfg.pair_crowd
+    crowded = None if crowd is None else int(((linf < crowd).sum(-1) >= 2).sum())
+    boxes = pair_p_boxes(cert)
+    inside = torch.zeros(p.shape[:2], dtype=torch.bool)
+    for b in boxes:
+        lo, hi = torch.as_tensor(b.lo), torch.as_tensor(b.hi)
+        inside |= ((p >= lo) & (p <= hi)).all(-1)
+    return {"runs": B, "steps": T1 - 1, "min_pair_distance": float(dist.min()),
+            "pair_steps_below_d": int((dist < cert.cfg.pair_distance).triu(1).sum()),
+            "crowded_robot_steps": crowded, "A2_violations": a2,
+            "A1_robot_steps_outside_pair_region": int((~inside).sum()), "robot_steps": int(B * T1 * q)}
