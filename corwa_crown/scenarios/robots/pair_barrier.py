@@ -36,16 +36,35 @@ between its two robots).  :func:`pair_coupling_report` checks 0 <= T a_pair <= 1
 potential edge is mutual (a one-way edge cannot be split: it is reported, and such a pair
 is not covered).
 
-**What an all-unsat set of pair queries proves** (any encoder weights the verdicts were
-computed for; forward-Euler plant, or the continuous plant at the samples when
-plant_model is 'sampled'): if every pair starts with |r| >= d, then at every sample step
-every pair has |r| >= d, provided that (A1) every robot stays inside the box the p input
-ranges over (the operating box X: the obstacle barrier keeps it in X_in), and (A2) every
-pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (then the local
-conditions apply; a pair at distance >= d + 2 step_reach cannot reach distance < d in one
-step).  (A2) holds whenever no robot has more than K = M-1 other robots within
-d + 2 step_reach; it is *checked in simulation*, not proven.  Between samples (sampled
+**Forms.**  Through the policy (default): inputs (p, e^, r_1..r_k, s), v the deployed twist with
+the learned encoder.  Agnostic (``agnostic=True``, p in the push-free boxes): inputs (r_1..r_k, t),
+t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder
+(a proof does not depend on training).  ``pair_far``: the outer ring |r|_inf >= rho_far, where the
+condition holds for every twist.  ``pair_crowd`` (k >= 2): the other present slots are split into
+"apart" (|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to
+slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
+
+**What an all-unsat set of pair queries proves** (forward-Euler plant, or the continuous plant at
+the samples when plant_model is 'sampled'): if every pair starts with |r| >= d, then every pair
+keeps |r| >= d at every sample step, provided that (A1) every robot stays inside the p boxes
+(default: the push-free boxes, *not* implied by anything proven: the obstacle barrier only keeps it
+in X_in); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
+farther apart cannot reach distance < d in one step); (A3, only with pair_crowd and the crowded
+queries left unproven) no robot has two other robots at L-inf distance < pair_crowd.  A1-A3 are
+*measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
 plant) the distance is >= d - 2 step_reach.
+
+**Status** (measured on issue-16, 2 shared cores under load; tools/robots_pair.py):
+agnostic form with the default neighbour push and pair_crowd = 0.5: pair_far, pair_n1_s0_{leader,
+follower}, pair_n2_s{0,1}_{leader,follower} unsat (1-47 s each, 85 s for all), every
+``_crowded`` query sat (a robot squeezed between two neighbours on opposite sides: under the even
+split no twist satisfies both halves, for any policy); without the neighbour push (agent_gain 0)
+pair_n1 is sat.  Through the policy: sampled minima > 0 for k = 1 and for k = 2 apart, but the
+verifier times out (7 / 9 inputs with the bilinear r.v through the encoder: one p box of 0.5 m with
+the full e^ range certified 50 % of the r ring in 60 s), so no verdict there depends on the trained
+encoder yet.  Inside the obstacle / wall push bands (p outside the push-free boxes) the split fails
+(a robot pushed towards a neighbour by the obstacle push: sampled counterexamples with
+pair_region 'X'), which is why A1 is needed.
 """
 from __future__ import annotations
 
