@@ -337,7 +337,20 @@ def pair_condition_reference(v: np.ndarray, r: np.ndarray, d: float, a_pair: flo
     return -2.0 * np.sum(r * v, axis=1) - 2.0 * drift * np.abs(r).sum(axis=1) + 0.5 * a_pair * h
 
 
-def pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -> dict:
+def pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate, chunk: int = 50) -> dict:
+    """:func:`_pair_assumption_stats` over chunks of ``chunk`` runs (memory), merged."""
+    parts = [_pair_assumption_stats(system, states[i:i + chunk], cert) for i in range(0, len(states), chunk)]
+    out = dict(parts[0])
+    out["runs"] = sum(p["runs"] for p in parts)
+    out["min_pair_distance"] = min(p["min_pair_distance"] for p in parts)
+    for k in ("pair_steps_below_d", "A2_violations", "A1_robot_steps_outside_pair_region", "robot_steps"):
+        out[k] = sum(p[k] for p in parts)
+    out["crowded_robot_steps"] = None if parts[0]["crowded_robot_steps"] is None else \
+        sum(p["crowded_robot_steps"] for p in parts)
+    return out
+
+
+def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -> dict:
     """What the pair certificate assumes, measured on a rollout states (B, T+1, q, 3) [m, rad]:
     min centre distance; the number of (run, step, robot) with two or more other robots at L-inf
     distance < pair_crowd (the crowded neighbourhoods the split leaves unproven; None: not split);

@@ -247,3 +247,19 @@ def test_two_neighbours_apart_proven_crowded_refuted(system):
         assert float(copy.deepcopy(crowded.module).double()(x).min()) <= 0.0
     with torch.no_grad():
         assert float(copy.deepcopy(apart.module).double()(apart.sample(200000).double()).min()) > 0.0
+
+
+def test_assumption_stats_on_a_known_rollout(system):
+    """Robot 1 at 0.2 m from robot 0 (below d), robot 2 at 0.4 m on the other side (both within
+    L-inf 0.5 of robot 0: crowded), robot 3 far; one step later all far apart."""
+    from corwa_crown.scenarios.robots.pair_barrier import pair_assumption_stats
+    cert = RobotCertificate(system, RobotCertConfig(pair_crowd=0.5), encoder="deepsets")
+    s0 = np.array([[2.0, 0.0, 0.0], [2.2, 0.0, 0.0], [1.6, 0.0, 0.0], [2.0, 3.0, 0.0]])
+    s1 = np.array([[2.0, 0.0, 0.0], [3.5, 0.0, 0.0], [0.5, 0.0, 0.0], [2.0, 3.0, 0.0]])
+    st = np.stack([s0, s1])[None]
+    out = pair_assumption_stats(system, st, cert)
+    assert out["min_pair_distance"] == pytest.approx(0.2)
+    assert out["pair_steps_below_d"] == 1
+    assert out["crowded_robot_steps"] == 1
+    assert out["A2_violations"] == 0          # K = 2 slots: robots 1 and 2 are robot 0's two nearest
+    assert out["robot_steps"] == 8
