@@ -263,3 +263,20 @@ def test_assumption_stats_on_a_known_rollout(system):
     assert out["crowded_robot_steps"] == 1
     assert out["A2_violations"] == 0          # K = 2 slots: robots 1 and 2 are robot 0's two nearest
     assert out["robot_steps"] == 8
+
+
+def test_sixteen_robot_pair_queries_are_the_four_robot_ones(system):
+    """Same K, constants and nets: every pair query of the 16-robot team has the fingerprint of a
+    4-robot one (reuse), and the Upsilon_pair report covers all 120 pairs."""
+    from corwa_crown.certificate.query import query_fingerprint
+    from corwa_crown.scenarios.robots.demo import sixteen_robot_config
+    c4 = RobotCertificate(system, RobotCertConfig(pair_crowd=0.5), seed=2)
+    s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
+    c16 = RobotCertificate(s16, RobotCertConfig(pair_crowd=0.5), seed=2)
+    c16.load_state_dict(c4.state_dict())
+    for agn in (False, True):
+        fp4 = {query_fingerprint(q) for q in build_pair_queries(c4, agnostic=agn)}
+        q16 = build_pair_queries(c16, agnostic=agn)
+        assert q16 and all(query_fingerprint(q) in fp4 for q in q16)
+    rep = pair_coupling_report(c16)
+    assert rep["pairs"] == 120 and rep["ok"]
