@@ -180,7 +180,7 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
     def timeout_for(q):
         if barrier_timeout is not None and q.kind == "barrier":
             return barrier_timeout
-        if pair_timeout is not None and q.kind == "pair_barrier":
+        if pair_timeout is not None and q.kind in ("pair_barrier", "pair_far"):
             return pair_timeout
         return timeout
 
