@@ -1,0 +1,386 @@
+"""Inter-robot safety through the learned policy (issue #16): a DL-VCBF over the padded
+Top-(M-1) neighbour slots, split into one local query per robot and mask pattern.
+
+The barrier (one component per potential-communication pair {i, j}, r = p_j - p_i [m]):
+
+    h_ij(r) = |r|^2 - d^2,        d = ``pair_distance`` (centre distance, m),
+
+convex in r, so with r+ = r + T Delta (Delta = relative period-mean velocity)
+
+    h_ij(r+) = h_ij(r) + 2 T r.Delta + T^2 |Delta|^2  >=  h_ij(r) + 2 T r.Delta.
+
+**Local query** (robot i, k present slots, neighbour j in slot l, r_l = p_j - p_i), through the
+full shared policy v_i = core(feat_i, s) (learned encoder, gate, obstacle push, neighbour push):
+
+    c_il = -2 r_l.v_i - 2 D_k |r_l|_1 + (a_pair / 2) h(r_l) > 0     wherever h(r_l) >= 0
+
+(guarded: output max(c_il, -GUARD h(r_l))), D_k = (k - 1) gain + eta the per-axis bound of the
+part of robot i's interaction drift that can push it towards neighbour l, plus the
+sampled-data deviation (:func:`pair_drift`; -2 r.w >= -2 D_k |r|_1 for every |w|_inf <= D_k,
+the exact worst case, which removes w from the inputs).  Inputs z = (p (2), e^ (2), r_1..r_k (2k), s (1)); outputs
+(N, k), one per present slot.  The padded slots enter as the constants the observation
+gives them (r = 0, mask 0), and the mask pattern is fixed per query: the Top-(M-1) rule
+sorts present slots first, so the patterns the slots allow are the k prefixes, k = 1..K
+(k = 0 has no pair to protect); the test suite checks that the system only produces
+prefix patterns.
+
+**Assembly (Upsilon over the potential-communication graph).**  For a pair that is present
+in both robots' slots, c_il(r) + c_jm(-r) > 0 gives (|w_i|, |w_j| <= D per axis)
+
+    2 r.Delta >= 2 r.(v_j - v_i) - 4 D |r|_1 > -a_pair h_ij,   so  h_ij(r+) >= (1 - T a_pair) h_ij(r),
+
+(D is each robot's own D_k, the argument goes through with the two different values), i.e.
+the vector barrier (h_ij) over the pairs of the potential-communication graph has
+Upsilon_pair = -a_pair I (no off-diagonal coupling; a pair's condition is split evenly
+between its two robots).  :func:`pair_coupling_report` checks 0 <= T a_pair <= 1 and that every
+potential edge is mutual (a one-way edge cannot be split: it is reported, and such a pair
+is not covered).
+
+**Forms.**  Through the policy (default): inputs (p, e^, r_1..r_k, s), v the deployed twist with
+the learned encoder.  Agnostic (``agnostic=True``, p in the push-free boxes): inputs (r_1..r_k, t),
+t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder
+(a proof does not depend on training).  ``pair_far``: the outer ring |r|_inf >= rho_far, where the
+condition holds for every twist.  ``pair_crowd`` (k >= 2): the other present slots are split into
+"apart" (|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to
+slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
+
+**What an all-unsat set of pair queries proves** (forward-Euler plant, or the continuous plant at
+the samples when plant_model is 'sampled'): if every pair starts with |r| >= d, then every pair
+keeps |r| >= d at every sample step, provided that (A1) every robot stays inside the p boxes
+(default: the push-free boxes, *not* implied by anything proven: the obstacle barrier only keeps it
+in X_in); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
+farther apart cannot reach distance < d in one step); (A3, only with pair_crowd and the crowded
+queries left unproven) no robot has two other robots at L-inf distance < pair_crowd.  A1-A3 are
+*measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
+plant) the distance is >= d - 2 step_reach.
+
+**Status** (measured on issue-16, 2 shared cores under load; tools/robots_pair.py):
+agnostic form with the default neighbour push and pair_crowd = 0.5: pair_far, pair_n1_s0_{leader,
+follower}, pair_n2_s{0,1}_{leader,follower} unsat (1-47 s each, 85 s for all), every
+``_crowded`` query sat (a robot squeezed between two neighbours on opposite sides: under the even
+split no twist satisfies both halves, for any policy); without the neighbour push (agent_gain 0)
+pair_n1 is sat.  Through the policy: sampled minima > 0 for k = 1 and for k = 2 apart, but the
+verifier times out (7 / 9 inputs with the bilinear r.v through the encoder: one p box of 0.5 m with
+the full e^ range certified 50 % of the r ring in 60 s), so no verdict there depends on the trained
+encoder yet.  Inside the obstacle / wall push bands (p outside the push-free boxes) the split fails
+(a robot pushed towards a neighbour by the obstacle push: sampled counterexamples with
+pair_region 'X'), which is why A1 is needed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .certificate import RobotCertificate
+from .margins import sampled_data_bound
+from .policy import _absd, _clamp, _max
+from .queries import RobotQuery, _Query, _cat_boxes
+from ...systems.base import Box
+
+
+#: guard scale lambda: the output is max(c, -lambda h), positive iff c > 0 wherever h >= 0 (any
+#: lambda > 0).  A steep guard keeps the output's minimum just inside the circle |r| = d away from 0
+#: (with lambda = 1 it was ~0.01, which the search needed minutes to certify; 50 gives ~0.1)
+GUARD = 50.0
+
+
+class PairBarrierQuery(_Query):
+    """z = (p, e^, r_1..r_k, s) (N, 5 + 2k) -> (N, 1) for the slot ``slot`` (0-based) of k present:
+    max(-2 r_l.v - 2 D |r_l|_1 + (a_pair / 2)(|r_l|^2 - d^2), GUARD (d^2 - |r_l|^2)),
+    v = core(feat(p, e^, r_1..r_k, mask = prefix k), s) the full shared policy."""
+
+    def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float) -> None:
+        if not 0 <= slot < k:
+            raise ValueError(f"slot must be in 0..{k - 1}, got {slot}")
+        super().__init__(cert, k)
+        self.slot, self.drift = int(slot), float(drift)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c, k = self.cfg, self.k
+        p, e = z[:, 0:2], z[:, 2:4]
+        rs = self.rs(z, 4)
+        s = z[:, 4 + 2 * k:5 + 2 * k]
+        v = self.twist(p, e, rs, s)
+        r = rs[self.slot]
+        rx, ry = r[:, 0:1], r[:, 1:2]
+        h = rx * rx + ry * ry - float(c.pair_distance) ** 2
+        l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
+        cond = (-2.0) * (rx * v[:, 0:1] + ry * v[:, 1:2]) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+        return _max(cond, (-GUARD) * h)
+
+
+class PairAgnosticQuery(_Query):
+    """Policy-agnostic form of :class:`PairBarrierQuery` for p in the push-free boxes:
+    z = (r_1..r_k, t) (N, 2k + 2) -> (N, 1), the same output with v = clamp(s clamp(t + agent_push(r)))
+    and t a free input in [-v_box, v_box]^2 standing for v_box tanh(gate enc + (1 - gate) prior),
+    which lies there whatever the encoder weights, p and e^ (push(p) = 0 on those boxes, so this
+    is the policy's twist exactly).  A proof holds for every encoder."""
+    policy_free = True
+
+    def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float, scale: float) -> None:
+        super().__init__(cert, k)
+        self.slot, self.drift, self.scale = int(slot), float(drift), float(scale)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c, k = self.cfg, self.k
+        rs = self.rs(z, 0)
+        t = z[:, 2 * k:2 * k + 2]
+        ap = self.core.agent([] if self.blind else rs)
+        a = t if ap is None else _clamp(t + ap, -c.v_box, c.v_box)
+        v = _clamp(self.scale * a, -c.v_box, c.v_box)
+        r = rs[self.slot]
+        rx, ry = r[:, 0:1], r[:, 1:2]
+        h = rx * rx + ry * ry - float(c.pair_distance) ** 2
+        l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
+        cond = (-2.0) * (rx * v[:, 0:1] + ry * v[:, 1:2]) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+        return _max(cond, (-GUARD) * h)
+
+
+class PairFarQuery(_Query):
+    """z = (r, v) (N, 4) -> (N, 1): -2 r.v - 2 D_K |r|_1 + (a_pair / 2)(|r|^2 - d^2), for r in the
+    outer ring and every twist v in [-v_box, v_box]^2 (policy-free)."""
+    policy_free = True
+
+    def __init__(self, cert: RobotCertificate, drift: float) -> None:
+        super().__init__(cert, 0)
+        self.drift = float(drift)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        c = self.cfg
+        rx, ry, vx, vy = z[:, 0:1], z[:, 1:2], z[:, 2:3], z[:, 3:4]
+        h = rx * rx + ry * ry - float(c.pair_distance) ** 2
+        l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
+        return (-2.0) * (rx * vx + ry * vy) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+
+
+@dataclass
+class PairQuery(RobotQuery):
+    """A pair-barrier query; tags carry the mask pattern and the slot."""
+
+    @property
+    def tags(self) -> dict:
+        m = self.module
+        if isinstance(m, (PairBarrierQuery, PairAgnosticQuery)):
+            return {"k": self.k, "slot": getattr(m, "origin_slot", m.slot),
+                    "mask": [1] * int(self.k) + [0] * (m.K - int(self.k))}
+        return {"k": None}
+
+    def fingerprint_material(self) -> bytes:
+        """RobotQuery's material plus what only these modules hold: the slot, the drift bound, the
+        role scale (a zero-width box input elsewhere, a module constant in the agnostic form) and
+        the guard scale."""
+        import hashlib
+        m = self.module
+        extra = repr((type(m).__name__, getattr(m, "slot", None), getattr(m, "drift", None),
+                      getattr(m, "scale", None), GUARD))
+        return hashlib.sha256(super().fingerprint_material() + extra.encode()).digest()
+
+
+def pair_far(cert: RobotCertificate) -> float:
+    """rho_far [m]: the smallest L-inf radius (on a 1 mm grid, up to R_c) from which the local
+    condition holds for *every* twist |v|_inf <= v_box: with |r|_1 <= 2 rho and |r|_2 >= rho,
+    c >= -4 rho (v_box + D_K) + (a_pair / 2)(rho^2 - d^2), increasing in rho beyond its root.
+    That outer part is then proven policy-free (``pair_far``), the inner ring through the policy."""
+    c = cert.cfg
+    Rc = float(cert.system.cfg.sensing_radius)
+    D = pair_drift(cert, cert.K)
+    for rho in np.arange(c.pair_distance, Rc + 1e-9, 1e-3):
+        lo = -4.0 * rho * (c.v_box + D) + 0.5 * c.a_pair * (rho * rho - c.pair_distance ** 2)
+        if lo > 0.0 and 0.5 * c.a_pair * 2 * rho > 4.0 * (c.v_box + D):
+            return float(np.ceil(rho * 100.0) / 100.0)
+    return Rc
+
+
+def pair_ring(cert: RobotCertificate, inner: bool = True) -> List[Box]:
+    """Boxes of one present slot's r.  inner: [-rho_far, rho_far]^2 minus the open square of
+    half-width d / sqrt(2) (inside the disc |r| < d, where the guard holds anyway); else the
+    outer ring [-R_c, R_c]^2 minus the open square of half-width rho_far."""
+    Rc = float(cert.system.cfg.sensing_radius)
+    far = min(pair_far(cert), Rc)
+    if inner:
+        hole, outer = float(cert.cfg.pair_distance) / np.sqrt(2.0) * 0.999, far
+    else:
+        hole, outer = far, Rc
+    ob = Box(np.full(2, -outer), np.full(2, outer))
+    if hole >= outer:
+        return []
+    return [b for b in ob.minus_interior(Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
+
+
+def pair_drift(cert: RobotCertificate, k: int) -> float:
+    """D_k [m/s] = (k - 1) gain + eta: per-axis bound of the part of robot i's interaction drift
+    that can push it towards the neighbour in slot l, plus (sampled plant) the period-mean
+    deviation eta.  The paper's f_i = gain sum_j (p_i - p_j) / (|p_i - p_j| + eps) is repulsive:
+    slot l's own term f_l = -gain r_l / (|r_l| + eps) gives -2 r_l.f_l >= 0, so it only helps and
+    is dropped; the other k - 1 terms are bounded by gain each.  On the continuous plant the
+    selection is held over the period (continuous.py), so slot l's term acts throughout it, with
+    r_l(t) within 2 step_reach (0.08 m) of r_l, and r_l.r_l(t) > 0 wherever the claim is made
+    (|r_l| >= d > 2 step_reach, checked by :func:`pair_coupling_report`), so its period mean
+    still has r_l.fbar_l <= 0."""
+    c, sysm = cert.cfg, cert.system
+    eta = sampled_data_bound(sysm, c).eta if c.plant_model == "sampled" else 0.0
+    return (k - 1) * float(sysm.cfg.interaction_gain) + eta
+
+
+def pair_p_boxes(cert: RobotCertificate) -> List[Box]:
+    """The p boxes of the pair queries.  ``pair_region``: 'push_free' (default): the boxes
+    where every obstacle and wall push is exactly 0 (X_in shrunk by push_band minus every square
+    grown by push_band, i.e. RobotGeometry.safe_boxes(push_band)); 'X': the operating box;
+    or boxes [[x_lo, x_hi, y_lo, y_hi], ...].  (A1) needs the robots inside them."""
+    reg = cert.cfg.pair_region
+    if reg is None or reg == "push_free":
+        return cert.geom.safe_boxes(cert.cfg.push_band)
+    if reg == "X":
+        return [cert.geom.X]
+    return [Box(np.array([b[0], b[2]], float), np.array([b[1], b[3]], float)) for b in reg]
+
+
+def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None,
+                       agnostic: bool = False) -> List[PairQuery]:
+    """Per mask pattern (prefix k = 1..K present slots), present slot l and role:
+    ``pair_n{k}_s{l}_{leader|follower}``
+    through the policy, slot l's r on the inner ring, the other present slots on the sensing
+    square minus the hole |r|_inf < d / sqrt(2); and one policy-free ``pair_far`` on the outer ring (any k: D_K >= D_k)."""
+    import itertools
+
+    c, K = cert.cfg, cert.K
+    Rc = float(cert.system.cfg.sensing_radius)
+    Ec = ([-c.e_clamp] * 2, [c.e_clamp] * 2)
+    # one query per role: s is the leader's scale or the followers' 1 (a zero-width input, so the
+    # product s a is exact in the bounds instead of a bilinear relaxation)
+    roles = [("leader", c.leader_scale), ("follower", 1.0)] if c.leader_scale != 1.0 else [("all", 1.0)]
+    inner = [(b.lo, b.hi) for b in pair_ring(cert, True)]
+    # the other present slots: anywhere in the sensing square outside the hole |r|_inf < d / sqrt(2)
+    # (under the induction every pair has |r| >= d, so those states are unreachable)
+    hole = float(c.pair_distance) / np.sqrt(2.0) * 0.999
+    full = [(b.lo, b.hi) for b in Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(
+        Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
+    ring_of = lambda a, b: [(x.lo, x.hi) for x in Box(np.full(2, -b), np.full(2, b)).minus_interior(  # noqa: E731
+        Box(np.full(2, -a), np.full(2, a))) if np.all(x.width > 0)]
+    crowd = c.pair_crowd
+    if crowd is not None and not hole < crowd < Rc:
+        raise ValueError(f"pair_crowd must lie in ({hole:.3f}, {Rc}), got {crowd}")
+    P = [(b.lo, b.hi) for b in pair_p_boxes(cert)]
+    if agnostic and not (c.pair_region is None or c.pair_region == "push_free"):
+        raise ValueError("agnostic pair queries need pair_region 'push_free' (push(p) = 0 there)")
+    out: List[PairQuery] = []
+    for k in (ks if ks is not None else range(1, K + 1)):
+        if not 1 <= k <= K:
+            raise ValueError(f"k must be in 1..{K}, got {k}")
+        names = ["p_x", "p_y", "e_x", "e_y"] + [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["s"]
+        for l in range(k):
+            # slot combinations: [(suffix, [per-slot box lists])]; with pair_crowd the other slots are
+            # split into 'apart' (|r|_inf >= crowd) and, as separate '_crowded' queries, the rest
+            if crowd is None or k == 1:
+                parts = [("", [inner if j == l else full for j in range(k)])]
+            else:
+                apart, near = ring_of(crowd, Rc), ring_of(hole, crowd)
+                others = [j for j in range(k) if j != l]
+                parts = [("", [inner if j == l else apart for j in range(k)])]
+                for m in others:   # slot m near, the others before m apart, after m anything
+                    parts.append((f"_crowded{m}", [inner if j == l else near if j == m else
+                                                   apart if j < m else full for j in range(k)]))
+            for suffix, slots in parts:
+                for role, sv in roles:
+                    if agnostic and suffix == "" and k > 1 and crowd is not None and crowd >= c.agent_band:
+                        # exact reduction: every other slot at L-inf distance >= crowd >= agent_band
+                        # has neighbour push exactly 0, and the agnostic form sees the other slots
+                        # only through that push, so the query is slot l's alone (with D_k)
+                        T = ([-c.v_box] * 2, [c.v_box] * 2)
+                        m = PairAgnosticQuery(cert, 1, 0, pair_drift(cert, k), sv)
+                        m.origin_slot = l
+                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k, m,
+                                             [_cat_boxes([rb, T]) for rb in inner], ["r_x", "r_y", "t_x", "t_y"]))
+                        continue
+                    if agnostic:
+                        T = ([-c.v_box] * 2, [c.v_box] * 2)
+                        boxes = [_cat_boxes(list(rb) + [T]) for rb in itertools.product(*slots)]
+                        nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"]
+                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
+                                             PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv), boxes, nm))
+                        continue
+                    boxes = [_cat_boxes([pb, Ec] + list(rb) + [([sv], [sv])]) for pb in P
+                             for rb in itertools.product(*slots)]
+                    out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
+                                         PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
+    outer = pair_ring(cert, False)
+    if outer:
+        V = ([-c.v_box] * 2, [c.v_box] * 2)
+        out.append(PairQuery("pair_far", "pair_far", None, PairFarQuery(cert, pair_drift(cert, K)),
+                             [_cat_boxes([(b.lo, b.hi), V]) for b in outer], ["r_x", "r_y", "v_x", "v_y"]))
+    return out
+
+
+def pair_coupling_report(cert: RobotCertificate) -> dict:
+    """Upsilon_pair = -a_pair I over the potential-communication pairs: T a_pair in [0, 1], and
+    the one-way potential edges (a pair's condition is split between its two robots, so a pair
+    that only one of them can see is not covered)."""
+    sysm, c = cert.system, cert.cfg
+    comm = sysm.comm.numpy().astype(bool) & ~np.eye(sysm.q, dtype=bool)
+    pairs = [(i, j) for i in range(sysm.q) for j in range(i + 1, sysm.q) if comm[i, j] and comm[j, i]]
+    one_way = [(i, j) for i in range(sysm.q) for j in range(sysm.q) if i != j and comm[i, j] and not comm[j, i]]
+    Ta = sysm.dt * c.a_pair
+    sd = sampled_data_bound(sysm, c) if c.plant_model == "sampled" else None
+    reach = sd.step_reach if sd is not None else sysm.dt * (np.sqrt(2.0) * c.v_box + cert.K * sysm.cfg.interaction_gain)
+    return {"pairs": len(pairs), "one_way_edges": one_way, "T_a_pair": Ta, "Upsilon_pair_diag": -c.a_pair,
+            "pair_distance": c.pair_distance, "between_samples_distance": c.pair_distance - 2 * reach,
+            "slot_assumption_distance": c.pair_distance + 2 * reach,
+            "ok": bool(0.0 <= Ta <= 1.0 and not one_way and c.pair_distance > 2 * reach)}
+
+
+def pair_condition_reference(v: np.ndarray, r: np.ndarray, d: float, a_pair: float, drift: float) -> np.ndarray:
+    """Plain-numpy c(r, v) (N,) of one slot, unguarded: -2 r.v - 2 D |r|_1 + (a/2)(|r|^2 - d^2)."""
+    h = np.sum(r * r, axis=1) - d * d
+    return -2.0 * np.sum(r * v, axis=1) - 2.0 * drift * np.abs(r).sum(axis=1) + 0.5 * a_pair * h
+
+
+def pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate, chunk: int = 50) -> dict:
+    """:func:`_pair_assumption_stats` over chunks of ``chunk`` runs (memory), merged."""
+    parts = [_pair_assumption_stats(system, states[i:i + chunk], cert) for i in range(0, len(states), chunk)]
+    out = dict(parts[0])
+    out["runs"] = sum(p["runs"] for p in parts)
+    out["min_pair_distance"] = min(p["min_pair_distance"] for p in parts)
+    for k in ("pair_steps_below_d", "A2_violations", "A1_robot_steps_outside_pair_region", "robot_steps"):
+        out[k] = sum(p[k] for p in parts)
+    out["crowded_robot_steps"] = None if parts[0]["crowded_robot_steps"] is None else \
+        sum(p["crowded_robot_steps"] for p in parts)
+    return out
+
+
+def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -> dict:
+    """What the pair certificate assumes, measured on a rollout states (B, T+1, q, 3) [m, rad]:
+    min centre distance; the number of (run, step, robot) with two or more other robots at L-inf
+    distance < pair_crowd (the crowded neighbourhoods the split leaves unproven; None: not split);
+    (A2) violations: a pair closer than d + 2 step_reach that is not in both robots' slots; (A1):
+    robot-steps with p outside the push-free boxes."""
+    x = torch.as_tensor(states, dtype=torch.float64)
+    B, T1, q, _ = x.shape
+    flat = x.reshape(B * T1, q, 3)
+    p = flat[..., :2]
+    diff = p.unsqueeze(1) - p.unsqueeze(2)                       # (N, q, q, 2)
+    dist = diff.norm(dim=-1) + torch.eye(q, dtype=x.dtype) * 1e9
+    linf = diff.abs().amax(-1) + torch.eye(q, dtype=x.dtype) * 1e9
+    rep = pair_coupling_report(cert)
+    near = dist < rep["slot_assumption_distance"]
+    idx = system.neighbourhood(flat).index                       # (N, q, K)
+    seen = torch.zeros((B * T1, q, q), dtype=torch.bool)
+    for s in range(idx.shape[-1]):
+        j = idx[..., s]
+        ok = j >= 0
+        seen |= torch.nn.functional.one_hot(j.clamp(min=0), q).bool() & ok.unsqueeze(-1)
+    mutual = seen & seen.transpose(1, 2)
+    a2 = int((near & ~mutual).triu(1).sum())
+    crowd = cert.cfg.pair_crowd
+    crowded = None if crowd is None else int(((linf < crowd).sum(-1) >= 2).sum())
+    boxes = pair_p_boxes(cert)
+    inside = torch.zeros(p.shape[:2], dtype=torch.bool)
+    for b in boxes:
+        lo, hi = torch.as_tensor(b.lo), torch.as_tensor(b.hi)
+        inside |= ((p >= lo) & (p <= hi)).all(-1)
+    return {"runs": B, "steps": T1 - 1, "min_pair_distance": float(dist.min()),
+            "pair_steps_below_d": int((dist < cert.cfg.pair_distance).triu(1).sum()),
+            "crowded_robot_steps": crowded, "A2_violations": a2,
+            "A1_robot_steps_outside_pair_region": int((~inside).sum()), "robot_steps": int(B * T1 * q)}
