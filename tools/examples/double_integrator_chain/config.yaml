@@ -45,6 +45,10 @@ train:
   seed: 0
   verify_first: true  # the designed certificate is verified before any training
   max_rounds: 3
+  # verdicts decided by box budgets (the same on a quiet or busy machine); the
+  # timeouts and time budgets below are wall-clock safety caps, reported when hit
+  verify_max_boxes: 50000
+  final_max_boxes: 50000
   verify_timeout: 120.0
   final_timeout: 120.0
   final_budget: 900.0
