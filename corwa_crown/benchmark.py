@@ -136,16 +136,12 @@ def certificate_sources(cert_dir, seed: int) -> List[Source]:
     """The certified nets of a certificate directory plus the untrained round-0
     nets of the same configuration (seeded from ``seed``, with the Lyapunov prior
     if the configuration uses one), as the "early round" source."""
-    from .certify import build_certificate_nets, load_certificate
-    from .train.priors import apply_lyapunov_prior
+    from .certify import initial_nets, load_certificate
 
     cert = load_certificate(cert_dir)
     cfg = cert.config
     act = cfg.nets.act
-    torch.manual_seed(int(seed))
-    early = build_certificate_nets(cert.system, cfg)
-    if cfg.prior.lyapunov:
-        apply_lyapunov_prior(cert.system, early, cfg.prior.V_scale, cfg.prior.phi_scale)
+    early = initial_nets(cert.system, cfg, seed=int(seed))
     q = cert.report.get("queries", [])
     proven = sum(1 for r in q if r.get("verdict") == "unsat")
     stage = "certified" if q and proven == len(q) else "trained"

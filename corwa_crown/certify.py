@@ -280,6 +280,20 @@ def build_certificate_nets(system, cfg: CertifyConfig) -> CertificateNets:
     return nets
 
 
+def initial_nets(system, cfg: CertifyConfig, seed: Optional[int] = None) -> CertificateNets:
+    """The nets CEGIS starts from (round 0): built by :func:`build_certificate_nets`
+    and set to the configured prior (``prior.kind`` modal or eigen).  seed: torch seed
+    set first (None: leave the global generator as it is, as certify() seeds it)."""
+    if seed is not None:
+        torch.manual_seed(int(seed))
+    nets = build_certificate_nets(system, cfg)
+    if cfg.prior.lyapunov and cfg.prior.kind == "modal":
+        apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
+    elif cfg.prior.lyapunov:
+        apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
+    return nets
+
+
 # -- the certificate object ------------------------------------------------------------------
 @dataclass
 class Certificate:
@@ -336,11 +350,7 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     cfg = config
     torch.manual_seed(cfg.train.seed)
     if nets is None:
-        nets = build_certificate_nets(system, cfg)
-        if cfg.prior.lyapunov and cfg.prior.kind == "modal":
-            apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
-        elif cfg.prior.lyapunov:
-            apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
+        nets = initial_nets(system, cfg)
     if cfg.certificate.levels == "fixed" and cfg.certificate.level_values is None:
         # "fixed" levels: b from the prior by the "init" rule, then constant while the
         # networks train (written to config.yaml, so the certificate reloads with them)
@@ -489,7 +499,10 @@ def summary_markdown(report: dict) -> str:
         lines += ["", f"Re-verified from ONNX/VNN-LIB files: "
                   f"{sum(v['verdict'] == 'unsat' for v in rv.values())}/{len(rv)} unsat"]
     if "simulation" in report:
-        lines += ["", "## Simulation", "", str(report["simulation"].get("table_md", ""))]
+        sim = report["simulation"]
+        lines += ["", "## Simulation", "", str(sim.get("table_md", ""))]
+        if sim.get("paper_table_md"):
+            lines += ["", "### Beside the paper's Table 1", "", str(sim["paper_table_md"])]
     return "\n".join(lines) + "\n"
 
 

@@ -48,17 +48,20 @@ def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=Non
     from .sim import monte_carlo_check, nets_controller, nominal_controller, plot_rollout, rollout
     from .sim import leader_profiles, rollout_values, sample_initial_states, simulate_table
     from .sim.plots import plot_contours
+    from .sim.table import paper_table
 
     t0 = time.monotonic()
-    steps, runs = (300, 10) if quick else (1000, 50)
+    # the paper's Table 1 runs 2000 steps; the safety/reach check runs 1000 rollouts
+    steps, runs, mc_runs = (300, 10, 100) if quick else (2000, 50, 1000)
     coop = _label("cooperative", certified)
     ctrls = {"nominal": nominal_controller(system)}
     if noncoop is not None:
         ctrls[_label("non-cooperative", noncoop[1])] = nets_controller(system, noncoop[0])
     ctrls[coop] = nets_controller(system, nets)
     profiles = leader_profiles(system)
-    rows, table = simulate_table(system, ctrls, profiles, seeds=[0], n_steps=steps, n_runs=runs)
-    mc = monte_carlo_check(system, ctrls[coop], n_runs=100 if quick else 500, n_steps=steps)
+    rows, table = simulate_table(system, ctrls, profiles, seeds=[0], n_steps=steps, n_runs=runs, pooled=True)
+    mc = {name: monte_carlo_check(system, c, n_runs=mc_runs, n_steps=steps) for name, c in ctrls.items()
+          if name != "nominal"}
     files = []
     try:
         x0 = sample_initial_states(system, 1, seed=0)
@@ -70,7 +73,7 @@ def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=Non
             files.append(str(plot_contours(nets, system, i, out / "plots" / f"contours_agent{i + 1}.png")))
     except Exception as e:  # plotting is a convenience; the table is the result
         files.append(f"plot failed: {type(e).__name__}: {e}")
-    return {"rows": rows, "table_md": table, "monte_carlo": mc, "files": files,
+    return {"rows": rows, "table_md": table, "paper_table_md": paper_table(rows), "monte_carlo": mc, "files": files,
             "seconds": time.monotonic() - t0}
 
 
@@ -123,8 +126,13 @@ def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
                                                "summary.md")) and \
         (not cfg.export.onnx or (out / "instances.csv").is_file())
     verdicts = {q["name"]: q["verdict"] for q in rep["queries"]}
+    # a certified controller that leaves the safe set or misses the goal in simulation
+    # would contradict its certificate: the demo fails loudly then
+    mc_ok = sim is None or quick or all(m["unsafe_runs"] == 0 and m["goal_reached_runs"] == m["runs"]
+                                        for name, m in sim["monte_carlo"].items() if name.startswith("cooperative"))
     result = {
-        "ok": bool(files_ok and (rep["ok"] or quick)),
+        "ok": bool(files_ok and (rep["ok"] or quick) and mc_ok),
+        "simulation_ok": bool(mc_ok),
         "certified": bool(rep["ok"]),
         "all_unsat": bool(rep["all_unsat"]),
         "side_conditions_ok": bool(rep["checks"]["ok"]),
@@ -138,6 +146,7 @@ def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
         "times_s": {"certify": round(t_cert, 1), "total": round(time.monotonic() - t0, 1),
                     **{k: round(float(v), 1) for k, v in rep["times"].items()}},
         "noncooperative": rep.get("noncooperative"),
-        "simulation": None if sim is None else {"table_md": sim["table_md"], "monte_carlo": sim["monte_carlo"]},
+        "simulation": None if sim is None else {"table_md": sim["table_md"], "paper_table_md": sim["paper_table_md"],
+                                                "monte_carlo": sim["monte_carlo"]},
     }
     return _jsonable(result)

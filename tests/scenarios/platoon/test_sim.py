@@ -196,6 +196,26 @@ def test_table_one_row_per_controller_and_profile_same_seeds():
     json.dumps(rows)  # JSON-able
 
 
+def test_pooled_rows_pool_every_profile_and_paper_table_lists_them():
+    from corwa_crown.scenarios.platoon.sim.table import PAPER_TABLE1, POOLED, paper_table
+    s = make("platoon")
+    nom = nominal_controller(s)
+    ctrls = {"nominal": nom, "cooperative (certified)": lambda x, v0: 0.5 * nom(x, v0)}
+    profs = {k: p for k, p in leader_profiles(s).items() if k in ("random", "trace")}
+    rows, _ = simulate_table(s, ctrls, profs, seeds=[0], n_steps=60, n_runs=3, pooled=True)
+    by = {(r["controller"], r["profile"]): r for r in rows}
+    for c in ctrls:
+        pooled = by[(c, POOLED)]
+        assert pooled["runs"] == 6
+        # RMSE over equally many samples per profile: the root of the mean of the squares
+        want = np.sqrt(np.mean([by[(c, p)]["tracking_rmse"] ** 2 for p in profs]))
+        assert pooled["tracking_rmse"] == pytest.approx(want, rel=1e-9)
+    md = paper_table(rows)
+    lines = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| controller")]
+    assert len(lines) == 2
+    assert f"{PAPER_TABLE1['nominal'][1]:.4f}" in lines[0] and f"{PAPER_TABLE1['cooperative'][2]:.2f}" in lines[1]
+
+
 # -- plots, CLI ----------------------------------------------------------------------------
 
 def _is_png(p):

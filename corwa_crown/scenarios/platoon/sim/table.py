@@ -15,6 +15,13 @@ import numpy as np
 from .metrics import DEFAULT_TTC_CAP_S, DEFAULT_TTC_THRESHOLD_S, compute_metrics, in_box_all_time
 from .rollout import Controller, RolloutResult, rollout, sample_initial_states
 
+# the row label of metrics over every leader profile together (simulate_table(pooled=True))
+POOLED = "all leaders"
+# paper Table 1 (platoon): column, tracking RMSE [m/s], average TTC [s]; keyed by the
+# prefix of our controller label it is compared with
+PAPER_TABLE1 = {"nominal": ("Original", 0.3844, 27.3826), "non-cooperative": ("Non-Cooperative", 0.4354, 24.0206),
+                "cooperative": ("Cooperative", 0.4294, 27.8819)}
+
 # (column title, metrics key, format) of the markdown table
 COLUMNS = [
     ("tracking RMSE vs v0 [m/s]", "tracking_rmse", "{:.4f}"),
@@ -69,13 +76,15 @@ def markdown_table(rows: List[dict], ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> st
 
 def simulate_table(system, controllers: Dict[str, Controller], profiles: Dict[str, object], seeds: Sequence[int],
                    n_steps: int = 2000, n_runs: int = 100, ttc_cap_s: float = DEFAULT_TTC_CAP_S,
-                   x0: Optional[np.ndarray] = None) -> Tuple[List[dict], str]:
+                   x0: Optional[np.ndarray] = None, pooled: bool = False) -> Tuple[List[dict], str]:
     """Rows (one per (controller, profile), metrics pooled over seeds x n_runs runs)
     and the markdown table.
 
     For seed s: initial states ``sample_initial_states(system, n_runs, s)`` (or the
     given x0 (n_runs, q, 2) for every seed) and leader speeds
     ``profile.speeds(n_steps, n_runs, s)``, shared by every controller.
+    pooled: also one row per controller with profile ``POOLED`` whose metrics are
+    computed on the runs of every profile together (what :func:`paper_table` reads).
     """
     if not controllers or not profiles or not list(seeds):
         raise ValueError("need at least one controller, one profile and one seed")
@@ -86,16 +95,45 @@ def simulate_table(system, controllers: Dict[str, Controller], profiles: Dict[st
             x = sample_initial_states(system, n_runs, seed) if x0 is None else np.asarray(x0, dtype=np.float64)
             cache[(pname, seed)] = (x, prof.speeds(int(n_steps), int(x.shape[0]), int(seed)))
     for cname, ctrl in controllers.items():
+        every: List[RolloutResult] = []
         for pname, prof in profiles.items():
             t0 = time.perf_counter()
             res = [rollout(system, ctrl, prof, cache[(pname, s)][0], n_steps, s, v0=cache[(pname, s)][1])
                    for s in seeds]
+            every.extend(res)
             m = compute_metrics(system, _concat(res), ttc_cap_s=ttc_cap_s)
             row = {"controller": cname, "profile": pname, "seeds": [int(s) for s in seeds]}
             row.update(m)
             row["wall_s"] = round(time.perf_counter() - t0, 3)
             rows.append(row)
+        if pooled:
+            row = {"controller": cname, "profile": POOLED, "seeds": [int(s) for s in seeds]}
+            row.update(compute_metrics(system, _concat(every), ttc_cap_s=ttc_cap_s))
+            rows.append(row)
     return rows, markdown_table(rows, ttc_cap_s)
+
+
+def paper_table(rows: List[dict], paper: Dict[str, Tuple[str, float, float]] = None,
+                ttc_cap_s: float = DEFAULT_TTC_CAP_S) -> str:
+    """Markdown: tracking RMSE and average TTC of each controller (its ``POOLED``
+    row: every leader profile together) beside the paper's Table 1.  paper maps a
+    prefix of our controller name to (the paper's column, RMSE, avg TTC)."""
+    paper = PAPER_TABLE1 if paper is None else paper
+    lines = ["| controller (ours) | tracking RMSE [m/s] | avg TTC [s] | paper column | paper RMSE | paper avg TTC |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["profile"] != POOLED:
+            continue
+        ref = next((v for k, v in paper.items() if str(r["controller"]).startswith(k)), None)
+        ours = [_fmt(r.get("tracking_rmse"), "{:.4f}"), _fmt(r.get("avg_ttc_s"), "{:.2f}")]
+        theirs = [ref[0], f"{ref[1]:.4f}", f"{ref[2]:.2f}"] if ref else ["-", "-", "-"]
+        lines.append("| " + " | ".join([str(r["controller"])] + ours + theirs) + " |")
+    lines.append("")
+    lines.append(f"Ours: {rows[0]['runs'] if rows else 0} runs per leader profile, pooled over the constant, random "
+                 f"and trace leaders; TTC capped at {ttc_cap_s:g} s. The paper's Original is a MAPPO-trained "
+                 f"policy (ours: the clipped linear law) and it does not state its platoon's spacing, TTC cap or "
+                 f"leader profile, so only the ordering of the columns is comparable.")
+    return "\n".join(lines)
 
 
 def monte_carlo_check(system, controller: Controller, n_runs: int = 1000, n_steps: int = 2000, seed: int = 0,
