@@ -19,7 +19,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -208,10 +208,40 @@ def _check_modal(nets: NetsConfig, cert: CertificateConfig, prior: "PriorConfig"
             raise ConfigError(f"{where}: prior.kind: modal cannot apply to this closed loop: {e}") from None
 
 
-def load_certify_config(path: Union[str, Path], system_factory: Optional[str] = None) -> CertifyConfig:
+def load_certify_config(path: Union[str, Path], system_factory: Optional[str] = None,
+                        overrides: Sequence[str] = ()) -> CertifyConfig:
     """CertifyConfig from a YAML file (see certify_config_from_mapping); ``system_factory``
-    ("package.module:factory") overrides the file's system.name / system.factory."""
-    return certify_config_from_mapping(load_yaml(path), Path(path).name, system_factory=system_factory)
+    ("package.module:factory") overrides the file's system.name / system.factory;
+    ``overrides``: "section.key=VALUE" strings applied to the file's mapping first
+    (:func:`apply_overrides`)."""
+    data = apply_overrides(load_yaml(path), overrides)
+    return certify_config_from_mapping(data, Path(path).name, system_factory=system_factory)
+
+
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
+    """Copy of the config mapping ``data`` with each "a.b.c=VALUE" set (VALUE read as
+    YAML: ``nets.act=relu``, ``train.seed=3``, ``nets.hidden=[16,16]``).  Missing
+    intermediate sections are created; unknown keys are reported when the config is
+    built, like keys in the file.  ConfigError names the bad override."""
+    import copy
+
+    out = copy.deepcopy(data)
+    for item in overrides:
+        key, sep, raw = str(item).partition("=")
+        path = [k for k in key.strip().split(".")]
+        if not sep or not all(path):
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {key}: value {raw!r} is not YAML ({e})") from None
+        node = out
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}: {k} is not a section")
+        node[path[-1]] = value
+    return out
 
 
 def system_fields(cfg: CertifyConfig, system=None) -> dict:

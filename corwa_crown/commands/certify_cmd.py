@@ -24,6 +24,8 @@ def _add(p: argparse.ArgumentParser) -> None:
                    help="system factory to import (overrides the config's system.name / system.factory)")
     p.add_argument("--out", required=True, help="certificate directory to write (re-running resumes)")
     p.add_argument("--seed", type=int, default=None, help="override train.seed")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one config entry, VALUE read as YAML (repeatable), e.g. --set nets.act=relu")
 
 
 def _run(args) -> int:
@@ -31,7 +33,7 @@ def _run(args) -> int:
 
     from ..certify import certify, load_certify_config, validate_config
 
-    cfg = load_certify_config(args.config, system_factory=args.system)
+    cfg = load_certify_config(args.config, system_factory=args.system, overrides=args.set)
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=int(args.seed)))
     system = cfg.build_system()

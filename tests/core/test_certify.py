@@ -191,3 +191,22 @@ def test_goal_factor_list_length_and_cli_config_errors_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "gf.yaml: train.train_policy: expected true/false" in err and "Traceback" not in err
     assert not out.exists()   # refused before anything was written
+
+
+def test_overrides_set_entries_and_name_bad_ones(tmp_path, capsys):
+    from corwa_crown.cli import main
+    from corwa_crown.systems.configio import ConfigError
+    cfg = load_certify_config("configs/train_platoon_learned.yaml",
+                              overrides=["nets.act=relu", "train.seed=7", "nets.hidden=[16, 4]"])
+    base = load_certify_config("configs/train_platoon_learned.yaml")
+    assert (cfg.nets.act, cfg.train.seed, list(cfg.nets.hidden)) == ("relu", 7, [16, 4])
+    assert base.nets.act == "tanh" and cfg.certificate == base.certificate
+    with pytest.raises(ConfigError, match="expected SECTION.KEY=VALUE"):
+        load_certify_config("configs/train_platoon_learned.yaml", overrides=["nets.act"])
+    with pytest.raises(ConfigError, match=r"nets: unknown field\(s\) \[.act_fn.\]"):   # an unknown key is refused like one in the file
+        load_certify_config("configs/train_platoon_learned.yaml", overrides=["nets.act_fn=relu"])
+    with pytest.raises(ConfigError, match="--set nets.act.x: act is not a section"):
+        load_certify_config("configs/train_platoon_learned.yaml", overrides=["nets.act.x=1"])
+    assert main(["certify", "--config", "configs/train_platoon_learned.yaml", "--set", "train.epochs=-1",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "train" in capsys.readouterr().err and not (tmp_path / "o").exists()
