@@ -112,13 +112,17 @@ def compare_batch(quiet: dict, busy: dict) -> dict:
 
 # -- command part -----------------------------------------------------------------
 def report_verdicts(obj, path: str = "") -> Dict[str, str]:
-    """Every dict with a "verdict" key in a report.json, by name (see the module doc)."""
+    """Every dict with a "verdict" key in a report.json, by name (see the module doc),
+    as "verdict (N boxes)" where the dict also has "boxes"."""
     out: Dict[str, str] = {}
     if isinstance(obj, dict):
         if isinstance(obj.get("verdict"), str):
             name = obj.get("name") or (f"agent{obj['agent']}/{obj['condition']}"
                                        if "agent" in obj and "condition" in obj else path or "root")
-            out[str(name) if str(name) not in out else f"{name}@{path}"] = obj["verdict"]
+            # with the search size where the report has it: identical verdicts that needed
+            # different numbers of boxes would still show that the search depends on load
+            v = obj["verdict"] if "boxes" not in obj else f"{obj['verdict']} ({obj['boxes']} boxes)"
+            out[str(name) if str(name) not in out else f"{name}@{path}"] = v
         for k, v in obj.items():
             if isinstance(v, (dict, list)):
                 out.update({k2: v2 for k2, v2 in report_verdicts(v, f"{path}/{k}").items()

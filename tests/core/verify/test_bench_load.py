@@ -19,6 +19,9 @@ def test_report_verdicts_reads_certify_and_band_forms():
     assert v["agent2/barrier"] == "timeout"
     assert v["/reverify/tanh_cert_barrier_1"] == "unsat"
     assert len(v) == 3
+    # with a box count the search size is part of what must repeat
+    v = bench_load.report_verdicts({"queries": [{"name": "q", "verdict": "unsat", "boxes": 12}]})
+    assert v == {"q": "unsat (12 boxes)"}
 
 
 def _pass(rows):

@@ -38,11 +38,17 @@ def test_quick_demo_writes_everything(tmp_path):
 
 @pytest.mark.slow
 def test_full_demo_certifies_every_condition(tmp_path):
-    """The acceptance run: every query unsat, side conditions pass, and dense
-    sampling (100k points per box, float32 and float64) finds no violation."""
+    """The acceptance run (configs/train_platoon_learned.yaml): every query unsat, side
+    conditions pass, the learned parts moved (nonzero last layers), 1000 simulated runs
+    of 2000 steps stay safe and reach the goal, and dense sampling (100k points per
+    box, float32 and float64) finds no violation."""
     res = run_demo(tmp_path / "demo")
     assert res["all_unsat"], res["verdicts"]
-    assert res["side_conditions_ok"] and res["ok"]
+    assert res["side_conditions_ok"] and res["ok"] and res["simulation_ok"]
+    mc = res["simulation"]["monte_carlo"]["cooperative (certified)"]
+    assert (mc["runs"], mc["steps"]) == (1000, 2000)
+    assert mc["unsafe_runs"] == 0 and mc["goal_reached_runs"] == 1000
+    assert res["rounds"] >= 1   # round 0 (the prior) does not prove it: training ran
     from corwa_crown.certify import load_certificate
     cert = load_certificate(tmp_path / "demo")
     g = torch.Generator().manual_seed(12345)
