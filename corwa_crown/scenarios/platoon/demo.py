@@ -60,8 +60,11 @@ def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=Non
     ctrls[coop] = nets_controller(system, nets)
     profiles = leader_profiles(system)
     rows, table = simulate_table(system, ctrls, profiles, seeds=[0], n_steps=steps, n_runs=runs, pooled=True)
-    mc = {name: monte_carlo_check(system, c, n_runs=mc_runs, n_steps=steps) for name, c in ctrls.items()
-          if name != "nominal"}
+    # under the configured leader and under the random one (any speed in the band, |a| bounded:
+    # the certificate's leader assumption), which is what separates the controllers
+    mc = {f"{name} / {lname} leader": monte_carlo_check(system, c, n_runs=mc_runs, n_steps=steps,
+                                                       leader=None if lname == "configured" else profiles[lname])
+          for name, c in ctrls.items() if name != "nominal" for lname in ("configured", "random")}
     files = []
     try:
         x0 = sample_initial_states(system, 1, seed=0)

@@ -45,9 +45,10 @@ def test_full_demo_certifies_every_condition(tmp_path):
     res = run_demo(tmp_path / "demo")
     assert res["all_unsat"], res["verdicts"]
     assert res["side_conditions_ok"] and res["ok"] and res["simulation_ok"]
-    mc = res["simulation"]["monte_carlo"]["cooperative (certified)"]
-    assert (mc["runs"], mc["steps"]) == (1000, 2000)
-    assert mc["unsafe_runs"] == 0 and mc["goal_reached_runs"] == 1000
+    for leader in ("configured", "random"):
+        mc = res["simulation"]["monte_carlo"][f"cooperative (certified) / {leader} leader"]
+        assert (mc["runs"], mc["steps"]) == (1000, 2000)
+        assert mc["unsafe_runs"] == 0 and mc["goal_reached_runs"] == 1000
     assert res["rounds"] >= 1   # round 0 (the prior) does not prove it: training ran
     from corwa_crown.certify import load_certificate
     cert = load_certificate(tmp_path / "demo")
