@@ -25,10 +25,10 @@ from corwa_crown.spec.splits import centred_hole, grid_split, hole_split, widest
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "vnnlib" / "corwa_platoon"
 SHIPPED_SEED = 0  # the README's command line; test_shipped_readme_states_seed checks it
-# the shipped folder is built from the two trained certificates it carries (tanh and ReLU nets)
+# the shipped folder is built from the two learned, certified certificates it carries
+# (configs/train_platoon_learned.yaml with tanh and with ReLU nets) and their round-0 nets
 SHIPPED_ARGS = ["--cert", "vnnlib/corwa_platoon/certificates/tanh", "--cert", "vnnlib/corwa_platoon/certificates/relu",
-                "--timeout", "120", "--kinds", "lyapunov,barrier,barrier_init,barrier_unsafe,domain,init_level",
-                "--exclude", "relu_cert:barrier_3"]
+                "--timeout", "120"]
 
 
 @pytest.fixture(autouse=True)
@@ -317,7 +317,7 @@ def test_shipped_benchmark_regenerates_byte_identically(tmp_path):
 
 def test_shipped_benchmark_contents():
     rows = _csv_rows(SHIPPED / "instances.csv")
-    assert 30 <= len(rows) <= 100
+    assert 30 <= len(rows) <= 500
     exp = read_expected_csv(SHIPPED / "expected.csv")
     assert set(exp) == {(o, v) for o, v, _ in rows}
     verdicts = [r["result"] for r in exp.values()]
@@ -327,6 +327,14 @@ def test_shipped_benchmark_contents():
         assert float(exp[(o, v)]["time_s"]) < float(t)
     relu = [o for o in {o for o, _, _ in rows} if is_piecewise_linear(SHIPPED / o)]
     assert relu and len(relu) < len({o for o, _, _ in rows})  # both flavours
+    # the learned certificates are proven from their exported files box by box, and
+    # their round-0 nets (the prior CEGIS starts from) have refuted boxes
+    for flavour in ("tanh", "relu"):
+        rep = json.loads((SHIPPED / "certificates" / flavour / "report.json").read_text())
+        assert rep["all_unsat"] and rep["ok"]
+        cert = [r["result"] for (o, _), r in exp.items() if o.startswith(f"onnx/{flavour}_cert_")]
+        assert len(cert) >= 21 and set(cert) == {"unsat"}, flavour
+        assert "sat" in {r["result"] for (o, _), r in exp.items() if o.startswith(f"onnx/{flavour}_r0_")}, flavour
     size = sum(f.stat().st_size for f in SHIPPED.rglob("*") if f.is_file())
     assert size < 5e6
 

@@ -293,16 +293,17 @@ def test_extended_ttc_exposure():
     assert m["tit_s2"] == pytest.approx(s1.dt * ((2.5 - 2.0) + (2.5 - 1.0)))
 
 
-def test_shipped_trained_controller_1000_runs_safe_and_settle_under_configured_leader():
-    """The learned policies of the shipped (trained, not fully certified) tanh
-    certificate: 1000 random initial states in X_I, 2000 steps, the leader as
-    configured (constant).  Only this leader is asserted: under the random leader
-    profile the same policies settle 662 of 1000 runs (measured; docs/training.md),
-    consistent with the refuted Lyapunov queries of that certificate."""
+def test_shipped_certified_controller_1000_runs_safe_and_settle():
+    """The learned policies of the shipped certified tanh certificate (every query
+    unsat): 1000 random initial states in X_I, 2000 steps, under the configured
+    (constant) leader and under the random leader the certificate allows."""
     from pathlib import Path
     from corwa_crown.certify import load_certificate
     d = Path(__file__).resolve().parents[3] / "vnnlib" / "corwa_platoon" / "certificates" / "tanh"
     cert = load_certificate(d)
-    mc = monte_carlo_check(cert.system, nets_controller(cert.system, cert.nets), n_runs=1000, n_steps=2000, seed=0)
-    assert mc["unsafe_runs"] == 0 and mc["min_spacing_m"] > cert.system.cfg.s_min
-    assert mc["goal_reached_runs"] == 1000 and mc["stayed_in_operating_box_runs"] == 1000
+    assert cert.report["all_unsat"]
+    for leader in (None, leader_profiles(cert.system)["random"]):
+        mc = monte_carlo_check(cert.system, nets_controller(cert.system, cert.nets), n_runs=1000, n_steps=2000,
+                               seed=0, leader=leader)
+        assert mc["unsafe_runs"] == 0 and mc["min_spacing_m"] > cert.system.cfg.s_min
+        assert mc["goal_reached_runs"] == 1000 and mc["stayed_in_operating_box_runs"] == 1000
