@@ -26,6 +26,11 @@ WORDS = {
     "goal": "the goal level set {V_i ≤ c_i} lies inside the goal box",
 }
 
+# certificate.goal_form "reach" (certificate/goal_reach.py)
+GOAL_REACH = ("Y_0 = max(min_d dist inside the goal box, max_k (V_ik(x_i) − c_ik)) − m_goal  on "
+              "{|y_ik| <= c_ik}", "every state with all V components at or below their goal levels c lies in "
+              "the goal box")
+
 
 def _box(lo, hi, names) -> str:
     return ", ".join(f"{n} ∈ [{_n(a)}, {_n(b)}]" for n, a, b in zip(names, lo, hi))
@@ -61,10 +66,24 @@ def readme_text(insts: Sequence, sources: Sequence, cfg, command: str = "") -> s
          "The guard g = max_j (V_j(x_j) − b_j) in the guarded conditions restricts them to",
          "the domain D = {V_j ≤ b_j for every agent j in the query} (output max(Y, g) > 0",
          "wherever some V_j > b_j).  The full set of conditions and what it proves is in",
-         "the corwa-crown docs (docs/theory.md).", "",
-         "| condition | asserts (holds iff > 0) | in words |", "|---|---|---|"]
+         "the corwa-crown docs (docs/theory.md)."]
+    modal = [s.label for s in sources if getattr(s.certificate, "coordinates", "state") == "modal"]
+    reach = {s.label for s in sources if getattr(s.certificate, "goal_form", "inclusion") == "reach"}
+    if modal:
+        L += ["", f"**Modal coordinates** (sources {', '.join(f'`{m}`' for m in modal)}): the lyapunov, barrier,",
+              "domain and goal networks take each agent's state in the modal coordinates y_j of its",
+              "Lyapunov function (inputs named `y1_j, y2_j, ...`): the network first maps x_j = x_j* + M_j y_j",
+              "(a fixed invertible linear map inside the ONNX graph), and each box is one orthant of",
+              "the parallelogram {|y_jk| <= b_jk} (for goal: <= c_jk), which contains the domain D, so",
+              "these conditions carry no guard.  The other inputs (observations, a_0) are as above."]
+    L += ["", "| condition | asserts (holds iff > 0) | in words |", "|---|---|---|"]
     for k in FORMULAS:
         if k in kinds:
+            if k == "goal" and reach:
+                L.append(f"| goal (sources {', '.join(f'`{r}`' for r in sorted(reach))}) | {GOAL_REACH[0]} | "
+                         f"{GOAL_REACH[1]} |")
+                if reach == {s.label for s in sources}:
+                    continue
             L.append(f"| {k} | {FORMULAS[k]} | {WORDS[k]} |")
     L += ["", "## Networks", "",
           f"* {len(nets)} ONNX files, opset {cfg.opset}, one float32 input `X` of shape (N, n_in) and",

@@ -1,5 +1,6 @@
 system:
   name: platoon
+  factory: corwa_crown.scenarios.platoon.system:platoon_factory
   n_followers: 3
   dt: 0.1
   s_star: 20.0
@@ -15,11 +16,11 @@ system:
     - 21.0
   initial:
     s:
-    - 12.0
-    - 28.0
+    - 16.0
+    - 24.0
     v:
-    - 13.0
-    - 17.0
+    - 13.5
+    - 16.5
   goal:
     s:
     - 15.0
@@ -31,30 +32,32 @@ system:
     kind: constant
     speed: 15.0
     speed_range:
-    - 13.5
-    - 16.5
+    - 13.0
+    - 17.0
     accel_range:
     - -1.0
     - 1.0
     initial_speed_range:
-    - 13.5
-    - 16.5
+    - 13.0
+    - 17.0
     hold_steps: 10
     trace_csv: leader_trace.csv
   nominal:
-    k_s: 0.3
-    k_v: 1.5
-    headway: 1.0
+    k_s: 0.05
+    k_v: 0.7
+    headway: 1.5
 nets:
   hidden:
-  - 16
-  - 16
+  - 8
   act: relu
-  V_features: 8
-  V_eps: 0.005
+  V_features: 2
+  V_eps: 0.0001
   V_quad_rank: 2
   V_quad: abs
   V_phi: abs
+  V_input: state
+  V_components: 2
+  V_abs: relu
   h_net_scale: 0.1
   pi_bound: clamp
   pi_net_scale: 0.0
@@ -72,8 +75,15 @@ nets:
 certificate:
   beta: 6.0
   guard: true
-  levels: beta
-  init_factor: 1.05
+  levels: fixed
+  level_values:
+  - 2.608948002086335
+  - 1.7800092151274056
+  - 2.609361052738298
+  - 2.317649955430182
+  - 2.6094779445993765
+  - 2.8737902322797932
+  init_factor: 1.03
   init_grid: 33
   goal_factor: 1.0
   margins:
@@ -92,3 +102,5 @@ certificate:
   - domain
   - init_level
   - goal
+  coordinates: modal
+  goal_form: reach
