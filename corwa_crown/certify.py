@@ -323,6 +323,32 @@ def side_checks(system, nets, cert: CertificateConfig) -> dict:
 
 
 # -- certify -------------------------------------------------------------------------------
+def initial_nets(system, cfg: CertifyConfig) -> CertificateNets:
+    """The nets certify() starts from (round 0): built with torch seeded by
+    train.seed, then the configured Lyapunov prior (modal or eigen) applied."""
+    torch.manual_seed(cfg.train.seed)
+    nets = build_certificate_nets(system, cfg)
+    if cfg.prior.lyapunov and cfg.prior.kind == "modal":
+        apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
+    elif cfg.prior.lyapunov:
+        apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
+    return nets
+
+
+def with_fixed_levels(system, nets: CertificateNets, cfg: CertifyConfig) -> CertifyConfig:
+    """``cfg`` with certificate.level_values filled in when certificate.levels is "fixed"
+    and none are given: b from ``nets`` (the prior) by the "init" rule, then constant
+    while the networks train (written to config.yaml, so the certificate reloads with
+    them).  Otherwise ``cfg`` unchanged."""
+    if cfg.certificate.levels != "fixed" or cfg.certificate.level_values is not None:
+        return cfg
+    from .certificate.levels import init_rule_levels
+    b0 = init_rule_levels(system, nets, nets.Lambda.numpy(), nets.delta.numpy(), cfg.certificate.init_factor,
+                          cfg.certificate.init_grid)
+    return dataclasses.replace(cfg, certificate=dataclasses.replace(
+        cfg.certificate, level_values=[float(v) for v in b0]))
+
+
 def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = None,
             nets: Optional[CertificateNets] = None, log: Optional[Callable[[str], None]] = None,
             verify_config=None) -> Certificate:
@@ -336,19 +362,8 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     cfg = config
     torch.manual_seed(cfg.train.seed)
     if nets is None:
-        nets = build_certificate_nets(system, cfg)
-        if cfg.prior.lyapunov and cfg.prior.kind == "modal":
-            apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
-        elif cfg.prior.lyapunov:
-            apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
-    if cfg.certificate.levels == "fixed" and cfg.certificate.level_values is None:
-        # "fixed" levels: b from the prior by the "init" rule, then constant while the
-        # networks train (written to config.yaml, so the certificate reloads with them)
-        from .certificate.levels import init_rule_levels
-        b0 = init_rule_levels(system, nets, nets.Lambda.numpy(), nets.delta.numpy(), cfg.certificate.init_factor,
-                              cfg.certificate.init_grid)
-        cfg = dataclasses.replace(cfg, certificate=dataclasses.replace(
-            cfg.certificate, level_values=[float(v) for v in b0]))
+        nets = initial_nets(system, cfg)
+    cfg = with_fixed_levels(system, nets, cfg)
     outp = Path(out) if out is not None else None
     if outp is not None:
         outp.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,9 @@ anywhere in [-a, a] every step).  With period T and acceleration u_i in [-u_max,
     p+ = p + T v,    v+ = v + T (u + k_c (w - p)),    w = predecessor position
 
 Unsafe: |p| >= p_unsafe.  The nominal law is u = -k_p p - k_d v (decentralised).
+The barrier prior is h = h_level - |p|; with h_level < p_unsafe it is strictly negative
+on the closed unsafe set (h_level = p_unsafe makes h = 0 on its boundary |p| = p_unsafe,
+where the query "h < 0 on the unsafe set" fails on a line the verifier cannot close).
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ class ChainConfig:
     initial: float = 0.5      # initial box |p|, |v| <= initial
     goal: float = 0.3         # goal box |p|, |v| <= goal
     p_unsafe: float = 1.8     # unsafe: |p| >= p_unsafe
+    h_level: float = 1.8      # barrier prior h = h_level - |p| (< p_unsafe: strictly negative on the unsafe set)
 
 
 class Anchor(ExogenousAgent):
@@ -58,15 +62,15 @@ class LinearLaw(nn.Module):
 
 
 class DistancePrior(nn.Module):
-    """Barrier prior (p_unsafe - |p|) / unit on y = (p, v, w): negative on the unsafe set."""
+    """Barrier prior (level - |p|) / unit on y = (p, v, w): negative where |p| > level."""
 
-    def __init__(self, p_unsafe: float, unit: float = 1.0) -> None:
+    def __init__(self, level: float, unit: float = 1.0) -> None:
         super().__init__()
-        self.p_unsafe, self.unit = float(p_unsafe), float(unit)
+        self.level, self.unit = float(level), float(unit)
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         p = y[:, 0:1]
-        return (self.p_unsafe - torch.relu(p) - torch.relu(-p)) * (1.0 / self.unit)
+        return (self.level - torch.relu(p) - torch.relu(-p)) * (1.0 / self.unit)
 
 
 class ChainSystem(InterconnectedSystem):
@@ -133,7 +137,7 @@ class ChainSystem(InterconnectedSystem):
 
     # priors for the certificate nets (corwa_crown.certify.build_certificate_nets)
     def policy_prior(self, i): return LinearLaw(self.cfg.k_p, self.cfg.k_d)
-    def barrier_prior(self, i): return DistancePrior(self.cfg.p_unsafe)
+    def barrier_prior(self, i): return DistancePrior(self.cfg.h_level)
 
     def with_agents(self, n: int) -> "ChainSystem":
         """The n-agent chain with these parameters (a reuse target)."""
