@@ -4,9 +4,9 @@ how far training moved each part.  Generic: any system whose nets come from
 ``nets.factory.build_nets`` (pi_i = BoundedPolicy, h_i = BarrierNet, V_i = LyapunovNet).
 
 Functions:
-  zero_learned_parts(nets)      copy with every learned network part's output 0 (the last
-                                layers of the policy residuals, the barrier MLPs and phi):
-                                pi_i = clip(prior), h_i = prior, V_i = |R z| + eps |z|
+  zero_learned_parts(nets)      copy with every (or each named) learned network part's output
+                                0 (the last layers of the policy residuals, the barrier MLPs
+                                and phi): pi_i = clip(prior), h_i = prior, V_i = |R z| + eps |z|
   verify_from_onnx(...)         export each query to ONNX + VNN-LIB and verify the files
                                 (box budget optional); a ``sat`` is re-evaluated with
                                 onnxruntime here and recorded with its outputs
@@ -42,19 +42,27 @@ def _last_layers(nets, i: int) -> List[torch.nn.Linear]:
     return out
 
 
+PARTS = ("pi", "h", "phi")
+
+
 @torch.no_grad()
-def zero_learned_parts(nets):
-    """Deep copy of ``nets`` (CertificateNets) with every trained network part's output
-    identically 0: the last layer (weights and bias) of each policy residual pi_i.net
-    and barrier MLP h_i.net, and the last layer of each V_i.phi.  The designed parts
-    (modal rows R, Lambda, Upsilon, delta, the priors inside pi and h) are kept.  With an
-    anchored policy (nets.pi_anchor) the residual net(y) - net(y*) is then 0 as well."""
+def zero_learned_parts(nets, parts=PARTS):
+    """Deep copy of ``nets`` (CertificateNets) with the trained network parts named in
+    ``parts`` (default all) switched off, i.e. their output identically 0: the last layer
+    (weights and bias) of each policy residual pi_i.net ("pi"), barrier MLP h_i.net
+    ("h") and V_i.phi ("phi").  The designed parts (modal rows R, Lambda, Upsilon, delta,
+    the priors inside pi and h) are kept.  With an anchored policy (nets.pi_anchor) the
+    residual net(y) - net(y*) is then 0 as well."""
+    bad = sorted(set(parts) - set(PARTS))
+    if bad:
+        raise ValueError(f"unknown parts {bad}; allowed {list(PARTS)}")
     z = copy.deepcopy(nets)
     for i in range(z.q):
-        for lin in _last_layers(z, i):
-            lin.weight.zero_()
-            if lin.bias is not None:
-                lin.bias.zero_()
+        for name, lin in zip(PARTS, _last_layers(z, i)):
+            if name in parts:
+                lin.weight.zero_()
+                if lin.bias is not None:
+                    lin.bias.zero_()
     return z
 
 

@@ -86,6 +86,10 @@ train:
   train_policy: true
   fixed_parameters: ['V.*.R.weight', 'Lambda.*', 'delta.*']
   near_margin: 1.0    # attacked queries also add their points below the loss margin to the buffer
+  # verifier search (also used by run.py's round 0 and ablation): up to 4 extra split
+  # levels per call while the frontier is small, sparser attacks (a trained lyapunov_2:
+  # 81 s / 1.1k boxes with the defaults, 30 s / 10.7k boxes with these, loaded machine)
+  bab: {max_multi_split: 4, attack_every: 8}
   freeze_certified: true
   early_stop: true
   threads: 1

@@ -9,7 +9,8 @@ Registers the system (chain.py) and loads config.yaml, then
   2. certify(): CEGIS trains the policy residuals, V's network parts phi, the barrier
      networks and Upsilon on top of the prior until every query is proven (DIR);
   3. ablation: the final certificate with its learned parts zeroed is verified again
-     from files (the queries round 0 refuted; DIR/zeroed): refuted again;
+     from files (the queries round 0 refuted; DIR/zeroed): refuted again
+     (--ablate-parts: every query, zeroing the policy residuals, h or phi alone);
   4. rollouts of the learned controllers from the initial set.
 Prints one JSON report (also DIR/learning.json); exits 0 iff every query is unsat within
 its box budget with no wall-clock cap hit, the side checks pass, round 0 and the
@@ -49,6 +50,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="chain_certificate", help="certificate directory (default chain_certificate)")
     ap.add_argument("--runs", type=int, default=1000, help="simulated runs from the initial set")
+    ap.add_argument("--ablate-parts", action="store_true",
+                    help="also verify every query with one learned part (pi, h, phi) zeroed at a time (slower)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     cc.register("chain", chain_factory, overwrite=True)
@@ -70,6 +73,9 @@ def main(argv=None) -> int:
     zeroed = verify_from_onnx(system, zero_learned_parts(cert.nets), cert.config.certificate, out / "zeroed",
                               names=refuted0 or None, log=lambda s: log("zeroed " + s), **budget)
     refuted_zeroed = confirmed_refutations(zeroed)
+    parts = {part: confirmed_refutations(verify_from_onnx(
+        system, zero_learned_parts(cert.nets, [part]), cert.config.certificate, out / f"zeroed_{part}",
+        log=lambda s, p=part: log(f"{p} zeroed " + s), **budget)) for part in ("pi", "h", "phi") if args.ablate_parts}
     t3 = time.monotonic()
 
     run = closed_loop(system, policy_controller(system, cert.nets.pi), n_steps=300, n_runs=args.runs, seed=0)
@@ -85,6 +91,7 @@ def main(argv=None) -> int:
         "final": final, "all_unsat": cert.all_unsat, "side_checks_ok": cert.report["checks"]["ok"],
         "rounds": cert.report["rounds"],
         "zeroed": verdicts(zeroed), "zeroed_refuted_confirmed_by_onnxruntime": refuted_zeroed,
+        "one_part_zeroed_refuted_confirmed_by_onnxruntime": parts or "not run (--ablate-parts)",
         "max_abs_pi_minus_nominal_on_initial": {i: m["max_abs_pi_minus_nominal_on_initial"] for i, m in learned.items()},
         "learned": learned, "simulation": sim, "wall_clock_caps_hit": caps,
         "box_budgets": cert.report["budgets"],
