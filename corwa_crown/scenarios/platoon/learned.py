@@ -16,8 +16,9 @@ zero_learned_parts (last layers zeroed: pi = clipped linear law, h = headway pri
 phi = 0, i.e. the prior), verify_from_onnx, learned_magnitudes.
 
 Because R, Lambda, delta and b are fixed, zeroing the learned parts of the *final*
-certificate gives exactly the functions of round 0 (the prior): the ablation and the
-round-0 table are the same verification.
+certificate gives the functions of round 0 (the prior), except the barrier-invariance
+queries, which read the trained Upsilon: the ablation and the round-0 table agree on
+every other query.
 """
 from __future__ import annotations
 

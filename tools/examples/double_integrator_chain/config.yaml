@@ -2,12 +2,12 @@
 # Sections map onto corwa_crown.certify.CertifyConfig; system fields onto chain.ChainConfig.
 #
 # The problem: the anchor that agent 1 is tied to jumps anywhere in [-0.8, 0.8] m every
-# step (16x the +-0.05 m for which the modal design alone is a certificate).  The prior
+# step (16x the earlier designed example's +-0.05 m).  The prior
 # (modal rows R, Lambda, delta designed from the linearised nominal law u = -p - 2.5 v;
 # learned parts zero) then does not prove goal_1: agent 1's designed ultimate
 # parallelogram {|l_k x| <= c_1k} reaches |p| = 0.333 m > 0.3 m, outside the goal box
 # (the anchor term delta_1 grows linearly with the band; agents 2 and 3 see it damped by
-# the springs).  The true steady deviation is smaller (|p_1| <= 0.8 / 6 = 0.133 m), so a
+# the springs).  The true ultimate deviation is smaller (|p_1| <= 0.8 / 6 = 0.133 m), so a
 # better-shaped V can prove the goal: run.py shows round 0 refuting goal_1 with an
 # onnxruntime-confirmed counterexample.
 # Learned by CEGIS (train.cegis: the paper's loss, PGD counterexamples + 20 Gaussian
@@ -26,7 +26,7 @@ system:
   k_p: 1.0
   k_d: 2.5
   u_max: 8.0          # |u_lin| <= 7 on the operating box: no saturation, the modal inequalities are exact
-  anchor: 0.8         # the learned variant (the designed certificate holds up to about 0.7)
+  anchor: 0.8         # the learned variant (the designed goal parallelogram fits the goal box up to about 0.70)
   box: 2.0
   initial: 0.5
   goal: 0.3
