@@ -83,8 +83,8 @@ def main(argv=None) -> int:
     caps = cert.report["budgets"]["wall_clock_caps_hit"] + [
         f"{tag} {k}" for tag, res in (("round0", round0), ("zeroed", zeroed)) for k, v in res.items()
         if v["stopped_by"] == "wall_cap"]
-    final = {q["name"]: {"verdict": q["verdict"], "boxes": q["boxes"], "seconds": round(q["seconds"], 2),
-                         "round": q["round"]} for q in cert.report["queries"]}
+    final = {q["name"]: {"verdict": q["verdict"], "boxes": q["boxes"], "seconds": round(q["seconds"], 2)}
+             for q in cert.report["queries"]}
     learned = learned_magnitudes(system, cert.nets)
     report = {
         "round0": verdicts(round0), "round0_refuted_confirmed_by_onnxruntime": refuted0,
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
                     "total": round(time.monotonic() - t0, 1)},
     }
     report["ok"] = bool(cert.ok and refuted0 and refuted_zeroed and not caps and sim["unsafe_runs"] == 0
-                        and sim["goal_at_end_runs"] == sim["runs"])
+                        and sim["left_operating_box_runs"] == 0 and sim["goal_at_end_runs"] == sim["runs"])
     (out / "learning.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     return 0 if report["ok"] else 1
