@@ -310,20 +310,6 @@ def build_certificate_nets(system, cfg: CertifyConfig) -> CertificateNets:
     return nets
 
 
-def initial_nets(system, cfg: CertifyConfig, seed: Optional[int] = None) -> CertificateNets:
-    """The nets CEGIS starts from (round 0): built by :func:`build_certificate_nets`
-    and set to the configured prior (``prior.kind`` modal or eigen).  seed: torch seed
-    set first (None: leave the global generator as it is, as certify() seeds it)."""
-    if seed is not None:
-        torch.manual_seed(int(seed))
-    nets = build_certificate_nets(system, cfg)
-    if cfg.prior.lyapunov and cfg.prior.kind == "modal":
-        apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
-    elif cfg.prior.lyapunov:
-        apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
-    return nets
-
-
 # -- the certificate object ------------------------------------------------------------------
 @dataclass
 class Certificate:
@@ -367,6 +353,33 @@ def side_checks(system, nets, cert: CertificateConfig) -> dict:
 
 
 # -- certify -------------------------------------------------------------------------------
+def initial_nets(system, cfg: CertifyConfig, seed: Optional[int] = None) -> CertificateNets:
+    """The nets certify() starts from (round 0): built with torch seeded by
+    ``seed`` (default train.seed), then the configured Lyapunov prior (modal or eigen)
+    applied."""
+    torch.manual_seed(cfg.train.seed if seed is None else int(seed))
+    nets = build_certificate_nets(system, cfg)
+    if cfg.prior.lyapunov and cfg.prior.kind == "modal":
+        apply_modal_prior(system, nets, cfg.prior.modal_slack, cfg.prior.modal_delta_floor, cfg.prior.phi_scale)
+    elif cfg.prior.lyapunov:
+        apply_lyapunov_prior(system, nets, cfg.prior.V_scale, cfg.prior.phi_scale, cfg.prior.marginal_scale)
+    return nets
+
+
+def with_fixed_levels(system, nets: CertificateNets, cfg: CertifyConfig) -> CertifyConfig:
+    """``cfg`` with certificate.level_values filled in when certificate.levels is "fixed"
+    and none are given: b from ``nets`` (the prior) by the "init" rule, then constant
+    while the networks train (written to config.yaml, so the certificate reloads with
+    them).  Otherwise ``cfg`` unchanged."""
+    if cfg.certificate.levels != "fixed" or cfg.certificate.level_values is not None:
+        return cfg
+    from .certificate.levels import init_rule_levels
+    b0 = init_rule_levels(system, nets, nets.Lambda.numpy(), nets.delta.numpy(), cfg.certificate.init_factor,
+                          cfg.certificate.init_grid)
+    return dataclasses.replace(cfg, certificate=dataclasses.replace(
+        cfg.certificate, level_values=[float(v) for v in b0]))
+
+
 def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = None,
             nets: Optional[CertificateNets] = None, log: Optional[Callable[[str], None]] = None,
             verify_config=None) -> Certificate:
@@ -381,14 +394,7 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     torch.manual_seed(cfg.train.seed)
     if nets is None:
         nets = initial_nets(system, cfg)
-    if cfg.certificate.levels == "fixed" and cfg.certificate.level_values is None:
-        # "fixed" levels: b from the prior by the "init" rule, then constant while the
-        # networks train (written to config.yaml, so the certificate reloads with them)
-        from .certificate.levels import init_rule_levels
-        b0 = init_rule_levels(system, nets, nets.Lambda.numpy(), nets.delta.numpy(), cfg.certificate.init_factor,
-                              cfg.certificate.init_grid)
-        cfg = dataclasses.replace(cfg, certificate=dataclasses.replace(
-            cfg.certificate, level_values=[float(v) for v in b0]))
+    cfg = with_fixed_levels(system, nets, cfg)
     outp = Path(out) if out is not None else None
     if outp is not None:
         outp.mkdir(parents=True, exist_ok=True)
