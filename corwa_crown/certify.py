@@ -246,17 +246,31 @@ def certify_config_to_mapping(cfg: CertifyConfig, system=None) -> dict:
 def config_fingerprint(cfg: CertifyConfig) -> str:
     """sha1 of the run configuration (system, nets, certificate, train, prior
     sections; train.time_budget / max_rounds / final_* excluded so that a run can
-    be resumed with a larger budget)."""
+    be resumed with a larger budget, and the executor settings train.workers /
+    backend / address, which change where the verifier runs, never a result)."""
     import hashlib
     import json
 
+    from .verify.executor_options import FIELDS as EXECUTOR_FIELDS
+
     m = certify_config_to_mapping(cfg)
     tr = dict(m.get("train", {}))
-    for k in ("time_budget", "max_rounds", "final_timeout", "final_budget", "final_max_boxes", "progress"):
+    for k in ("time_budget", "max_rounds", "final_timeout", "final_budget", "final_max_boxes", "progress",
+              *EXECUTOR_FIELDS):
         tr.pop(k, None)
     m["train"] = tr
     m.pop("export", None)
     return hashlib.sha1(json.dumps(m, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def apply_executor_flags(cfg: CertifyConfig, args) -> CertifyConfig:
+    """``cfg`` with the --workers / --backend / --address flags of ``args`` (an argparse
+    namespace, see verify.executor_options.add_executor_arguments) merged into its train
+    section; a flag left out keeps the config's value.  ValueError for bad combinations."""
+    from .verify.executor_options import settings_from_args
+
+    st = settings_from_args(args, cfg.train.executor_settings())
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **st.describe()))
 
 
 # -- nets -----------------------------------------------------------------------------
@@ -325,12 +339,29 @@ def side_checks(system, nets, cert: CertificateConfig) -> dict:
 # -- certify -------------------------------------------------------------------------------
 def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = None,
             nets: Optional[CertificateNets] = None, log: Optional[Callable[[str], None]] = None,
-            verify_config=None) -> Certificate:
+            verify_config=None, executor=None) -> Certificate:
     """Train (CEGIS) and verify a certificate for ``system``; write it to ``out``
     (if given; re-running with the same ``out`` resumes training from its last
     checkpoint).  The final verdicts come from verify() on the frozen modules
     (live=False): every query without a proof of the identical function is run
-    again with train.final_timeout."""
+    again with train.final_timeout.
+
+    executor (corwa_crown.verify.executor): the verifier calls of the rounds and the
+    final pass fan out over its workers (the caller keeps it open and closes it);
+    None: the one train.workers / backend / address ask for, made and closed here
+    (none at all for the default, workers 1 and backend process: this process).
+    Verdicts, box counts and trained nets are the same either way."""
+    own = None
+    if executor is None:
+        executor = own = config.train.executor_settings().make()
+    try:
+        return _certify(system, config, out, nets, log, verify_config, executor)
+    finally:
+        if own is not None:
+            own.close()
+
+
+def _certify(system, config: CertifyConfig, out, nets, log, verify_config, executor) -> Certificate:
     t0 = time.monotonic()
     log = log or (lambda s: None)
     cfg = config
@@ -352,7 +383,8 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
     outp = Path(out) if out is not None else None
     if outp is not None:
         outp.mkdir(parents=True, exist_ok=True)
-    cg = Cegis(system, nets, cfg.certificate, cfg.train, outp, verify_config=verify_config, log=log)
+    cg = Cegis(system, nets, cfg.certificate, cfg.train, outp, verify_config=verify_config, log=log,
+               executor=executor)
     cg.fingerprint = config_fingerprint(cfg)
     res = cg.run(resume=True)
     t1 = time.monotonic()
@@ -376,6 +408,8 @@ def certify(system, config: CertifyConfig, out: Optional[Union[str, Path]] = Non
                     "wall_clock_caps_hit": sorted(set(cg.wall_caps))},
         "times": {"train_s": res.train_seconds, "cegis_verify_s": res.verify_seconds,
                   "cegis_s": t1 - t0, "final_verify_s": t2 - t1},
+        # where the verifier calls ran (times depend on it, verdicts do not)
+        "executor": executor.describe() if executor is not None else {"backend": "in-process", "workers": 1},
     }
     cert = Certificate(system, nets, cfg, report, outp)
     if outp is not None:

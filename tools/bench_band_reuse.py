@@ -3,6 +3,7 @@
     python tools/bench_band_reuse.py [--config configs/platoon_band.yaml] [--source-dir DIR]
         [--sizes 3,6,30,300,10000,100000] [--full-sizes 3,6,30 --full-cap 600]
         [--sim-n 300 --sim-leaders constant,random,trace] [--out DIR]
+        [--workers N [--backend process|ray] [--address A]]
 
 1. Source: the q-follower band certificate (docs/theory.md 6.2) is verified once
    (``certify_band``; or loaded from --source-dir): its seconds are the one-off cost.
@@ -11,7 +12,8 @@
 3. Full verification: every query of every one of the N followers verified from scratch
    (no reuse, no shared verdicts), for --full-sizes under a wall cap of --full-cap
    seconds per N (``timeout`` with the number of queries done if the cap is hit).  The
-   certificate is designed, not trained, so "full" is verification only.
+   certificate is designed, not trained, so "full" is verification only.  With --workers
+   (--backend, --address) the verifier calls of 1. and 3. fan out over a process pool or Ray.
 4. Simulation: --sim-n followers with the certified law under each leader profile:
    collisions, spacing and headway errors, TTC statistics, and whether the certified
    bounds b_bar held; PNG heat maps per leader.
@@ -33,15 +35,33 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
+from corwa_crown.verify.executor import ExecutorError  # noqa: E402
+from corwa_crown.verify.executor_options import SettingsError, add_executor_arguments, settings_from_args  # noqa: E402
 
-def full_verification(k, n: int, cap: float) -> dict:
+
+def full_verification(k, n: int, cap: float, executor=None) -> dict:
+    """Every query of the n-follower chain from scratch, within ``cap`` seconds (each
+    query at most 120 s); on ``executor`` (corwa_crown.verify.executor) its verifier
+    calls fan out, started in order while the cap lasts (no verdict is shared)."""
     from corwa_crown.scenarios.band.queries import build_band_queries
     from corwa_crown.scenarios.band.certify import band_verify_config
-    from corwa_crown.verify.api import verify
 
     cfg = band_verify_config(1)
     qs = build_band_queries(k, n)
-    t0, done, unsat = time.perf_counter(), 0, 0
+    t0 = time.perf_counter()
+    if executor is None:
+        done, unsat = _full_serial(qs, cfg, cap, t0)
+    else:
+        done, unsat = _full_fanned_out(qs, cfg, cap, t0, executor)
+    wall = time.perf_counter() - t0
+    status = "timeout" if done < len(qs) else ("certified" if unsat == len(qs) else f"{unsat}/{len(qs)} unsat")
+    return {"N": n, "status": status, "seconds": wall, "cap_s": cap, "queries": len(qs), "done": done, "unsat": unsat}
+
+
+def _full_serial(qs, cfg, cap: float, t0: float):
+    from corwa_crown.verify.api import verify
+
+    done = unsat = 0
     for q in qs:
         left = cap - (time.perf_counter() - t0)
         if left <= 0:
@@ -51,9 +71,33 @@ def full_verification(k, n: int, cap: float) -> dict:
             break
         done += 1
         unsat += r.verdict == "unsat"
-    wall = time.perf_counter() - t0
-    status = "timeout" if done < len(qs) else ("certified" if unsat == len(qs) else f"{unsat}/{len(qs)} unsat")
-    return {"N": n, "status": status, "seconds": wall, "cap_s": cap, "queries": len(qs), "done": done, "unsat": unsat}
+    return done, unsat
+
+
+def _full_fanned_out(qs, cfg, cap: float, t0: float, executor):
+    """As _full_serial; a query cut short by the cap (its timeout was the rest of the cap,
+    under 120 s, and it timed out) or never started is not done."""
+    from corwa_crown.certificate.query import _verify_job
+    from corwa_crown.verify.executor import JobFailed
+
+    used = {}
+
+    def jobs():
+        for j, q in enumerate(qs):
+            left = cap - (time.perf_counter() - t0)
+            if left <= 0:
+                return
+            used[j] = min(120.0, left)
+            yield (q.module, q.spec(), used[j], cfg)
+
+    done = unsat = 0
+    for j, r in executor.imap_unordered(_verify_job, jobs()):
+        verdict = "error" if isinstance(r, JobFailed) else r.verdict
+        if verdict == "timeout" and used[j] < 120.0:
+            continue
+        done += 1
+        unsat += verdict == "unsat"
+    return done, unsat
 
 
 def table(source_s, reuse_rows, full_rows) -> str:
@@ -84,8 +128,26 @@ def main(argv=None) -> int:
     p.add_argument("--sim-runs", type=int, default=4)
     p.add_argument("--out", default=None)
     p.add_argument("--no-progress", action="store_true")
+    add_executor_arguments(p, "the verifier calls of the source and of every full verification")
     a = p.parse_args(argv)
+    try:
+        settings = settings_from_args(a)
+    except SettingsError as e:
+        p.error(str(e))
     torch.set_num_threads(1)
+    try:
+        ex = settings.make()   # None: in this process
+    except ExecutorError as e:   # Ray missing (the message says how to install it), cluster unreachable
+        print(f"bench_band_reuse: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        return _main(a, ex)
+    finally:
+        if ex is not None:
+            ex.close()
+
+
+def _main(a, ex) -> int:
     from corwa_crown.scenarios.band.certify import certify_band, load_band_source
     from corwa_crown.scenarios.band.reuse import band_chain_target, reuse_band
     from corwa_crown.scenarios.band.sim import plot_band_chain, simulate_band_chain
@@ -96,7 +158,8 @@ def main(argv=None) -> int:
     if a.source_dir:
         src = load_band_source(a.source_dir)
     else:
-        src = certify_band(a.config, out=(out / "source") if out else None, progress=not a.no_progress)
+        src = certify_band(a.config, out=(out / "source") if out else None, progress=not a.no_progress,
+                           executor=ex)
     source_s = float(src.source_seconds or 0.0)
     doc = {"source": {"origin": src.origin, "n_followers": src.n_followers, "all_unsat": src.all_unsat,
                       "seconds": source_s, "verdicts": sorted(set(src.verdicts.values()))},
@@ -119,7 +182,8 @@ def main(argv=None) -> int:
         print(f"RedVer N={n}: {rep.verdict} in {best:.4f} s", file=sys.stderr)
     doc["redver"] = rows
     doc["chain_limit_estimate"] = lv.get("chain_limit_estimate")
-    full = [full_verification(src.constants, int(n), a.full_cap) for n in a.full_sizes.split(",") if n]
+    full = [full_verification(src.constants, int(n), a.full_cap, ex) for n in a.full_sizes.split(",") if n]
+    doc["executor"] = ex.describe() if ex is not None else {"backend": "in-process", "workers": 1}
     for f in full:
         print(f"full N={f['N']}: {f['status']} ({f['seconds']:.1f} s)", file=sys.stderr)
     doc["full_verification"] = full

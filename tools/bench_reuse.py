@@ -20,7 +20,9 @@ Full retraining (``corwa_crown.certify.certify`` on the N-follower platoon from
 scratch) runs in a subprocess per N under a hard wall-clock cap (--full-cap,
 seconds; config --full-config, default configs/train_platoon.yaml; the CEGIS
 time budget becomes cap - final_budget - 30 s); a run still going at the cap is
-killed and reported as ``timeout``.  --full-cap 0 (default) skips it.
+killed and reported as ``timeout``.  --full-cap 0 (default) skips it.  --workers N
+--backend process|ray [--address A]: its verifier calls fan out (corwa certify's flags;
+the verdicts and box counts do not change, the wall time does).
 
 --sim: 300-vehicle closed-loop simulation with the transferred controllers
 (corwa_crown.scenarios.platoon.sim.rollout), reporting collisions (s < s_min) and spacing-error
@@ -45,6 +47,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
+from corwa_crown.verify.executor_options import SettingsError, add_executor_arguments, settings_from_args  # noqa: E402
 
 
 def synthetic_source(headway: float = 1.0):
@@ -106,16 +110,21 @@ def bench_reuse(src, sizes, repeat: int, trace_memory: bool) -> list:
     return rows
 
 
-def _full_child(n: int, cap: float, out: str, config: str) -> None:
+def _full_child(n: int, cap: float, out: str, config: str, executor: str = "") -> None:
     """Subprocess body: certify the n-follower platoon from scratch (CEGIS) with
     the YAML ``config`` ("" = CertifyConfig defaults), n_followers = n, the CEGIS
-    time budget capped at ``cap``."""
+    time budget capped at ``cap``; ``executor`` "BACKEND,WORKERS[,ADDRESS]" overrides the
+    config's train.backend / workers / address ("" keeps them)."""
     from corwa_crown.certify import CertifyConfig, certify, load_certify_config
     from corwa_crown.systems import make
 
     torch.set_num_threads(1)
     cfg = load_certify_config(config) if config else CertifyConfig(system_name="platoon")
     cfg.system = dataclasses.replace(cfg.system, n_followers=n)
+    if executor:
+        backend, workers, *address = executor.split(",", 2)
+        cfg.train = dataclasses.replace(cfg.train, backend=backend, workers=int(workers),
+                                        address=address[0] if address else None)
     # CEGIS may use the cap minus the final verification pass and writing (the
     # subprocess is killed at the cap regardless)
     cfg.train.time_budget = max(30.0, float(cap) - float(cfg.train.final_budget) - 30.0)
@@ -125,14 +134,17 @@ def _full_child(n: int, cap: float, out: str, config: str) -> None:
     cert = certify(make("platoon", config=cfg.system), cfg, out=out)
     q = cert.report["queries"]
     print(json.dumps({"ok": cert.ok, "all_unsat": cert.all_unsat, "seconds": time.perf_counter() - t,
-                      "unsat": sum(r["verdict"] == "unsat" for r in q), "queries": len(q)}))
+                      "unsat": sum(r["verdict"] == "unsat" for r in q), "queries": len(q),
+                      "executor": cert.report.get("executor")}))
 
 
-def bench_full(sizes, caps, workdir: Path, config: str) -> list:
+def bench_full(sizes, caps, workdir: Path, config: str, executor: str = "") -> list:
+    """Full retraining per N in a subprocess; ``executor``: see :func:`_full_child`."""
     rows = []
     for n, cap in zip(sizes, caps):
         out = workdir / f"full_{n}"
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--_full-child", str(n), str(cap), str(out), config]
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--_full-child", str(n), str(cap), str(out), config,
+               executor]
         t = time.perf_counter()
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=cap, cwd=str(ROOT),
@@ -232,7 +244,7 @@ def main(argv=None) -> int:
         from bench_band_reuse import main as band_main
         return band_main(argv[1:])
     if argv and argv[0] == "--_full-child":
-        _full_child(int(argv[1]), float(argv[2]), argv[3], argv[4])
+        _full_child(int(argv[1]), float(argv[2]), argv[3], argv[4], argv[5] if len(argv) > 5 else "")
         return 0
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cert-dir", default=None, help="verified source certificate directory (else synthetic)")
@@ -250,7 +262,12 @@ def main(argv=None) -> int:
     p.add_argument("--headway", type=float, default=1.0,
                    help="synthetic source: nominal time headway [s] (0 = constant spacing, string unstable)")
     p.add_argument("--out", default=None)
+    add_executor_arguments(p, "the verifier calls of every full retraining run (override its train section)")
     a = p.parse_args(argv)
+    try:
+        ex = settings_from_args(a) if (a.workers or a.backend or a.address) else None
+    except SettingsError as e:
+        p.error(str(e))
     torch.set_num_threads(1)
     from corwa_crown.certify import load_source
 
@@ -273,8 +290,10 @@ def main(argv=None) -> int:
     if any(c > 0 for c in caps):
         work = out if out else Path("bench_reuse_full")
         keep = [(n, c) for n, c in zip(fsizes, caps) if c > 0]
-        full_rows = bench_full([n for n, _ in keep], [c for _, c in keep], work, a.full_config)
-        doc["full_retraining"] = {"rows": full_rows, "config": a.full_config or "CertifyConfig defaults"}
+        spec = f"{ex.backend},{ex.workers}" + (f",{ex.address}" if ex.address else "") if ex else ""
+        full_rows = bench_full([n for n, _ in keep], [c for _, c in keep], work, a.full_config, spec)
+        doc["full_retraining"] = {"rows": full_rows, "config": a.full_config or "CertifyConfig defaults",
+                                  "executor": ex.describe() if ex else "the config's train section"}
     else:
         doc["full_retraining"] = {"rows": [], "note": "not run (--full-cap 0)"}
     if a.sim:

@@ -9,6 +9,8 @@ runs the same controllers on 16 robots, writes PNG plots and report.json under
 
   python3 tools/robots_ablation.py --quick            # CI-sized (< 3 min on 2 cores)
   python3 tools/robots_ablation.py --out out/robots   # default budget (~15 min)
+  python3 tools/robots_ablation.py --workers 2        # the query verification in 2 processes
+                                                      # (--backend ray [--address A]: on Ray)
 """
 from __future__ import annotations
 
@@ -20,6 +22,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from corwa_crown.scenarios.robots.demo import run_ablation  # noqa: E402
+from corwa_crown.verify.executor import ExecutorError  # noqa: E402
+from corwa_crown.verify.executor_options import SettingsError, add_executor_arguments, settings_from_args  # noqa: E402
+
+
+def _run(a, executor_settings) -> dict:
+    return run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
+                        noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
+                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
+                        show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
+                        train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout,
+                        pair_agnostic=a.pair_agnostic, pair_crowd=a.pair_crowd, executor_settings=executor_settings)
 
 
 def main(argv=None) -> int:
@@ -50,15 +63,19 @@ def main(argv=None) -> int:
                     help="split multi-neighbour pair queries at this L-inf distance of the other neighbours [m]")
     ap.add_argument("--pair-timeout", type=float, default=None, help="timeout of each pair-barrier query [s]")
     ap.add_argument("--no-progress", action="store_true")
+    add_executor_arguments(ap, "the query verification")
     a = ap.parse_args(argv)
     if a.train_seeds < 1 or a.seeds < 1:
         ap.error("--train-seeds and --seeds must be >= 1")
-    rep = run_ablation(a.out, quick=a.quick, n_seeds=a.seeds, encoders=[e for e in a.encoders.split(",") if e],
-                       noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
-                       budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
-                       show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
-                       train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout,
-                       pair_agnostic=a.pair_agnostic, pair_crowd=a.pair_crowd)
+    try:
+        executor_settings = settings_from_args(a)
+    except SettingsError as e:
+        ap.error(str(e))
+    try:
+        rep = _run(a, executor_settings)
+    except ExecutorError as e:   # Ray missing (the message says how to install it), cluster unreachable
+        print(f"robots_ablation: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])

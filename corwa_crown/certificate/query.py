@@ -22,7 +22,7 @@ import dataclasses
 import hashlib
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -174,6 +174,12 @@ def _result_from(q, r, fp: str) -> QueryResult:
                        tags=dict(getattr(q, "tags", {}) or {}), stopped_by=getattr(r, "stopped_by", None))
 
 
+def error_result(q, fp: str, message: str) -> QueryResult:
+    """An 'error' record: the verifier produced nothing usable (never a verdict)."""
+    return QueryResult(q.name, q.kind, "error", agent=getattr(q, "agent", None), source="verify",
+                       fingerprint=fp, message=message, tags=dict(getattr(q, "tags", {}) or {}))
+
+
 def verify_query(q, timeout: float, config=None, fingerprint: Optional[str] = None) -> Tuple[QueryResult, Any]:
     """Run the verifier on one query: (record, the verifier's VerifyResult or None).
     An adapter failure becomes an 'error' record, never a verdict."""
@@ -183,9 +189,7 @@ def verify_query(q, timeout: float, config=None, fingerprint: Optional[str] = No
     try:
         r = verify(q.module, query_spec(q), timeout=timeout, config=config)
     except Exception as exc:  # noqa: BLE001 - reported, never turned into a verdict
-        return QueryResult(q.name, q.kind, "error", agent=getattr(q, "agent", None), source="verify",
-                           fingerprint=fp, message=f"{type(exc).__name__}: {exc}",
-                           tags=dict(getattr(q, "tags", {}) or {})), None
+        return error_result(q, fp, f"{type(exc).__name__}: {exc}"), None
     return _result_from(q, r, fp), r
 
 
@@ -198,6 +202,41 @@ def _verify_job(job):
 
     module, spec, timeout, config = job
     return verify(module, spec, timeout=timeout, config=config)
+
+
+def fan_out(executor, queries: Sequence, timeout_now: Callable[[int], Optional[float]],
+            config_of: Callable[[int], Any], fingerprints: Sequence[str]) -> Iterator[Tuple[int, QueryResult, Any, float]]:
+    """Verify ``queries`` on ``executor`` (one job each, started in this order as workers
+    free up); yields ``(k, record, VerifyResult or None, timeout used)`` as they finish.
+
+    timeout_now(k): the timeout of query k, asked when its job is started, so that a
+    deadline counts from then; None stops starting jobs (query k and every later one get
+    no result: the caller records them as skipped).  config_of(k): its VerifyConfig.  A
+    job whose worker died past its retries, or whose verifier raised, is an 'error' record."""
+    from ..verify.executor import JobFailed
+
+    used: Dict[int, float] = {}
+
+    def jobs():
+        for k, q in enumerate(queries):
+            t = timeout_now(k)
+            if t is None:
+                return
+            used[k] = float(t)
+            yield (q.module, query_spec(q), float(t), config_of(k))
+
+    for k, outcome in executor.imap_unordered(_verify_job, jobs()):
+        q = queries[k]
+        if isinstance(outcome, JobFailed):
+            yield k, error_result(q, fingerprints[k], f"worker failed: {outcome.reason}"), None, used[k]
+        else:
+            yield k, _result_from(q, outcome, fingerprints[k]), outcome, used[k]
+
+
+def skipped_result(q, fp: str) -> QueryResult:
+    return QueryResult(q.name, q.kind, "timeout", agent=getattr(q, "agent", None), source="skipped",
+                       fingerprint=fp, message="budget spent before this query",
+                       tags=dict(getattr(q, "tags", {}) or {}))
 
 
 def _cached(q, hit: Tuple[QueryResult, float]) -> QueryResult:
@@ -226,7 +265,7 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
     whose worker died past its retries becomes an 'error' record, never a verdict."""
     cache = {} if cache is None else cache
     if executor is not None:
-        return _verify_parallel(queries, timeout, config, cache, timeout_for, config_for, log, executor)
+        return _verify_parallel(queries, timeout, config, cache, deadline, timeout_for, config_for, log, executor)
     from ..progress import progress_bar
 
     out = []
@@ -237,9 +276,7 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
         if hit is not None and (hit[0].verdict in ("unsat", "sat") or hit[1] >= tq):
             res = _cached(q, hit)
         elif deadline is not None and time.monotonic() >= deadline:
-            res = QueryResult(q.name, q.kind, "timeout", agent=getattr(q, "agent", None), source="skipped",
-                              fingerprint=fp, message="budget spent before this query",
-                              tags=dict(getattr(q, "tags", {}) or {}))
+            res = skipped_result(q, fp)
         else:
             t = min(tq, max(0.5, deadline - time.monotonic())) if deadline is not None else tq
             res, _ = verify_query(q, t, config_for(q) if config_for is not None else config, fp)
@@ -252,45 +289,50 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
     return out
 
 
-def _verify_parallel(queries, timeout, config, cache, timeout_for, config_for, log, executor) -> List[QueryResult]:
-    from ..verify.executor import JobFailed
-
+def _verify_parallel(queries, timeout, config, cache, deadline, timeout_for, config_for, log,
+                     executor) -> List[QueryResult]:
+    """verify_queries with the verifier calls on ``executor``: one job for the first query
+    of every fingerprint the cache cannot answer; its twins get its verdict ('cached'),
+    or its error record when the job failed; past the deadline no job is started."""
     fps = [query_fingerprint(q) for q in queries]
     tqs = [float(timeout_for(q)) if timeout_for is not None else float(timeout) for q in queries]
     first: Dict[str, int] = {}
-    jobs, owners = [], []
-    for k, (q, fp, tq) in enumerate(zip(queries, fps, tqs)):
+    owners: List[int] = []
+    for k, (fp, tq) in enumerate(zip(fps, tqs)):
         hit = cache.get(fp)
         if (hit is not None and (hit[0].verdict in ("unsat", "sat") or hit[1] >= tq)) or fp in first:
             continue
         first[fp] = k
-        jobs.append((q.module, query_spec(q), tq, config_for(q) if config_for is not None else config))
         owners.append(k)
-    for j, outcome in executor.imap_unordered(_verify_job, jobs):
+
+    def timeout_now(j: int) -> Optional[float]:
+        tq = tqs[owners[j]]
+        if deadline is None:
+            return tq
+        left = deadline - time.monotonic()
+        return None if left <= 0 else min(tq, max(0.5, left))
+
+    mine = [queries[k] for k in owners]
+    done: Dict[int, QueryResult] = {}
+    for j, res, _raw, t in fan_out(executor, mine, timeout_now,
+                                   lambda j: config_for(mine[j]) if config_for is not None else config,
+                                   [fps[k] for k in owners]):
         k = owners[j]
-        q = queries[k]
-        if isinstance(outcome, JobFailed):
-            res = QueryResult(q.name, q.kind, "error", agent=getattr(q, "agent", None), fingerprint=fps[k],
-                              message=f"worker failed: {outcome.reason}", tags=dict(getattr(q, "tags", {}) or {}))
-        else:
-            res = _result_from(q, outcome, fps[k])
-            cache[fps[k]] = (res, tqs[k])
+        done[k] = res
+        if res.verdict != "error":
+            cache[fps[k]] = (res, t)
         if log:
-            log(f"{q.name}: {res.verdict} ({res.seconds:.1f} s)")
-        if res.verdict == "error":
-            cache.pop(fps[k], None)
-            cache[f"error:{fps[k]}"] = (res, tqs[k])
+            log(f"{queries[k].name}: {res.verdict} ({res.seconds:.1f} s)")
     out = []
     for k, (q, fp) in enumerate(zip(queries, fps)):
-        if first.get(fp) == k and fp in cache:
-            r = cache[fp][0]
-            out.append(dataclasses.replace(r, name=q.name))
-        elif first.get(fp) == k:
-            out.append(dataclasses.replace(cache[f"error:{fp}"][0]))
-        elif fp in cache:
+        owner = first.get(fp)
+        if owner == k:
+            out.append(done[k] if k in done else skipped_result(q, fp))
+        elif owner is not None and owner not in done:   # its twin was never started (deadline)
+            out.append(skipped_result(q, fp))
+        elif owner is not None and done[owner].verdict == "error":
+            out.append(dataclasses.replace(done[owner], name=q.name, kind=q.kind,
+                                           agent=getattr(q, "agent", None), tags=dict(getattr(q, "tags", {}) or {})))
+        else:
             out.append(_cached(q, cache[fp]))
-        else:  # its twin's job failed
-            out.append(dataclasses.replace(cache[f"error:{fp}"][0], name=q.name, kind=q.kind))
-    for key in [k for k in cache if k.startswith("error:")]:
-        del cache[key]
     return out

@@ -15,6 +15,8 @@ import sys
 import time
 
 from . import register
+from ..verify.executor import ExecutorError
+from ..verify.executor_options import SettingsError, add_executor_arguments
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -24,24 +26,39 @@ def _add(p: argparse.ArgumentParser) -> None:
                    help="system factory to import (overrides the config's system.name / system.factory)")
     p.add_argument("--out", required=True, help="certificate directory to write (re-running resumes)")
     p.add_argument("--seed", type=int, default=None, help="override train.seed")
+    add_executor_arguments(p, "the verifier calls (override train.workers / backend / address)")
 
 
 def _run(args) -> int:
     import dataclasses
 
-    from ..certify import certify, load_certify_config, validate_config
+    from ..certify import apply_executor_flags, certify, load_certify_config, validate_config
 
     cfg = load_certify_config(args.config, system_factory=args.system)
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=int(args.seed)))
+    try:
+        cfg = apply_executor_flags(cfg, args)
+    except SettingsError as e:   # e.g. --address without --backend ray
+        print(f"corwa certify: error: {e}", file=sys.stderr)
+        return 2
     system = cfg.build_system()
     validate_config(cfg, args.config, system)
+    try:
+        executor = cfg.train.executor_settings().make()
+    except ExecutorError as e:   # Ray missing (the message says how to install it), cluster unreachable
+        print(f"corwa certify: error: {e}", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
 
     def log(msg: str) -> None:
         print(f"[{time.monotonic() - t0:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
-    cert = certify(system, cfg, out=args.out, log=log)
+    try:
+        cert = certify(system, cfg, out=args.out, log=log, executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
     rep = cert.report
     n_ok = sum(q["verdict"] == "unsat" for q in rep["queries"])
     print(f"{'CERTIFIED' if rep['ok'] else 'NOT certified'}: {n_ok}/{len(rep['queries'])} queries unsat, side "

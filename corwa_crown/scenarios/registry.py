@@ -72,6 +72,13 @@ class Scenario:
         return obj
 
 
+def executor_options() -> Tuple[Option, ...]:
+    """--workers / --backend / --address (verify.executor_options) as demo options, for a
+    scenario whose demo fans its verifier calls out; the others refuse them."""
+    from ..verify.executor_options import option_specs
+    return tuple(Option(flags, kw) for flags, kw in option_specs())
+
+
 _SCENARIOS: Dict[str, Scenario] = {}
 _ENTRY_POINTS_LOADED = False
 

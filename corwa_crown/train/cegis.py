@@ -105,12 +105,17 @@ def attack(cond: Condition, cfg: TrainConfig, seed: int = 0, threshold: float = 
 class Cegis:
     """The loop for one (system, nets, certificate config, train config).
 
-    out: directory for checkpoints (None: no checkpoints, no resume)."""
+    out: directory for checkpoints (None: no checkpoints, no resume).
+    executor: the verifier calls of every pass fan out over its workers (see
+    :meth:`_verify_fanned_out`: the same verdicts, boxes, buffer and nets as in-process)."""
 
     def __init__(self, system, nets, cert: CertificateConfig, cfg: TrainConfig,
                  out: Optional[Path] = None, verify_config=None,
-                 log: Optional[Callable[[str], None]] = None) -> None:
+                 log: Optional[Callable[[str], None]] = None, executor=None) -> None:
         self.system, self.nets, self.cert, self.cfg = system, nets, cert, cfg
+        # corwa_crown.verify.executor: where the verifier calls run (None: this process);
+        # the caller owns it (opens and closes it)
+        self.executor = executor
         self.out = Path(out) if out is not None else None
         if verify_config is None and cfg.bab:
             from ..verify.api import VerifyConfig
@@ -276,16 +281,7 @@ class Cegis:
                 return _record(cond, "sat", time.monotonic() - t0, 0, 0.0, self.round, "attack", fp,
                                int(bad.shape[0]), "falsified by sampling/PGD")
         rec, res = verify_query(cond, max(1.0, timeout), self._verify_config(final=not allow_attack), fp)
-        if getattr(res, "stopped_by", None) == "wall_cap":
-            self.wall_caps.append(cond.name)
-        rec.round = self.round
-        if res is not None and res.counterexamples:
-            xs = torch.as_tensor(np.stack([np.asarray(c.x, dtype=np.float64) for c in res.counterexamples]),
-                                 dtype=torch.float32)
-            self.buffer.add(cond, xs[: max(1, self.cfg.cex_per_query)])
-        if rec.verdict == "unsat":
-            self.proofs[fp] = rec
-        return rec
+        return self._take_result(cond, fp, rec, res)
 
     def _verify_config(self, final: bool):
         """The verifier settings with this pass's box budget (train.verify_max_boxes in
@@ -334,6 +330,11 @@ class Cegis:
                     out[c.name] = _record(c, "sat", time.monotonic() - t1, 0, 0.0, self.round, "attack", fp,
                                           int(bad.shape[0]), "falsified by sampling/PGD")
         label = "final" if not allow_attack else f"round {self.round + (0 if self._in_round_zero else 1)}"
+        if self.executor is not None:
+            self._verify_fanned_out(order, out, failing_agents, timeout, deadline, allow_attack, label)
+            order = [c.name for c in frozen]
+            self.verify_seconds += time.monotonic() - t0
+            return {k: out[k] for k in order}
         for c in _bar(order, self.cfg.progress, f"{label} verify"):
             if c.name in out:
                 continue
@@ -352,6 +353,90 @@ class Cegis:
         self.verify_seconds += time.monotonic() - t0
         order = [c.name for c in frozen]
         return {k: out[k] for k in order}
+
+    def _verify_fanned_out(self, order: List[Condition], out: Dict[str, QueryRecord], failing_agents: set,
+                           timeout: float, deadline: Optional[float], allow_attack: bool, label: str) -> None:
+        """The serial loop of :meth:`verify_all` with its verifier calls on ``self.executor``.
+
+        The serial loop's outcome depends on nothing but the frozen modules, the box
+        budget and (through the buffer's generator) the order of buffer additions, so:
+        (1) the verifier calls it could make (conditions without a proof, not deferred;
+        with allow_attack and not lazy_verify, those the driver's own attack left
+        standing) run as jobs, one per distinct fingerprint; (2) a later twin of a query
+        that came back unproven runs as a second wave (the serial loop re-verifies it);
+        (3) the serial loop is replayed in order on these results: deferrals, proofs of
+        twins ('cached'), buffer additions, wall caps.  Only the wall-clock parts differ:
+        a job's timeout counts from its start, and past the deadline no job starts (those
+        conditions get the serial loop's 'skipped' timeout)."""
+        from ..certificate.query import fan_out
+
+        attack_first = allow_attack and not self.cfg.lazy_verify
+        vcfg = self._verify_config(final=not allow_attack)
+        known = set(self.proofs)
+        fps = {c.name: condition_fingerprint(c, self.system) for c in order}
+        # conditions the serial loop may hand to the verifier (a twin proven earlier in the
+        # pass would be 'cached' instead: decided in the replay)
+        cand = [c for c in order if c.name not in out and fps[c.name] not in known
+                and not set(depends_on(self.system, c.agent)) & failing_agents]
+        attacked: Dict[str, tuple] = {}   # name -> (violating points, seconds)
+        if attack_first:
+            for c in cand:   # the same points as the serial loop's attack: same seed, same module
+                t1 = time.monotonic()
+                bad = attack(c, self.cfg, seed=self.cfg.seed + self.round)
+                attacked[c.name] = (bad, time.monotonic() - t1)
+        runs = [c for c in cand if not (c.name in attacked and attacked[c.name][0].shape[0])]
+        got: Dict[str, tuple] = {}   # name -> (record, VerifyResult or None)
+
+        def wave(conds: List[Condition]) -> None:
+            def timeout_now(k: int) -> Optional[float]:
+                left = timeout if deadline is None else min(timeout, deadline - time.monotonic())
+                return None if left <= 0 else max(1.0, left)   # the serial loop's timeout
+
+            it = fan_out(self.executor, conds, timeout_now, lambda k: vcfg, [fps[c.name] for c in conds])
+            for k, rec, raw, _t in _bar(it, self.cfg.progress, f"{label} verify"):
+                got[conds[k].name] = (rec, raw)
+
+        firsts: Dict[str, Condition] = {}
+        for c in runs:
+            firsts.setdefault(fps[c.name], c)
+        wave(list(firsts.values()))
+        again = [c for c in runs if firsts[fps[c.name]] is not c
+                 and firsts[fps[c.name]].name in got and got[firsts[fps[c.name]].name][0].verdict != "unsat"]
+        if again:
+            wave(again)
+        for c in order:   # the serial loop, on these results
+            if c.name in out:
+                continue
+            fp = fps[c.name]
+            if fp not in self.proofs and set(depends_on(self.system, c.agent)) & failing_agents:
+                out[c.name] = _record(c, "deferred", 0.0, 0, 0.0, self.round, "skipped", fp, 0,
+                                      "not verified: a query of this agent or one it reads was falsified")
+            elif fp in self.proofs:
+                out[c.name] = QueryRecord(**{**asdict(self.proofs[fp]), "source": "cached"})
+            elif c.name in attacked and attacked[c.name][0].shape[0]:
+                bad, secs = attacked[c.name]
+                self.buffer.add(c, bad)
+                out[c.name] = _record(c, "sat", secs, 0, 0.0, self.round, "attack", fp, int(bad.shape[0]),
+                                      "falsified by sampling/PGD")
+            elif c.name not in got:   # no job started for it: the deadline had passed
+                out[c.name] = _record(c, "timeout", 0.0, 0, 0.0, self.round, "skipped", fp, 0,
+                                      "wall-clock safety cap: time budget exhausted before this query")
+                self.wall_caps.append(c.name)
+            else:
+                out[c.name] = self._take_result(c, fp, *got[c.name])
+
+    def _take_result(self, cond: Condition, fp: str, rec: QueryRecord, res) -> QueryRecord:
+        """verify_condition's bookkeeping of one verifier result (wall caps, buffer, proofs)."""
+        if getattr(res, "stopped_by", None) == "wall_cap":
+            self.wall_caps.append(cond.name)
+        rec.round = self.round
+        if res is not None and res.counterexamples:
+            xs = torch.as_tensor(np.stack([np.asarray(c.x, dtype=np.float64) for c in res.counterexamples]),
+                                 dtype=torch.float32)
+            self.buffer.add(cond, xs[: max(1, self.cfg.cex_per_query)])
+        if rec.verdict == "unsat":
+            self.proofs[fp] = rec
+        return rec
 
     def update_freeze(self) -> None:
         if not self.cfg.freeze_certified:

@@ -126,6 +126,13 @@ class TrainConfig:
     # e.g. max_multi_split, attack_every); empty: the verifier's defaults
     bab: Dict[str, float] = field(default_factory=dict)
     loss: LossConfig = field(default_factory=LossConfig)
+    # Where the verifier calls of the rounds and the final pass run (verify.executor_options):
+    # backend "process" with workers 1 is this process (default); workers > 1 a local process
+    # pool; "ray" Ray tasks on the cluster at address (None: a local Ray with `workers` CPUs).
+    # They change no verdict, box count or trained net (left out of certify.config_fingerprint).
+    workers: int = 1
+    backend: str = "process"
+    address: Optional[str] = None
 
     def __post_init__(self) -> None:
         pos = ("n_samples", "batch_size", "epochs", "max_rounds", "buffer_cap", "buffer_batch",
@@ -147,3 +154,10 @@ class TrainConfig:
             raise ValueError("train.cex_variants, cex_sigma, cex_per_query must be >= 0")
         if not (self.verify_timeout > 0 and self.final_timeout > 0 and self.time_budget > 0 and self.final_budget > 0):
             raise ValueError("train.verify_timeout, final_timeout, final_budget, time_budget must be > 0")
+        from ..verify.executor_options import check_settings
+        check_settings(self.backend, self.workers, self.address, where="train.")
+
+    def executor_settings(self):
+        """The verify.executor_options.ExecutorSettings of these fields."""
+        from ..verify.executor_options import ExecutorSettings
+        return ExecutorSettings(self.backend, int(self.workers), self.address)

@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+from ...verify.executor_options import SettingsError, add_executor_arguments, settings_from_args
+
 DEFAULT = Path(__file__).resolve().parents[3] / "configs" / "platoon_band.yaml"
 
 
@@ -26,35 +28,31 @@ def _add_args(p: argparse.ArgumentParser) -> None:
                    help="wall-clock safety cap per query in seconds (default 900; reported when it stops a query)")
     p.add_argument("--export", action="store_true", help="also write every query as ONNX + VNN-LIB under DIR/queries")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--workers", type=int, default=1,
-                   help="verify the queries in this many worker processes (default 1: in this process)")
-    p.add_argument("--backend", choices=["process", "ray"], default="process",
-                   help="process pool (default) or Ray tasks (pip install 'corwa-crown[ray]')")
-    p.add_argument("--address", default=None, help="with --backend ray: 'auto' or HOST:PORT of a running cluster")
+    add_executor_arguments(p, "the queries")
 
 
 def _run(args) -> int:
     from ...systems.configio import ConfigError
     from .certify import certify_band
 
-    from ...verify.executor import ExecutorError, make_executor
+    from ...verify.executor import ExecutorError
     from .certify import BAND_MAX_BOXES
 
     try:
-        ex = make_executor(args.backend, args.workers, args.address)
-    except (ExecutorError, ValueError) as e:
+        ex = settings_from_args(args).make()   # None: in this process
+    except (ExecutorError, SettingsError) as e:
         print(f"corwa band-certify: error: {e}", file=sys.stderr)
         return 2
     try:
         src = certify_band(args.config, out=args.out, timeout=args.timeout, export=args.export,
                            progress=not args.no_progress,
-                           max_boxes=BAND_MAX_BOXES if args.max_boxes is None else args.max_boxes,
-                           executor=ex if (args.workers > 1 or args.backend == "ray") else None)
+                           max_boxes=BAND_MAX_BOXES if args.max_boxes is None else args.max_boxes, executor=ex)
     except (OSError, ValueError, ConfigError) as e:
         print(f"corwa band-certify: error: {e}", file=sys.stderr)
         return 2
     finally:
-        ex.close()
+        if ex is not None:
+            ex.close()
     counts = {}
     for v in src.verdicts.values():
         counts[v] = counts.get(v, 0) + 1

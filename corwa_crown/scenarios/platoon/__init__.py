@@ -2,7 +2,7 @@
 certificate nets and priors (nets.py), the main demo (demo.py), Table-1 simulation
 (sim/, simulate.py), VNN-COMP benchmark generation (benchmark.py) and reuse
 targets (targets.py)."""
-from ..registry import Option, Scenario
+from ..registry import Option, Scenario, executor_options
 
 SCENARIO = Scenario(
     name="platoon",
@@ -15,7 +15,7 @@ SCENARIO = Scenario(
         Option(("--no-sim",), {"action": "store_true", "help": "skip the closed-loop simulation table"}),
         Option(("--noncoop",), {"action": "store_true", "help": "also train the non-cooperative baseline "
                                                                 "(diagonal couplings) and add it to the table"}),
-    ),
+    ) + executor_options(),
     simulate="corwa_crown.scenarios.platoon.simulate:run_cli",
     simulate_options=(
         Option(("--config",), {"default": None, "help": "platoon YAML (default: configs/platoon.yaml if present, "

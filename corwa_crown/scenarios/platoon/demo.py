@@ -75,19 +75,35 @@ def _simulate(system, nets, out: Path, quick: bool, certified: bool, noncoop=Non
 
 
 def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
-             simulate: bool = True, noncooperative: bool = False) -> dict:
+             simulate: bool = True, noncooperative: bool = False, executor_flags=None) -> dict:
     """Train, verify and write the platoon certificate under ``out``; see module doc.
     noncooperative=True also trains the diagonal-coupling baseline (same config,
-    train.cooperative = false) into ``out/noncooperative`` and adds it to the table."""
-    import torch
-
-    from ...certify import _jsonable, _write_report, certify, load_certify_config
-    from ...systems.registry import make
+    train.cooperative = false) into ``out/noncooperative`` and adds it to the table.
+    executor_flags: an argparse namespace whose workers / backend / address override the
+    config's train section (verify.executor_options); one executor serves both runs.
+    Raises ValueError / executor.ExecutorError for unusable settings before anything is written."""
+    from ...certify import apply_executor_flags, load_certify_config
 
     t0 = time.monotonic()
-    out = Path(out)
     cfg_file = find_config(config_path, quick)
     cfg = load_certify_config(cfg_file)
+    if executor_flags is not None:
+        cfg = apply_executor_flags(cfg, executor_flags)
+    executor = cfg.train.executor_settings().make()
+    try:
+        return _run_demo(Path(out), cfg, cfg_file, quick, simulate, noncooperative, executor, t0)
+    finally:
+        if executor is not None:
+            executor.close()
+
+
+def _run_demo(out: Path, cfg, cfg_file: Path, quick: bool, simulate: bool, noncooperative: bool,
+              executor, t0: float) -> dict:
+    import torch
+
+    from ...certify import _jsonable, _write_report, certify
+    from ...systems.registry import make
+
     system = make(cfg.system_name, config=cfg.system)
     logs = []
 
@@ -97,14 +113,14 @@ def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
         import sys
         print(line, file=sys.stderr, flush=True)
 
-    cert = certify(system, cfg, out=out, log=log)
+    cert = certify(system, cfg, out=out, log=log, executor=executor)
     rep = cert.report
     t_cert = time.monotonic() - t0
     nc = None
     if noncooperative:
         import dataclasses
         nc_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, cooperative=False))
-        nc_cert = certify(system, nc_cfg, out=out / "noncooperative", log=log)
+        nc_cert = certify(system, nc_cfg, out=out / "noncooperative", log=log, executor=executor)
         nc = (nc_cert.nets, nc_cert.ok)
         rep["noncooperative"] = {"ok": nc_cert.ok, "unsat": sum(q["verdict"] == "unsat" for q in nc_cert.report["queries"]),
                                  "queries": len(nc_cert.report["queries"]), "dir": str(out / "noncooperative")}

@@ -2,7 +2,7 @@
 (system.py, continuous.py, nominal.py), certificate, queries and margins
 (certificate.py, queries.py, margins.py, theorem3.py, reference.py), the policy
 with its neighbourhood encoder (policy.py), CEGIS (cegis.py), demo, metrics, plots."""
-from ..registry import Option, Scenario
+from ..registry import Option, Scenario, executor_options
 
 SCENARIO = Scenario(
     name="robots",
@@ -16,5 +16,5 @@ SCENARIO = Scenario(
                                         "plant with wheels held over each period, sound bound), euler (the "
                                         "forward-Euler model only) or theorem3 (Euler model minus the paper's "
                                         "margins, built from estimates)"}),
-    ),
+    ) + executor_options(),
 )

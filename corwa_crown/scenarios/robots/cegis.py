@@ -166,10 +166,11 @@ def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
 def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples: int = 1 << 13,
                    deadline: Optional[float] = None, cache: Optional[dict] = None,
                    barrier_timeout: Optional[float] = None,
-                   pair_timeout: Optional[float] = None) -> List[QueryResult]:
+                   pair_timeout: Optional[float] = None, executor=None) -> List[QueryResult]:
     """Verify each query through the one verify-queries loop (corwa_crown.certificate.query);
     past ``deadline`` (time.monotonic()) the remaining queries are reported 'timeout'
-    without a run.  cache: {fingerprint: (result, timeout used)} (see verify_queries)."""
+    without a run.  cache: {fingerprint: (result, timeout used)} (see verify_queries).
+    executor (corwa_crown.verify.executor): the verifier calls fan out over its workers."""
     from ...certificate.query import verify_queries as run
 
     # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
@@ -185,7 +186,8 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
         return timeout
 
     return run(queries, timeout, cache=cache, deadline=deadline, timeout_for=timeout_for,
-               config_for=lambda q: vcfgs["crown" if q.kind in lyap + ("pair_barrier", "pair_far") else "crown+ibp"])
+               config_for=lambda q: vcfgs["crown" if q.kind in lyap + ("pair_barrier", "pair_far") else "crown+ibp"],
+               executor=executor)
 
 
 def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig) -> List[RobotQuery]:
@@ -221,9 +223,10 @@ def _depends_on_training(q: RobotQuery, cfg: RobotCegisConfig) -> bool:
 
 
 def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = None,
-                     progress=None, cache: Optional[dict] = None) -> RobotCegisResult:
+                     progress=None, cache: Optional[dict] = None, executor=None) -> RobotCegisResult:
     """Train + verify within cfg.time_budget_s; returns the last round's verdicts.
-    cache: shared verdicts of identical queries (see :func:`verify_queries`)."""
+    cache: shared verdicts of identical queries (see :func:`verify_queries`); executor:
+    where the verifier calls run (None: this process)."""
     cfg = cfg or RobotCegisConfig()
     t_start = time.monotonic()
     deadline = t_start + cfg.time_budget_s
@@ -283,7 +286,8 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
             break
         t0 = time.monotonic()
         results = verify_queries(queries, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
-                                 barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s)
+                                 barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s,
+                                 executor=executor)
         verify_s += time.monotonic() - t0
         n_cex = 0
         for q, r in zip(queries, results):

@@ -16,9 +16,18 @@ def _verdicts(obj) -> list:
 
 def run_demo_cli(args) -> int:
     """``corwa demo robots``: the encoder ablation, verification and 16-robot reuse."""
+    import sys
+
+    from ...verify.executor import ExecutorError
+    from ...verify.executor_options import SettingsError, settings_from_args
     from .demo import run_robots_demo
-    report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)),
-                             margins=getattr(args, "margins", None) or "sampled")
+    try:
+        report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)),
+                                 margins=getattr(args, "margins", None) or "sampled",
+                                 executor_settings=settings_from_args(args))
+    except (SettingsError, ExecutorError) as e:   # bad flags; Ray missing (the message says how to install it)
+        print(f"corwa demo robots: error: {e}", file=sys.stderr)
+        return 2
     for key in ("markdown", "markdown_continuous", "markdown_16_robots", "markdown_verdicts"):
         if report.get(key):
             print(report[key] + "\n")

@@ -164,11 +164,11 @@ def model_error_section(system, margins: str, quick: bool) -> tuple:
 
 
 def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotCegisConfig,
-                 cache: dict, deadline: Optional[float] = None) -> dict:
+                 cache: dict, deadline: Optional[float] = None, executor=None) -> dict:
     """Verify the queries of a (larger) team ``system`` for the trained nets of ``trained``
     (same K, obstacles and constants): the barrier and leader queries, and every follower
     query whose function and boxes match one already verified, are taken from ``cache``
-    by fingerprint; the rest are verified.  Returns {n_queries, n_unsat, n_reused,
+    by fingerprint; the rest are verified (on ``executor`` if given).  Returns {n_queries, n_unsat, n_reused,
     initial_positions_safe, all_unsat, seconds, queries}."""
     t0 = time.monotonic()
     cert = RobotCertificate(system, trained.cfg, encoder=cfg.encoder, hidden=tuple(cfg.hidden), seed=cfg.seed,
@@ -176,7 +176,7 @@ def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotC
     cert.load_state_dict(trained.state_dict())
     qs = robot_queries(cert, cfg)
     res = verify_queries(qs, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
-                         barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s)
+                         barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s, executor=executor)
     n_unsat = sum(r.verdict == "unsat" for r in res)
     safe0 = initial_positions_safe(system, cert)
     cpl = coupling_report(system, cert.cfg)
@@ -194,7 +194,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
                  margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = False,
                  pair_timeout: Optional[float] = None, pair_agnostic: bool = False,
-                 pair_crowd: Optional[float] = None) -> dict:
+                 pair_crowd: Optional[float] = None, executor_settings=None) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
     report.json under out_dir and return it.  margins: see :func:`model_error_section`.
     pair_barrier: also train and verify the inter-robot DL-VCBF queries
@@ -203,9 +203,24 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
     train_seeds - 1 and every one is verified; the tables pool the runs of all of them
     (mean +- std over training seeds x initial states); plots, the verdict table and the
-    16-robot team use the first."""
+    16-robot team use the first.
+    executor_settings (verify.executor_options.ExecutorSettings): where the query
+    verification runs (default: this process); one executor serves every variant."""
     if int(train_seeds) < 1:
         raise ValueError(f"train_seeds must be >= 1, got {train_seeds}")
+    executor = executor_settings.make() if executor_settings is not None else None
+    try:
+        return _run_ablation(out_dir, quick, n_seeds, encoders, noncoop, steps, rounds, query_timeout,
+                             budget_per_variant, sim_steps, train_seed, sixteen, show_progress, barrier_timeout,
+                             margins, train_seeds, pair_barrier, pair_timeout, pair_agnostic, pair_crowd, executor)
+    finally:
+        if executor is not None:
+            executor.close()
+
+
+def _run_ablation(out_dir, quick, n_seeds, encoders, noncoop, steps, rounds, query_timeout, budget_per_variant,
+                  sim_steps, train_seed, sixteen, show_progress, barrier_timeout, margins, train_seeds, pair_barrier,
+                  pair_timeout, pair_agnostic, pair_crowd, executor) -> dict:
     from ...progress import progress_bar
     torch.set_num_threads(1)
     t0 = time.monotonic()
@@ -246,7 +261,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         runs, runs_c = [], []
         for ts in range(int(train_seeds)):
             cfg_s = dataclasses.replace(cfg, seed=train_seed + ts)
-            res = run_robots_cegis(system, cfg_s, cache=cache)
+            res = run_robots_cegis(system, cfg_s, cache=cache, executor=executor)
             if ts == 0:   # the first training seed's certificate: verdict table, plots, 16 robots
                 cfgs[v["name"]], cegis[v["name"]], certs[v["name"]] = cfg_s, res.to_dict(), res.cert
                 cegis[v["name"]]["other_train_seeds"] = []
@@ -275,7 +290,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
         x16 = s16.initial_states(n_seeds, torch.Generator().manual_seed(0))
         for name, cert in certs.items():
-            cert16[name] = certify_team(s16, cert, cfgs[name], cache, time.monotonic() + budget)
+            cert16[name] = certify_team(s16, cert, cfgs[name], cache, time.monotonic() + budget, executor=executor)
             c16 = cert16[name]
             c16["summary"] = (f"{c16['n_unsat']}/{c16['n_queries']} unsat ({c16['n_reused']} reused from the 4-robot "
                               f"run), initial positions in S_0: {c16['initial_positions_safe']}, Lambda / Upsilon "
@@ -299,6 +314,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         "verification_16_robots": cert16,
         "what_is_proven": what_is_proven(margins),
         "files": files, "seconds": time.monotonic() - t0,
+        "executor": executor.describe() if executor is not None else {"backend": "in-process", "workers": 1},
     }
     report["markdown"] = markdown_table(rows)
     report["markdown_continuous"] = markdown_table(rows_cont)
@@ -308,6 +324,6 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     return report
 
 
-def run_robots_demo(out_dir, quick: bool, margins: str = "sampled") -> dict:
+def run_robots_demo(out_dir, quick: bool, margins: str = "sampled", executor_settings=None) -> dict:
     """``corwa demo robots``: the ablation (quick: small budget, CI-sized)."""
-    return run_ablation(out_dir, quick=quick, margins=margins)
+    return run_ablation(out_dir, quick=quick, margins=margins, executor_settings=executor_settings)
