@@ -201,6 +201,8 @@ def _verify_job(job):
     from ..verify.api import verify
 
     module, spec, timeout, config = job
+    if module is None:   # the driver could not build the spec: report it as this job's failure
+        raise ValueError(spec)
     return verify(module, spec, timeout=timeout, config=config)
 
 
@@ -223,7 +225,12 @@ def fan_out(executor, queries: Sequence, timeout_now: Callable[[int], Optional[f
             if t is None:
                 return
             used[k] = float(t)
-            yield (q.module, query_spec(q), float(t), config_of(k))
+            try:
+                spec = query_spec(q)
+            except Exception as exc:  # noqa: BLE001 - as verify_query: an error record, never a verdict
+                yield (None, f"cannot build the spec: {type(exc).__name__}: {exc}", 0.0, None)
+                continue
+            yield (q.module, spec, float(t), config_of(k))
 
     for k, outcome in executor.imap_unordered(_verify_job, jobs()):
         q = queries[k]

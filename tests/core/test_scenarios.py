@@ -53,6 +53,9 @@ def test_entry_point_plugin_is_found_and_dispatched(monkeypatch, tmp_path, capsy
     # an option another scenario reads is refused, not ignored
     assert main(["demo", "toy", "--out", str(tmp_path), "--noncoop"]) == 2
     assert "--noncoop (only for platoon)" in capsys.readouterr().err
+    # a demo that does not fan its verification out refuses the executor flags (issue 18)
+    assert main(["demo", "toy", "--out", str(tmp_path), "--workers", "2"]) == 2
+    assert "--workers (only for platoon, robots)" in capsys.readouterr().err
     assert main(["demo", "platoon", "--out", str(tmp_path), "--toy-gain", "3"]) == 2
     assert "--toy-gain (only for toy)" in capsys.readouterr().err
 
