@@ -175,8 +175,8 @@ def test_cli_certify_with_two_workers_writes_the_same_verdicts(tmp_path):
 
 
 @pytest.mark.skipif(not HAVE_RAY, reason="ray not installed (tools/install.sh installs corwa-crown[ray])")
-@pytest.mark.slow   # a private local Ray starts in 5-20 s; the whole test takes ~40-70 s on the loaded machine
 def test_a_local_ray_gives_the_same_certificate(in_process):
+    # a private local Ray for the run (35 s with its start-up, load average 5.4 on 2 cores)
     with make_executor("ray", 2) as ex:
         ray_cert = _run(budget_config(), executor=ex)
     assert ray_cert.report["executor"]["backend"] == "ray"
