@@ -52,7 +52,7 @@ class ExecutorSettings:
         it) or executor.ExecutorError (cluster unreachable)."""
         if not self.fans_out:
             return None
-        return make_executor(self.backend, int(self.workers), self.address, init=_one_thread, initargs=())
+        return make_executor(self.backend, int(self.workers), self.address, init=_worker_setup, initargs=())
 
     def describe(self) -> Dict[str, Any]:
         return {"backend": self.backend, "workers": int(self.workers), "address": self.address}
@@ -72,13 +72,16 @@ def check_settings(backend: Any, workers: Any, address: Any, where: str = "") ->
             raise SettingsError(f"{where}address must be 'auto' or HOST:PORT, got {address!r}")
 
 
-def _one_thread() -> None:
-    """Worker set-up (module level: executors import it by name)."""
+def _worker_setup() -> None:
+    """Worker set-up (module level: executors import it by name): one torch thread, and
+    the verifier with auto_LiRPA imported now, so that a job's wall-clock timeout (which
+    counts from the start of verify()) never pays for a fresh process's imports."""
     import warnings
 
     import torch
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from auto_LiRPA
     torch.set_num_threads(1)
+    from . import api, lirpa_adapter  # noqa: F401
 
 
 def _positive_int(text: str) -> int:
