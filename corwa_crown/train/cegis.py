@@ -47,6 +47,15 @@ def _record(c, verdict: str, seconds: float, boxes: int, frac: float, rnd: int, 
                        n_counterexamples=int(ncex), round=int(rnd))
 
 
+def _cached_proof(c, proof: QueryResult) -> QueryResult:
+    """The record of ``c`` whose verdict is an earlier proof of the identical function
+    (its own from an earlier round, or a twin's: then ``reused_from`` names the twin)."""
+    rec = QueryRecord(**{**asdict(proof), "source": "cached"})
+    if proof.name != c.name:
+        rec.name, rec.kind, rec.agent, rec.reused_from = c.name, c.kind, c.agent, proof.name
+    return rec
+
+
 @dataclass
 class CegisResult:
     records: Dict[str, QueryRecord]
@@ -272,7 +281,7 @@ class Cegis:
         fp = condition_fingerprint(cond, self.system)
         if fp in self.proofs:
             r = self.proofs[fp]
-            return QueryRecord(**{**asdict(r), "source": "cached"})
+            return _cached_proof(cond, r)
         t0 = time.monotonic()
         if allow_attack:
             bad = attack(cond, self.cfg, seed=self.cfg.seed + self.round)
@@ -412,7 +421,7 @@ class Cegis:
                 out[c.name] = _record(c, "deferred", 0.0, 0, 0.0, self.round, "skipped", fp, 0,
                                       "not verified: a query of this agent or one it reads was falsified")
             elif fp in self.proofs:
-                out[c.name] = QueryRecord(**{**asdict(self.proofs[fp]), "source": "cached"})
+                out[c.name] = _cached_proof(c, self.proofs[fp])
             elif c.name in attacked and attacked[c.name][0].shape[0]:
                 bad, secs = attacked[c.name]
                 self.buffer.add(c, bad)

@@ -82,6 +82,21 @@ def test_two_worker_processes_give_the_same_certificate(in_process):
     assert _same_nets(two, in_process)
 
 
+def test_twins_are_cached_or_verified_again_as_in_the_serial_loop(monkeypatch):
+    """Queries with one fingerprint (here: every condition of a kind, by a patched
+    fingerprint, the same for both paths): a twin of a proven query is 'cached', a twin
+    of an unproven one is verified again (the executor path's second wave)."""
+    import corwa_crown.train.cegis as cegis
+    monkeypatch.setattr(cegis, "condition_fingerprint", lambda c, system=None: f"twin:{c.kind}")
+    cfg = budget_config(max_rounds=1)
+    a, b = _run(cfg), _run(cfg, executor=SerialExecutor(1))
+    assert _outcome(a) == _outcome(b) and _same_nets(a, b)
+    final = {q[0]: q for q in _outcome(a)["queries"]}
+    second = [final[f"{k}_2"] for k in ("lyapunov", "barrier_init", "init_level", "goal")]
+    assert any(q[3] == "cached" for q in second)                       # a proven twin
+    assert any(q[3] == "verify" and q[1] != "unsat" for q in second)   # an unproven one, run again
+
+
 def test_lazy_verify_off_attacks_in_the_driver_and_matches():
     """With lazy_verify false the serial loop attacks each query right before verifying
     it; the executor path attacks first and replays: the same outcome."""
