@@ -266,7 +266,8 @@ def config_fingerprint(cfg: CertifyConfig) -> str:
 def apply_executor_flags(cfg: CertifyConfig, args) -> CertifyConfig:
     """``cfg`` with the --workers / --backend / --address flags of ``args`` (an argparse
     namespace, see verify.executor_options.add_executor_arguments) merged into its train
-    section; a flag left out keeps the config's value.  ValueError for bad combinations."""
+    section; a flag left out keeps the config's value.  SettingsError (a ValueError) for
+    bad combinations."""
     from .verify.executor_options import settings_from_args
 
     st = settings_from_args(args, cfg.train.executor_settings())

@@ -81,7 +81,8 @@ def run_demo(out: Path, config_path: Optional[Path] = None, quick: bool = False,
     train.cooperative = false) into ``out/noncooperative`` and adds it to the table.
     executor_flags: an argparse namespace whose workers / backend / address override the
     config's train section (verify.executor_options); one executor serves both runs.
-    Raises ValueError / executor.ExecutorError for unusable settings before anything is written."""
+    Raises executor_options.SettingsError / executor.ExecutorError for unusable settings
+    before anything is written."""
     from ...certify import apply_executor_flags, load_certify_config
 
     t0 = time.monotonic()
@@ -153,6 +154,7 @@ def _run_demo(out: Path, cfg, cfg_file: Path, quick: bool, simulate: bool, nonco
         "verdicts": verdicts,
         "times_s": {"certify": round(t_cert, 1), "total": round(time.monotonic() - t0, 1),
                     **{k: round(float(v), 1) for k, v in rep["times"].items()}},
+        "executor": rep.get("executor"),
         "noncooperative": rep.get("noncooperative"),
         "simulation": None if sim is None else {"table_md": sim["table_md"], "monte_carlo": sim["monte_carlo"]},
     }
