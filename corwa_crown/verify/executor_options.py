@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 from .executor import KINDS, Executor, make_executor
 
+
 class SettingsError(ValueError):
     """Unusable executor settings (flags or config fields); the message says which."""
 

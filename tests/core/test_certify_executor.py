@@ -3,7 +3,6 @@ history and trained nets as the in-process path; the executor settings live in
 train (YAML) and on the command line, and stay out of the config fingerprint."""
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 import sys
 
