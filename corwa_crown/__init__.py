@@ -1,7 +1,8 @@
 """corwa-crown: certified multi-agent control with CROWN-verified neural certificates.
 
-Public API (importing this package does not import auto_LiRPA; the verifier loads it
-on first use):
+Public API (importing this package imports neither torch nor auto_LiRPA: each name
+below is loaded on first use, so ``corwa --help`` and ``corwa verify`` start in a
+fraction of a second and can arm their deadline before the heavy imports):
 
     Spec, Case, Term, SpecError          verification specifications (spec.spec)
     read_vnnlib, write_vnnlib, VnnlibError   VNN-LIB 1.0 (VNN-COMP subset)
@@ -15,22 +16,46 @@ on first use):
                                          the speed-band chain certificate and its reuse
                                          to long platoons (docs/theory.md 6.2)
 """
-from .spec.spec import Case, Spec, SpecError, Term
-from .spec.vnnlib import VnnlibError, parse_vnnlib, read_vnnlib, write_vnnlib
-from .spec.onnx_error import OnnxError
-from .spec.onnx_load import load_onnx
-from .spec.onnx_export import export_onnx
-from .verify.api import Verifier, VerifyConfig, verify
-from .verify.bab import BabConfig
-from .verify.result import Counterexample, VerifyResult
-from .systems.registry import make, register
+import importlib as _importlib
+
+# The subpackage corwa_crown.verify (light: a docstring) is bound first and the name
+# dropped again, so that `corwa_crown.verify` resolves to the function verify() below
+# (as it always has) and later imports of corwa_crown.verify.* do not rebind it.
+from . import verify as _verify_package  # noqa: F401
+del verify  # noqa: F821  (bound by the import system as a side effect of the line above)
+
+from .systems.registry import make, register  # light: no torch until a system is built
 from . import scenarios  # registers the built-in scenarios and their systems (platoon, band, robots)
 from .scenarios import Scenario, register_scenario
-from .certify import Certificate, CertifyConfig, certify, load_certificate, load_certify_config, load_source
-from .reuse import reuse_certificate
-from .scenarios.band.queries import BandConfig
-from .scenarios.band.certify import certify_band, load_band_source
-from .scenarios.band.reuse import reuse_band
+
+# name -> module it is imported from on first use (PEP 562)
+_LAZY = {
+    "Case": "spec.spec", "Spec": "spec.spec", "SpecError": "spec.spec", "Term": "spec.spec",
+    "VnnlibError": "spec.vnnlib", "parse_vnnlib": "spec.vnnlib", "read_vnnlib": "spec.vnnlib",
+    "write_vnnlib": "spec.vnnlib",
+    "OnnxError": "spec.onnx_error", "load_onnx": "spec.onnx_load", "export_onnx": "spec.onnx_export",
+    "Verifier": "verify.api", "VerifyConfig": "verify.api", "verify": "verify.api",
+    "BabConfig": "verify.bab", "Counterexample": "verify.result", "VerifyResult": "verify.result",
+    "Certificate": "certify", "CertifyConfig": "certify", "certify": "certify",
+    "load_certificate": "certify", "load_certify_config": "certify", "load_source": "certify",
+    "reuse_certificate": "reuse",
+    "BandConfig": "scenarios.band.queries", "certify_band": "scenarios.band.certify",
+    "load_band_source": "scenarios.band.certify", "reuse_band": "scenarios.band.reuse",
+}
+
+
+def __getattr__(name):
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(_importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value  # once loaded, a plain attribute
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __version__ = "0.1.0"
 

@@ -11,7 +11,12 @@ from .commands import REGISTRY
 from .systems.configio import ConfigError
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: Optional[str] = None) -> argparse.ArgumentParser:
+    """The ``corwa`` parser.  only: the one command whose options are added (None: all).
+    ``corwa --help`` lists every command from its name and help text alone, and a run
+    of one command needs only that command's options: another command's options may
+    import heavy modules (export's come from corwa_crown.benchmark, which loads torch),
+    which must not delay ``corwa verify`` before its deadline is armed."""
     parser = argparse.ArgumentParser(
         prog="corwa",
         description="Certified multi-agent control: neural Co-RWA certificates proven with "
@@ -19,15 +24,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (help_text, add_args, _run) in REGISTRY.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        add_args(p)
+        if only is None or name == only:
+            add_args(p)
     return parser
+
+
+def _command_in(argv: List[str]) -> str:
+    """The sub-command named by ``argv`` (its first non-option word; the top-level parser
+    has no option that takes a value), or "" when there is none."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a
+    return ""
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     # torch 2.13 warns about torch.jit APIs that auto_LiRPA 0.3 uses internally; the
     # warning says nothing about the user's input, so keep it off the terminal.
     warnings.filterwarnings("ignore", category=DeprecationWarning)
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(only=_command_in(argv))
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()

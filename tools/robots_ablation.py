@@ -32,9 +32,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-16", action="store_true", help="skip the 16-robot run")
     ap.add_argument("--steps", type=int, default=None, help="optimiser steps per CEGIS round")
     ap.add_argument("--rounds", type=int, default=None, help="CEGIS rounds")
-    ap.add_argument("--timeout", type=float, default=None, help="per-query verifier timeout [s]")
-    ap.add_argument("--barrier-timeout", type=float, default=None, help="timeout of the barrier decrease query [s]")
-    ap.add_argument("--budget", type=float, default=None, help="CEGIS wall-clock budget per variant [s]")
+    ap.add_argument("--max-boxes", type=int, default=None,
+                    help="box budget per query that decides the verdicts (default: configs/robots.yaml budgets)")
+    ap.add_argument("--barrier-max-boxes", type=int, default=None, help="box budget of the barrier decrease query")
+    ap.add_argument("--pair-max-boxes", type=int, default=None, help="box budget of each pair-barrier query")
+    ap.add_argument("--timeout", type=float, default=None,
+                    help="per-query wall-clock cap [s] (default: configs/robots.yaml budgets)")
+    ap.add_argument("--barrier-timeout", type=float, default=None, help="wall-clock cap of the barrier decrease query [s]")
+    ap.add_argument("--budget", type=float, default=None, help="CEGIS wall-clock cap per variant [s]")
     ap.add_argument("--sim-steps", type=int, default=None, help="simulation steps (dt = 0.05 s)")
     ap.add_argument("--margins", default="sampled", choices=["sampled", "euler", "theorem3"],
                     help="plant the queries are about: sampled (continuous-time plant, sound bound eta; default), "
@@ -48,7 +53,7 @@ def main(argv=None) -> int:
                     help="with --pair-barrier: their policy-agnostic form (every encoder output; push-free positions)")
     ap.add_argument("--pair-crowd", type=float, default=None,
                     help="split multi-neighbour pair queries at this L-inf distance of the other neighbours [m]")
-    ap.add_argument("--pair-timeout", type=float, default=None, help="timeout of each pair-barrier query [s]")
+    ap.add_argument("--pair-timeout", type=float, default=None, help="wall-clock cap of each pair-barrier query [s]")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if a.train_seeds < 1 or a.seeds < 1:
@@ -58,7 +63,8 @@ def main(argv=None) -> int:
                        budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
                        show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
                        train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout,
-                       pair_agnostic=a.pair_agnostic, pair_crowd=a.pair_crowd)
+                       pair_agnostic=a.pair_agnostic, pair_crowd=a.pair_crowd, max_boxes=a.max_boxes,
+                       barrier_max_boxes=a.barrier_max_boxes, pair_max_boxes=a.pair_max_boxes)
     print(json.dumps({k: v for k, v in rep.items() if not k.startswith("markdown")}, indent=1, default=float))
     print()
     print(rep["markdown"])

@@ -53,27 +53,47 @@ def _add(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args) -> int:
-    from ..verify.deadline import process_age_s
-    started = process_age_s()  # interpreter start-up and imports count, as in VNN-COMP
-    import torch
-    torch.set_num_threads(max(1, int(args.threads)))  # before anything runs a kernel
-    from ..progress import progress_bar
-    from ..verify.api import Verifier
-    from ..verify.instance import verify_files
+    # Only light modules (stdlib; deadline, result and instance import no torch/numpy) run
+    # before the deadline is armed: on a loaded machine `import torch` alone took 12 s,
+    # and VNN-COMP counts it against --timeout.  The hard stop (SIGALRM) is armed before
+    # the heavy imports, so an expiry there still prints a `timeout` result on time.
+    import time
 
-    bar = progress_bar(total=1.0, desc="certified volume", unit="", disable=args.no_progress,
-                       bar_format="{desc}: {percentage:5.1f}% |{bar}| {postfix}", file=sys.stderr)
+    from ..verify.deadline import Deadline, DeadlineExceeded, hard_stop, process_age_s
+    from ..verify.instance import timeout_result, verify_files, write_result_file
 
-    def progress(frac, boxes):
-        bar.n = min(frac, 1.0)
-        bar.set_postfix_str(f"{boxes} boxes", refresh=False)
-        bar.refresh()
+    t0 = time.monotonic() - process_age_s()  # the process's start, interpreter start-up included
+    dl = Deadline(t0 + float(args.timeout))  # phase "start-up" until the load begins
+    res, bar = None, None
+    try:
+        with hard_stop(dl, grace_s=0.5):
+            dl.check()
+            import torch
+            torch.set_num_threads(max(1, int(args.threads)))  # before anything runs a kernel
+            from ..progress import progress_bar
+            from ..verify.api import Verifier
+            verifier = Verifier(config_from_args(args))
 
-    res = verify_files(args.onnx, args.vnnlib, args.timeout,
-                       verifier=Verifier(config_from_args(args)),
-                       result_file=args.result_file, progress=progress,
-                       already_elapsed=started)
-    bar.close()
+            bar = progress_bar(total=1.0, desc="certified volume", unit="", disable=args.no_progress,
+                               bar_format="{desc}: {percentage:5.1f}% |{bar}| {postfix}", file=sys.stderr)
+
+            def progress(frac, boxes):
+                bar.n = min(frac, 1.0)
+                bar.set_postfix_str(f"{boxes} boxes", refresh=False)
+                bar.refresh()
+
+            dl.check()
+            res = verify_files(args.onnx, args.vnnlib, args.timeout, verifier=verifier,
+                               result_file=args.result_file, progress=progress,
+                               already_elapsed=time.monotonic() - t0, deadline=dl)
+    except DeadlineExceeded as exc:
+        # (an alarm in the instant after the result was made must not replace it)
+        if res is None:
+            res = timeout_result(exc, time.monotonic() - t0)
+            if args.result_file:
+                write_result_file(res, args.result_file)
+    if bar is not None:
+        bar.close()
     print(res.summary())
     if res.verdict == "error":
         print(f"error: {res.message}", file=sys.stderr)

@@ -14,11 +14,12 @@ to the factory; no if/elif chain over system names anywhere.
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable, Dict, List, Optional, Union
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, Union
 
-from .base import InterconnectedSystem
+if TYPE_CHECKING:  # base imports torch: the registry must not (command-line start-up)
+    from .base import InterconnectedSystem
 
-Factory = Callable[..., InterconnectedSystem]
+Factory = Callable[..., "InterconnectedSystem"]
 _REGISTRY: Dict[str, Union[Factory, str]] = {}
 
 

@@ -38,16 +38,24 @@ def write_result_file(res: VerifyResult, path: str) -> None:
     os.replace(tmp, p)
 
 
+def timeout_result(exc: DeadlineExceeded, elapsed_s: float) -> VerifyResult:
+    """The ``timeout`` result of a run stopped by the wall-clock cap (``exc`` names the phase)."""
+    return VerifyResult(verdict=TIMEOUT, time_s=float(elapsed_s), message=f"{exc} (wall-clock cap)",
+                        stopped_by=WALL_CAP)
+
+
 def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None,
                  result_file: Optional[str] = None, progress=None,
-                 already_elapsed: float = 0.0) -> VerifyResult:
+                 already_elapsed: float = 0.0, deadline: Optional[Deadline] = None) -> VerifyResult:
     """Verify one (ONNX, VNN-LIB) pair; errors become an ``error`` result.
 
     already_elapsed: seconds of the timeout spent before this call (the process's
     start-up for ``corwa verify``); they count in the deadline and in ``time_s``.
+    deadline: the caller's Deadline (``corwa verify`` arms its hard stop on it before
+    the heavy imports); default: ``timeout`` after the start counted above.
     """
     t0 = time.monotonic() - max(0.0, float(already_elapsed))
-    dl = Deadline(t0 + float(timeout))
+    dl = deadline if deadline is not None else Deadline(t0 + float(timeout))
     stop, res = None, None
     try:
         with hard_stop(dl, grace_s=0.5) as stop:
@@ -69,8 +77,7 @@ def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None
     except DeadlineExceeded as exc:
         # (an alarm in the instant after the result was made must not replace it)
         if res is None:
-            res = VerifyResult(verdict=TIMEOUT, time_s=time.monotonic() - t0,
-                               message=f"{exc} (wall-clock cap)", stopped_by=WALL_CAP)
+            res = timeout_result(exc, time.monotonic() - t0)
     except Exception as exc:  # noqa: BLE001 - every failure must become a result row
         msg = str(exc) or type(exc).__name__
         if not isinstance(exc, (ValueError, FileNotFoundError, OSError)):

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple
+from typing import TYPE_CHECKING, List, Optional, Tuple
 
-import numpy as np
+if TYPE_CHECKING:  # annotations only: `corwa verify` builds a timeout result before numpy loads
+    import numpy as np
 
 UNSAT = "unsat"      # property holds on every box: certified
 SAT = "sat"          # a confirmed counterexample exists

@@ -1,8 +1,9 @@
 """CEGIS for the robot-team certificate (issue #6): train the shared policy, V and h
 with hinge losses on the queries of :mod:`corwa_crown.scenarios.robots.queries`,
 look for counterexamples (sampling + PGD from :mod:`corwa_crown.verify.attack`),
-verify every query with our verifier under a per-query timeout, add the
-verifier's counterexamples to the buffer, repeat within a time budget.
+verify every query with our verifier under a per-query box budget (the wall-clock
+timeouts are safety caps, reported when hit), add the verifier's counterexamples to
+the buffer, repeat for a fixed number of rounds and steps.
 
 Loss per step (all queries' outputs y must be > 0):
 
@@ -48,7 +49,14 @@ class RobotCegisConfig:
     default the same); probe_samples: verifier falsification samples per box;
     train_V: also train V (off by default: inside the gate region Q, where every
     Lyapunov query lives, the policy is the fixed formation prior, and V starts as the
-    quadratic the Lyapunov constants are sized for)."""
+    quadratic the Lyapunov constants are sized for).
+
+    Box budgets (bounded boxes per query, ``BabConfig.max_boxes``; None: unbudgeted):
+    max_boxes for every query, barrier_max_boxes for the barrier decrease query and
+    pair_max_boxes for the pair queries (default max_boxes).  With budgets and training
+    that runs all its steps the verdicts are the same on a quiet or a busy machine; the
+    timeouts and time_budget_s then only act as wall-clock safety caps (a query they
+    stop says stopped_by 'wall_cap'; rounds cut short say so in ``history``)."""
 
     encoder: str = "deepsets"
     hidden: List[int] = field(default_factory=lambda: [32, 32])
@@ -80,6 +88,9 @@ class RobotCegisConfig:
     pair_barrier: bool = False
     pair_agnostic: bool = False   # the pair queries' policy-agnostic form (every encoder; push-free p)
     pair_timeout_s: Optional[float] = None
+    max_boxes: Optional[int] = None
+    barrier_max_boxes: Optional[int] = None
+    pair_max_boxes: Optional[int] = None
     cert: RobotCertConfig = field(default_factory=RobotCertConfig)
 
 
@@ -87,7 +98,9 @@ class RobotCegisConfig:
 class RobotCegisResult:
     """encoder, seed, blind, mu_c; queries: per-query verdicts of the last
     verification round; rounds: rounds run; train_seconds / verify_seconds;
-    imitation_mse [(m/s)^2]; history: per round {round, loss, n_unsat, n_cex}."""
+    imitation_mse [(m/s)^2]; history: per round {round, loss, n_unsat, n_cex, seconds, steps,
+    steps_cut_by_time_budget}; time_budget_hit: the wall-clock cap time_budget_s cut training
+    short (then the trained nets, and so the verdicts, depend on machine load)."""
 
     encoder: str
     seed: int
@@ -100,6 +113,7 @@ class RobotCegisResult:
     imitation_mse: float
     history: List[dict]
     cert: Optional[RobotCertificate] = None
+    time_budget_hit: bool = False
 
     @property
     def n_unsat(self) -> int:
@@ -166,16 +180,34 @@ def _attack(q: RobotQuery, n_starts: int, seed: int) -> torch.Tensor:
 def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples: int = 1 << 13,
                    deadline: Optional[float] = None, cache: Optional[dict] = None,
                    barrier_timeout: Optional[float] = None,
-                   pair_timeout: Optional[float] = None) -> List[QueryResult]:
+                   pair_timeout: Optional[float] = None, max_boxes: Optional[int] = None,
+                   barrier_max_boxes: Optional[int] = None,
+                   pair_max_boxes: Optional[int] = None) -> List[QueryResult]:
     """Verify each query through the one verify-queries loop (corwa_crown.certificate.query);
     past ``deadline`` (time.monotonic()) the remaining queries are reported 'timeout'
-    without a run.  cache: {fingerprint: (result, timeout used)} (see verify_queries)."""
+    without a run.  cache: {fingerprint: (result, timeout used)} (see verify_queries).
+    max_boxes / barrier_max_boxes / pair_max_boxes: box budgets per query (see
+    RobotCegisConfig); the timeouts stay wall-clock caps."""
     from ...certificate.query import verify_queries as run
 
-    # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
-    vcfgs = {m: VerifyConfig(bab=BabConfig(method=m, batch_size=2048, attack_every=8, attack_samples=2048),
-                             probe_samples=int(probe_samples)) for m in ("crown", "crown+ibp")}
     lyap = ("lyap_leader", "lyap_follower", "lyap_reach")
+    vcfgs: Dict[tuple, VerifyConfig] = {}
+
+    def budget_for(q):
+        if barrier_max_boxes is not None and q.kind == "barrier":
+            return barrier_max_boxes
+        if pair_max_boxes is not None and q.kind in ("pair_barrier", "pair_far"):
+            return pair_max_boxes
+        return max_boxes
+
+    def config_for(q):
+        # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
+        key = ("crown" if q.kind in lyap + ("pair_barrier", "pair_far") else "crown+ibp", budget_for(q))
+        if key not in vcfgs:
+            vcfgs[key] = VerifyConfig(bab=BabConfig(method=key[0], batch_size=2048, attack_every=8,
+                                                    attack_samples=2048, max_boxes=key[1]),
+                                      probe_samples=int(probe_samples))
+        return vcfgs[key]
 
     def timeout_for(q):
         if barrier_timeout is not None and q.kind == "barrier":
@@ -184,8 +216,13 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
             return pair_timeout
         return timeout
 
-    return run(queries, timeout, cache=cache, deadline=deadline, timeout_for=timeout_for,
-               config_for=lambda q: vcfgs["crown" if q.kind in lyap + ("pair_barrier", "pair_far") else "crown+ibp"])
+    return run(queries, timeout, cache=cache, deadline=deadline, timeout_for=timeout_for, config_for=config_for)
+
+
+def budget_kwargs(cfg: RobotCegisConfig) -> dict:
+    """The box-budget keywords of :func:`verify_queries` for ``cfg``."""
+    return {"max_boxes": cfg.max_boxes, "barrier_max_boxes": cfg.barrier_max_boxes,
+            "pair_max_boxes": cfg.pair_max_boxes}
 
 
 def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig) -> List[RobotQuery]:
@@ -246,15 +283,20 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
     train_s = verify_s = 0.0
     mse = float("nan")
     rounds = 0
+    time_budget_hit = False
     for rnd in range(cfg.rounds):
         if time.monotonic() >= deadline:
+            time_budget_hit = True
             break
         rounds += 1
         t0 = time.monotonic()
         loss_v = 0.0
+        steps_done = 0
         for step in range(cfg.steps):
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline:   # the wall-clock cap: reported in history
+                time_budget_hit = True
                 break
+            steps_done += 1
             idx = torch.randint(0, feats.shape[0], (cfg.batch,), generator=g)
             imit = torch.mean((cert.core(feats[idx], scales[idx]) - targets[idx]) ** 2) / cfg.cert.v_box ** 2
             hinge = 0.0
@@ -283,7 +325,8 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
             break
         t0 = time.monotonic()
         results = verify_queries(queries, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
-                                 barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s)
+                                 barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s,
+                                 **budget_kwargs(cfg))
         verify_s += time.monotonic() - t0
         n_cex = 0
         for q, r in zip(queries, results):
@@ -291,7 +334,8 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
                 buffer[q.name] = torch.cat([buffer[q.name], torch.tensor([r.counterexample["x"]], dtype=torch.float32)])
                 n_cex += 1
         history.append({"round": rnd, "loss": loss_v, "n_unsat": sum(r.verdict == "unsat" for r in results),
-                        "n_cex": n_cex, "seconds": time.monotonic() - t_start})
+                        "n_cex": n_cex, "seconds": time.monotonic() - t_start, "steps": steps_done,
+                        "steps_cut_by_time_budget": steps_done < cfg.steps})
         if all(r.verdict == "unsat" for r in results):
             break
     if cfg.verify and not results:
@@ -299,4 +343,4 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
                                message="budget spent before verification") for q in queries]
     return RobotCegisResult(encoder=cfg.encoder, seed=cfg.seed, blind=cfg.blind, mu_c=cfg.cert.mu_c,
                             queries=results, rounds=rounds, train_seconds=train_s, verify_seconds=verify_s,
-                            imitation_mse=mse, history=history, cert=cert)
+                            imitation_mse=mse, history=history, cert=cert, time_budget_hit=time_budget_hit)

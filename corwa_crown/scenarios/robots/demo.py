@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -35,7 +36,81 @@ from .system import RobotTeamConfig, RobotTeamSystem
 from .continuous import SampledRobotTeam
 from .nominal import policies_controller
 from .queries import initial_positions_safe
-from .cegis import RobotCegisConfig, robot_queries, run_robots_cegis, verify_queries
+from .cegis import RobotCegisConfig, budget_kwargs, robot_queries, run_robots_cegis, verify_queries
+
+CONFIG = Path(__file__).resolve().parents[3] / "configs" / "robots.yaml"
+
+
+@dataclass
+class RobotBudgets:
+    """What decides the verdicts of one ablation run, and its safety caps.
+
+    max_boxes / barrier_max_boxes / pair_max_boxes: box budgets per query (see
+    RobotCegisConfig; None: unbudgeted, then the wall clock decides); query_timeout_s,
+    barrier_timeout_s, pair_timeout_s (None: query_timeout_s) and budget_per_variant_s
+    [s]: wall-clock caps, reported in report.json ``budgets`` when they stop anything.
+    The built-in values are the unbudgeted ones of before; configs/robots.yaml
+    (section ``budgets``) sets the budgets."""
+
+    max_boxes: Optional[int] = None
+    barrier_max_boxes: Optional[int] = None
+    pair_max_boxes: Optional[int] = None
+    query_timeout_s: float = 30.0
+    barrier_timeout_s: float = 150.0
+    pair_timeout_s: Optional[float] = None
+    budget_per_variant_s: float = 300.0
+
+
+def _quick_budgets() -> RobotBudgets:
+    return RobotBudgets(query_timeout_s=1.5, barrier_timeout_s=1.5, budget_per_variant_s=40.0)
+
+
+@dataclass
+class RobotBudgetsConfig:
+    """Section ``budgets`` of configs/robots.yaml: the default run and the --quick one."""
+
+    default: RobotBudgets = field(default_factory=RobotBudgets)
+    quick: RobotBudgets = field(default_factory=_quick_budgets)
+
+
+def load_budgets(path: Optional[str] = None) -> RobotBudgetsConfig:
+    """The ``budgets`` section of ``path`` (default configs/robots.yaml); built-in
+    defaults when the file or the section is missing."""
+    from ...systems.configio import from_mapping, load_yaml
+    p = Path(path) if path is not None else CONFIG
+    if path is None and not p.is_file():
+        return RobotBudgetsConfig()
+    data = load_yaml(p)
+    if "budgets" not in data:
+        return RobotBudgetsConfig()
+    return from_mapping(RobotBudgetsConfig, data["budgets"] or {}, f"{p.name}: budgets")
+
+
+def budgets_report(b: RobotBudgets, pair_barrier: bool, cegis: Dict[str, dict], cert16: Dict[str, dict]) -> dict:
+    """report.json ``budgets``: the budgets, whether they alone decide the verdicts, and
+    every place a wall-clock cap acted (queries it stopped or skipped, training it cut)."""
+    hit, cut = [], []
+
+    def scan(label, queries):
+        for q in queries:
+            if q.get("stopped_by") == "wall_cap" or q.get("source") == "skipped":
+                hit.append(f"{label}:{q['name']}")
+
+    for name, r in cegis.items():
+        for k, run in enumerate([r] + list(r.get("other_train_seeds", []))):
+            label = name if k == 0 else f"{name}#seed{k}"
+            scan(label, run.get("queries", []))
+            if run.get("time_budget_hit"):
+                cut.append(label)
+    for name, c in cert16.items():
+        scan(f"{name}@{c.get('n_robots', 16)}", c.get("queries", []))
+    # every query has a budget when max_boxes (the fallback of the other two) is set
+    return {"max_boxes": b.max_boxes, "barrier_max_boxes": b.barrier_max_boxes,
+            "pair_max_boxes": b.pair_max_boxes if pair_barrier else None,
+            "deterministic": b.max_boxes is not None and not hit and not cut,
+            "wall_clock_caps_s": {"query": b.query_timeout_s, "barrier": b.barrier_timeout_s,
+                                  "pair": b.pair_timeout_s, "per_variant": b.budget_per_variant_s},
+            "wall_clock_caps_hit": hit, "training_cut_by_time_budget": cut}
 
 METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
            "final_formation_error", "leader_final_distance")
@@ -176,7 +251,8 @@ def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotC
     cert.load_state_dict(trained.state_dict())
     qs = robot_queries(cert, cfg)
     res = verify_queries(qs, cfg.query_timeout_s, cfg.probe_samples, deadline, cache=cache,
-                         barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s)
+                         barrier_timeout=cfg.barrier_timeout_s, pair_timeout=cfg.pair_timeout_s,
+                         **budget_kwargs(cfg))
     n_unsat = sum(r.verdict == "unsat" for r in res)
     safe0 = initial_positions_safe(system, cert)
     cpl = coupling_report(system, cert.cfg)
@@ -194,7 +270,9 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
                  margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = False,
                  pair_timeout: Optional[float] = None, pair_agnostic: bool = False,
-                 pair_crowd: Optional[float] = None) -> dict:
+                 pair_crowd: Optional[float] = None, budgets: Optional[RobotBudgets] = None,
+                 max_boxes: Optional[int] = None, barrier_max_boxes: Optional[int] = None,
+                 pair_max_boxes: Optional[int] = None) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
     report.json under out_dir and return it.  margins: see :func:`model_error_section`.
     pair_barrier: also train and verify the inter-robot DL-VCBF queries
@@ -203,7 +281,9 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
     train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
     train_seeds - 1 and every one is verified; the tables pool the runs of all of them
     (mean +- std over training seeds x initial states); plots, the verdict table and the
-    16-robot team use the first."""
+    16-robot team use the first.  budgets: box budgets and wall-clock caps (default: the
+    ``budgets`` section of configs/robots.yaml, its ``quick`` entry with ``quick``); the
+    explicit timeouts and max_boxes arguments override single fields of it."""
     if int(train_seeds) < 1:
         raise ValueError(f"train_seeds must be >= 1, got {train_seeds}")
     from ...progress import progress_bar
@@ -218,9 +298,14 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         base_cc = dataclasses.replace(base_cc, pair_crowd=float(pair_crowd))
     steps = steps if steps is not None else (150 if quick else 800)
     rounds = rounds if rounds is not None else (1 if quick else 2)
-    qt = query_timeout if query_timeout is not None else (1.5 if quick else 30.0)
-    bt = barrier_timeout if barrier_timeout is not None else (qt if quick else 150.0)
-    budget = budget_per_variant if budget_per_variant is not None else (40.0 if quick else 300.0)
+    if budgets is None:
+        conf = load_budgets()
+        budgets = conf.quick if quick else conf.default
+    given = {"max_boxes": max_boxes, "barrier_max_boxes": barrier_max_boxes, "pair_max_boxes": pair_max_boxes,
+             "query_timeout_s": query_timeout, "barrier_timeout_s": barrier_timeout, "pair_timeout_s": pair_timeout,
+             "budget_per_variant_s": budget_per_variant}
+    budgets = dataclasses.replace(budgets, **{k: v for k, v in given.items() if v is not None})
+    qt, bt, budget = budgets.query_timeout_s, budgets.barrier_timeout_s, budgets.budget_per_variant_s
     T_sim = sim_steps if sim_steps is not None else (1200 if quick else 2400)
     x0 = system.initial_states(n_seeds, torch.Generator().manual_seed(0)) if n_seeds > 1 else None
     if n_seeds > 1:  # seed s draws initial state s (seed 0: the nominal start)
@@ -241,8 +326,9 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         cfg = RobotCegisConfig(encoder=v["encoder"], blind=v["blind"], seed=train_seed, steps=steps, rounds=rounds,
                                query_timeout_s=qt, barrier_timeout_s=bt, time_budget_s=budget, cert=cc,
                                imitation_runs=2 if quick else 4, pgd_every=0 if quick else 100,
-                               pair_barrier=bool(pair_barrier), pair_timeout_s=pair_timeout,
-                               pair_agnostic=bool(pair_agnostic))
+                               pair_barrier=bool(pair_barrier), pair_timeout_s=budgets.pair_timeout_s,
+                               pair_agnostic=bool(pair_agnostic), max_boxes=budgets.max_boxes,
+                               barrier_max_boxes=budgets.barrier_max_boxes, pair_max_boxes=budgets.pair_max_boxes)
         runs, runs_c = [], []
         for ts in range(int(train_seeds)):
             cfg_s = dataclasses.replace(cfg, seed=train_seed + ts)
@@ -297,6 +383,7 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
         "coupling": {name: coupling_report(system, c.cfg) for name, c in certs.items()},
         "table": rows, "table_continuous_plant": rows_cont, "table_16_robots": big, "verification": cegis,
         "verification_16_robots": cert16,
+        "budgets": budgets_report(budgets, bool(pair_barrier), cegis, cert16),
         "what_is_proven": what_is_proven(margins),
         "files": files, "seconds": time.monotonic() - t0,
     }

@@ -57,9 +57,11 @@ def slow_instances(tmp_path_factory):
     return out
 
 
-def _verify_cli(onnx_path, spec_path, timeout):
-    """Run ``corwa verify`` as a new process; (seconds from launch to exit, stdout)."""
-    env = dict(os.environ, PYTHONPATH=str(REPO))
+def _verify_cli(onnx_path, spec_path, timeout, pythonpath_front=()):
+    """Run ``corwa verify`` as a new process; (seconds from launch to exit, stdout).
+    The clock starts before the process is spawned, as VNN-COMP's does: interpreter
+    start-up and every import count.  pythonpath_front: folders searched first."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(f) for f in pythonpath_front] + [str(REPO)]))
     t = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "verify", str(onnx_path),
                         str(spec_path), "--timeout", str(timeout), "--no-progress"],
@@ -94,13 +96,21 @@ def test_search_phases_stop_at_a_short_timeout(slow_instances, phase):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("phase", PHASES)
-def test_timeout_10_within_12_s_with_both_cores_busy(slow_instances, phase):
-    """The acceptance check of issue 17: two CPU burners, ``--timeout 10``, < 12 s."""
+@pytest.mark.parametrize("phase", ["start-up"] + PHASES)
+def test_timeout_10_within_12_s_with_both_cores_busy(slow_instances, phase, tmp_path):
+    """The acceptance check of issue 17: two CPU burners, ``--timeout 10``, < 12 s from
+    the launch of the process.  start-up: the heavy imports themselves outlast the
+    timeout (a stand-in ``torch`` that sleeps 60 s on import, first on PYTHONPATH)."""
+    front = ()
+    if phase == "start-up":
+        (tmp_path / "torch").mkdir()
+        (tmp_path / "torch" / "__init__.py").write_text("import time\ntime.sleep(60)\n")
+        front = (tmp_path,)
     burners = _burners(2)
     try:
         time.sleep(0.5)
-        elapsed, p = _verify_cli(*slow_instances[phase], timeout=10)
+        elapsed, p = _verify_cli(*slow_instances["load" if phase == "start-up" else phase], timeout=10,
+                                 pythonpath_front=front)
         # for the failure message: what interpreter start-up + `import torch` alone cost now
         t = time.monotonic()
         subprocess.run([sys.executable, "-c", "import torch"], check=True, timeout=120)
