@@ -49,3 +49,28 @@ system:
     k_heading: 1.0
     d_floor: 0.02
     compensate_drift: true
+# Verification budgets of `corwa demo robots` / tools/robots_ablation.py (issue 17) ->
+# corwa_crown.scenarios.robots.demo.RobotBudgetsConfig.  The box budgets (bounded boxes per
+# query) decide the verdicts, the same on a quiet or a busy machine; the *_s values are
+# wall-clock safety caps only, generous on purpose, listed in report.json "budgets" when
+# they stop anything.  Sized from measured box counts of this query set (the queries do
+# not depend on the trained encoder: every variant verifies the same functions):
+#   barrier_decrease  176,897 boxes (mu_c > 0), 133,865 (noncoop, mu_c = 0): unsat, 288 s and 159 s
+#                     on a loaded machine (load 3-4), where the old 150 s timeout stopped both
+#   every other query 8 .. 28,475 boxes (lyap_reach_n2 28,475; lyap_follower1_n2 27,425)
+# pair_max_boxes (pair queries, off by default) was not measured: null = max_boxes.
+budgets:
+  default:
+    max_boxes: 60000
+    barrier_max_boxes: 400000
+    pair_max_boxes: null
+    query_timeout_s: 600.0
+    barrier_timeout_s: 1800.0
+    budget_per_variant_s: 3600.0
+  quick:                    # CI smoke run: small budgets (most Lyapunov queries end 'unknown')
+    max_boxes: 2048
+    barrier_max_boxes: 2048
+    pair_max_boxes: null
+    query_timeout_s: 120.0
+    barrier_timeout_s: 300.0
+    budget_per_variant_s: 1200.0
