@@ -52,18 +52,116 @@ def _add(p: argparse.ArgumentParser) -> None:
     add_verify_options(p)
 
 
+# The in-process hard stop (SIGALRM, 0.5 s after the deadline) cannot interrupt one long C
+# call (a torch JIT pass over a 3000-layer graph ran 2.7 s past it on a loaded machine):
+# the work runs in a forked child, and this light parent kills it this long after the
+# deadline if it has not answered, then prints the `timeout` result itself.
+_KILL_AFTER_S = 1.0
+
+
 def _run(args) -> int:
     # Only light modules (stdlib; deadline, result and instance import no torch/numpy) run
     # before the deadline is armed: on a loaded machine `import torch` alone took 12 s,
-    # and VNN-COMP counts it against --timeout.  The hard stop (SIGALRM) is armed before
-    # the heavy imports, so an expiry there still prints a `timeout` result on time.
+    # and VNN-COMP counts it against --timeout.
+    import math
+    import os
     import time
 
-    from ..verify.deadline import Deadline, DeadlineExceeded, hard_stop, process_age_s
-    from ..verify.instance import timeout_result, verify_files, write_result_file
+    from ..verify.deadline import process_age_s
 
     t0 = time.monotonic() - process_age_s()  # the process's start, interpreter start-up included
-    dl = Deadline(t0 + float(args.timeout))  # phase "start-up" until the load begins
+    at = t0 + float(args.timeout)
+    if not hasattr(os, "fork") or not math.isfinite(at):
+        return _verify_here(args, t0, at, None)
+    r, w = os.pipe()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: the whole verification, as without a watcher
+        os.close(r)
+        rc = EXIT_ERROR
+        try:
+            rc = _verify_here(args, t0, at, w)
+        except SystemExit as e:
+            rc = e.code if isinstance(e.code, int) else EXIT_ERROR
+        except BaseException:  # noqa: BLE001 - what would have been the traceback, then exit
+            import traceback
+            traceback.print_exc()
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(rc)
+    os.close(w)
+    return _watch(args, pid, r, t0, at + _KILL_AFTER_S)
+
+
+def _watch(args, pid: int, r: int, t0: float, kill_at: float) -> int:
+    """Parent: follow the child's phase messages on pipe ``r`` until it exits (its exit
+    code is ours) or ``kill_at`` (time.monotonic()) passes without a result; then kill it
+    and print / write the `timeout` result naming the phase it was in."""
+    import os
+    import select
+    import signal
+    import time
+
+    from ..verify.deadline import DeadlineExceeded
+    from ..verify.instance import timeout_result, write_result_file
+
+    phase, answered, buf = "start-up", False, b""
+    while True:
+        left = kill_at - time.monotonic()
+        if answered:
+            left = max(left, 5.0)  # the result is being printed: let it finish
+        if left <= 0:
+            break
+        ready, _, _ = select.select([r], [], [], left)
+        if not ready:
+            continue
+        chunk = os.read(r, 4096)
+        if not chunk:  # the child closed the pipe: it has exited (or is exiting)
+            _, status = os.waitpid(pid, 0)
+            return os.waitstatus_to_exitcode(status)
+        buf += chunk
+        *lines, buf = buf.split(b"\n")
+        for line in lines:
+            if line.startswith(b"phase "):
+                phase = line[6:].decode(errors="replace")
+            elif line == b"result":
+                answered = True
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    res = timeout_result(DeadlineExceeded(f"{phase} (killed)"), time.monotonic() - t0)
+    if args.result_file:
+        write_result_file(res, args.result_file)
+    print(res.summary())
+    return 0
+
+
+def _verify_here(args, t0: float, at: float, report_fd) -> int:
+    """The verification in this process, under a deadline at ``at`` (time.monotonic())
+    whose hard stop is armed before the heavy imports; phase names and a 'result' line
+    go to ``report_fd`` (the watching parent) when given."""
+    import os
+    import time
+
+    from ..verify.deadline import Deadline, DeadlineExceeded, hard_stop
+    from ..verify.instance import timeout_result, verify_files, write_result_file
+
+    class _Reporting(Deadline):
+        @property
+        def phase(self):
+            return self._phase
+
+        @phase.setter
+        def phase(self, name):
+            self._phase = name
+            if report_fd is not None:
+                try:
+                    os.write(report_fd, f"phase {name}\n".encode())
+                except OSError:
+                    pass
+
+    dl = _Reporting(at)  # phase "start-up" until the load begins
     res, bar = None, None
     try:
         with hard_stop(dl, grace_s=0.5):
@@ -92,6 +190,8 @@ def _run(args) -> int:
             res = timeout_result(exc, time.monotonic() - t0)
             if args.result_file:
                 write_result_file(res, args.result_file)
+    if report_fd is not None:
+        os.write(report_fd, b"result\n")  # from here on the parent waits for the output
     if bar is not None:
         bar.close()
     print(res.summary())

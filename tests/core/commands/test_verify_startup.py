@@ -48,6 +48,36 @@ def test_timeout_during_a_slow_heavy_import_is_a_timeout_result(tmp_path):
     assert elapsed < T + 2.0, (elapsed, p.stdout, "load average", os.getloadavg())
 
 
+def test_a_long_c_call_is_killed_on_time(tmp_path):
+    """A step the in-process hard stop cannot interrupt (one C call that holds the main
+    thread: here hashlib's PBKDF2 for minutes, standing in for a torch JIT pass over a huge
+    graph): the light parent process kills the worker and prints the timeout itself."""
+    T = 2.0
+    pkg = tmp_path / "stand_in" / "torch"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("import hashlib\nhashlib.pbkdf2_hmac('sha256', b'x', b'y', 10 ** 9)\n")
+    onnx_path, spec_path = _instance()
+    out = tmp_path / "result.txt"
+    t = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "verify", str(onnx_path), str(spec_path),
+                        "--timeout", str(T), "--no-progress", "--result-file", str(out)],
+                       cwd=REPO, env=_env(pkg.parent), capture_output=True, text=True, timeout=50)
+    elapsed = time.monotonic() - t
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.startswith("timeout") and "timeout during start-up (killed)" in p.stdout, p.stdout
+    assert len(p.stdout.splitlines()) == 1, p.stdout   # one result line: the killed worker printed none
+    assert out.read_text() == "timeout\n"
+    assert elapsed < T + 2.0, (elapsed, p.stdout, "load average", os.getloadavg())
+
+
+def test_errors_of_the_worker_still_reach_the_user(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "verify", str(tmp_path / "none.onnx"),
+                        str(tmp_path / "none.vnnlib"), "--timeout", "60", "--no-progress"],
+                       cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, (p.stdout, p.stderr[-2000:])
+    assert p.stdout.startswith("error") and "no such ONNX file" in p.stderr, (p.stdout, p.stderr[-2000:])
+
+
 def test_help_imports_nothing_heavy():
     code = ("import sys\nfrom corwa_crown import cli\n"
             "for argv in (['--help'], ['verify', '--help'], ['batch', '--help']):\n"
