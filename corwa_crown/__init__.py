@@ -17,12 +17,25 @@ fraction of a second and can arm their deadline before the heavy imports):
                                          to long platoons (docs/theory.md 6.2)
 """
 import importlib as _importlib
+import sys as _sys
+import types as _types
 
-# The subpackage corwa_crown.verify (light: a docstring) is bound first and the name
-# dropped again, so that `corwa_crown.verify` resolves to the function verify() below
-# (as it always has) and later imports of corwa_crown.verify.* do not rebind it.
-from . import verify as _verify_package  # noqa: F401
-del verify  # noqa: F821  (bound by the import system as a side effect of the line above)
+# Two public functions share their name with a submodule (certify(), verify()).  The
+# import system binds every imported submodule as an attribute of its package, which
+# would replace the lazily loaded function by the module whenever some code imports
+# corwa_crown.certify or corwa_crown.verify.*; this package ignores that binding for
+# these names, so `corwa_crown.certify` is always the function (as it always was).
+_FUNCTIONS_NAMED_LIKE_SUBMODULES = frozenset({"certify", "verify"})
+
+
+class _Package(_types.ModuleType):
+    def __setattr__(self, name, value):
+        if name in _FUNCTIONS_NAMED_LIKE_SUBMODULES and isinstance(value, _types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Package
 
 from .systems.registry import make, register  # light: no torch until a system is built
 from . import scenarios  # registers the built-in scenarios and their systems (platoon, band, robots)
