@@ -24,8 +24,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="output folder (default: a fresh temporary folder)")
     ap.add_argument("--config", default=None, help="default: configs/train_platoon_learned.yaml")
-    ap.add_argument("--ablation-timeout", type=float, default=60.0,
-                    help="seconds per zeroed query (wall-clock safety cap)")
+    ap.add_argument("--ablation-timeout", type=float, default=600.0,
+                    help="wall-clock safety cap per zeroed query [s] (the verdicts come from the final box budget)")
     ap.add_argument("--ablation-only", default=None, help="comma-separated query names to verify zeroed")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args()

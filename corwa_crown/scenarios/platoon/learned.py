@@ -38,7 +38,7 @@ def default_config_path() -> Path:
 
 
 def run_learned(out: Union[str, Path], config_path: Optional[Union[str, Path]] = None,
-                ablation_timeout: float = 60.0, ablation_names: Optional[Iterable[str]] = None,
+                ablation_timeout: float = 600.0, ablation_names: Optional[Iterable[str]] = None,
                 log: Optional[Callable[[str], None]] = None, config=None) -> dict:
     """certify() the learned config into out/certificate, then verify the zeroed-weights
     copy (= round 0, the prior) from ONNX files into out/zeroed; writes and returns
@@ -57,8 +57,11 @@ def run_learned(out: Union[str, Path], config_path: Optional[Union[str, Path]] =
     t1 = time.monotonic()
     final = {q["name"]: q["verdict"] for q in cert.report["queries"]}
     log(f"final: {sum(v == 'unsat' for v in final.values())}/{len(final)} unsat")
+    # the final pass's box budget and search settings decide the zeroed verdicts (the same
+    # on a quiet or a busy machine); ablation_timeout is the wall-clock safety cap
     zeroed = verify_from_onnx(system, zero_learned_parts(cert.nets), cert.config.certificate, out / "zeroed",
-                              ablation_timeout, ablation_names, log=lambda s: log("zeroed " + s))
+                              ablation_timeout, ablation_names, log=lambda s: log("zeroed " + s),
+                              max_boxes=cfg.train.final_max_boxes, bab=cfg.train.bab)
     t2 = time.monotonic()
     refuted = confirmed_refutations(zeroed)
     report = {
@@ -69,6 +72,7 @@ def run_learned(out: Union[str, Path], config_path: Optional[Union[str, Path]] =
         "zeroed": zeroed, "zeroed_refuted_confirmed_by_onnxruntime": refuted,
         "learned_weights_decide": bool(cert.all_unsat and refuted),
         "learned": learned_magnitudes(system, cert.nets),
+        "zeroed_wall_clock_caps_hit": sorted(k for k, v in zeroed.items() if v.get("stopped_by") == "wall_cap"),
         "times": {"certify_s": t1 - t0, "zeroed_verify_s": t2 - t1, **cert.report.get("times", {})},
         "note": "zeroed = every learned network part's last layer set to 0 (the prior); with R, Lambda, "
                 "delta and b fixed by the config this is also the round-0 certificate",
