@@ -194,12 +194,16 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
     lyap = ("lyap_leader", "lyap_follower", "lyap_reach")
     vcfgs: Dict[tuple, VerifyConfig] = {}
 
+    def by_kind(q, default, barrier, pair):
+        """The barrier's or the pair queries' own setting where one is given, else the default."""
+        if barrier is not None and q.kind == "barrier":
+            return barrier
+        if pair is not None and q.kind in ("pair_barrier", "pair_far"):
+            return pair
+        return default
+
     def budget_for(q):
-        if barrier_max_boxes is not None and q.kind == "barrier":
-            return barrier_max_boxes
-        if pair_max_boxes is not None and q.kind in ("pair_barrier", "pair_far"):
-            return pair_max_boxes
-        return max_boxes
+        return by_kind(q, max_boxes, barrier_max_boxes, pair_max_boxes)
 
     def config_for(q):
         # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
@@ -211,11 +215,7 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
         return vcfgs[key]
 
     def timeout_for(q):
-        if barrier_timeout is not None and q.kind == "barrier":
-            return barrier_timeout
-        if pair_timeout is not None and q.kind in ("pair_barrier", "pair_far"):
-            return pair_timeout
-        return timeout
+        return by_kind(q, timeout, barrier_timeout, pair_timeout)
 
     return run(queries, timeout, cache=cache, deadline=deadline, timeout_for=timeout_for, config_for=config_for,
                executor=executor)
