@@ -255,6 +255,20 @@ def _cached(q, hit: Tuple[QueryResult, float]) -> QueryResult:
                                + f"reused: identical query {r0.name} verified earlier")
 
 
+def _reusable(hit: Tuple[QueryResult, float], timeout: float, config) -> bool:
+    """Whether a cached (record, timeout it ran under) answers a query that would now run
+    under ``timeout`` and ``config``: a verdict always; an unfinished search only if the new
+    run could not get further (a budget stop: the new box budget is at most the boxes it
+    already spent; any other stop: the new timeout is at most the old one)."""
+    r, t = hit
+    if r.verdict in ("unsat", "sat"):
+        return True
+    if r.stopped_by == "budget":
+        budget = getattr(getattr(config, "bab", None), "max_boxes", None)
+        return budget is not None and int(budget) <= int(r.boxes)
+    return t >= timeout
+
+
 def verify_queries(queries: Sequence, timeout: float, config=None, cache: Optional[Cache] = None,
                    deadline: Optional[float] = None, timeout_for: Optional[Callable[[Any], float]] = None,
                    config_for: Optional[Callable[[Any], Any]] = None, progress: bool = False, desc: str = "queries",
@@ -263,7 +277,7 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
 
     cache {fingerprint: (record, timeout it ran under)}: a query identical to one verified
     before gets that verdict (source 'cached', ``reused_from`` its name) if it was unsat or
-    sat, or a timeout / unknown under at least the timeout it would get now.  deadline
+    sat, or an unfinished search the new run could not take further (:func:`_reusable`).  deadline
     (time.monotonic()): past it the remaining queries are 'timeout' without a run.
     timeout_for / config_for: per-query timeout and VerifyConfig (default timeout, config).
     executor (corwa_crown.verify.executor, e.g. ``make_executor("ray", ...)``): the verifier
@@ -280,7 +294,7 @@ def verify_queries(queries: Sequence, timeout: float, config=None, cache: Option
         fp = query_fingerprint(q)
         tq = float(timeout_for(q)) if timeout_for is not None else float(timeout)
         hit = cache.get(fp)
-        if hit is not None and (hit[0].verdict in ("unsat", "sat") or hit[1] >= tq):
+        if hit is not None and _reusable(hit, tq, config_for(q) if config_for is not None else config):
             res = _cached(q, hit)
         elif deadline is not None and time.monotonic() >= deadline:
             res = skipped_result(q, fp)
@@ -307,7 +321,8 @@ def _verify_parallel(queries, timeout, config, cache, deadline, timeout_for, con
     owners: List[int] = []
     for k, (fp, tq) in enumerate(zip(fps, tqs)):
         hit = cache.get(fp)
-        if (hit is not None and (hit[0].verdict in ("unsat", "sat") or hit[1] >= tq)) or fp in first:
+        if (hit is not None and _reusable(hit, tq, config_for(queries[k]) if config_for is not None else config)) \
+                or fp in first:
             continue
         first[fp] = k
         owners.append(k)

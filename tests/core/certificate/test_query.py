@@ -75,3 +75,21 @@ def test_a_failed_job_is_an_error_record_never_a_verdict():
     assert [r.verdict for r in res] == ["error", "error", "error"]
     assert "worker died" in res[0].message and not cache
     assert isinstance(res[0], QueryResult)
+
+
+def test_cached_unfinished_search_is_reused_only_if_the_new_run_could_not_get_further():
+    from corwa_crown.certificate.query import _reusable
+    from corwa_crown.verify.api import VerifyConfig
+    from corwa_crown.verify.bab import BabConfig
+
+    def cfg(n):
+        return VerifyConfig(bab=BabConfig(max_boxes=n))
+
+    spent = QueryResult("q", "k", "unknown", 1.0, 0.9, 500, stopped_by="budget")
+    assert _reusable((spent, 60.0), 60.0, cfg(500)) and _reusable((spent, 60.0), 60.0, cfg(100))
+    assert not _reusable((spent, 60.0), 60.0, cfg(5000))   # a larger budget may finish it
+    assert not _reusable((spent, 60.0), 60.0, cfg(None))   # so may no budget at all
+    capped = QueryResult("q", "k", "timeout", 60.0, 0.9, 500, stopped_by="wall_cap")
+    assert _reusable((capped, 60.0), 30.0, cfg(None)) and not _reusable((capped, 60.0), 120.0, cfg(None))
+    proven = QueryResult("q", "k", "unsat", 1.0, 1.0, 500)
+    assert _reusable((proven, 1.0), 999.0, cfg(10 ** 6))
