@@ -151,6 +151,8 @@ class Verifier:
         with torch_threads(cfg.threads) as n_threads:
             settings["threads"] = n_threads
             res, stop = None, None
+            from .preload import preload_heavy_modules
+            preload_heavy_modules()  # an import cut by the hard stop below would break later calls
             try:
                 # The phases check the deadline between units of work; on a heavily loaded
                 # machine one bound call can take many seconds, so a SIGALRM 0.5 s after

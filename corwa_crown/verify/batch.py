@@ -117,7 +117,8 @@ def _worker_init(threads: int, options: Optional[dict] = None) -> None:
     global _VERIFIER
     from .api import Verifier, VerifyConfig
     from .bab import BabConfig
-    from . import lirpa_adapter  # noqa: F401  (imported here, never cut by an instance's hard stop)
+    from .preload import preload_heavy_modules
+    preload_heavy_modules()  # here, where no instance's hard stop can cut an import short
     _VERIFIER = Verifier(VerifyConfig(bab=BabConfig(**(options or {})), threads=threads))
 
 

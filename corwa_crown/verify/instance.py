@@ -58,6 +58,10 @@ def verify_files(onnx_path: str, vnnlib_path: str, timeout: float, verifier=None
     dl = deadline if deadline is not None else Deadline(t0 + float(timeout))
     stop, res = None, None
     try:
+        from .preload import preload_heavy_modules
+        # outside this call's hard stop (a cut import breaks the process's later instances);
+        # under ``corwa verify``'s own stop, armed earlier, a cut only ends that child process
+        preload_heavy_modules()
         with hard_stop(dl, grace_s=0.5) as stop:
             dl.check()  # "start-up": the process's own start may have used the timeout
             from ..spec.onnx_load import load_onnx  # noqa: F401  (import errors surface here)
