@@ -1,0 +1,221 @@
+"""A planar quadrotor in closed loop with a learned controller, and its Lyapunov condition.
+
+State s = (x, z, theta, vx, vz, omega): deviations from hover at the origin, in
+m, m, rad, m/s, m/s, rad/s.  Inputs u = (u1, u2): rotor thrusts minus the hover thrust
+m g / 2 each, in N.  One forward-Euler step of dt seconds (the plant step):
+
+    T        = m g + u1 + u2                        total thrust [N]
+    vx'      = vx + dt * (-T sin(theta) / m)
+    vz'      = vz + dt * ( T cos(theta) / m - g)
+    omega'   = omega + dt * arm (u1 - u2) / inertia
+    (x, z, theta)' = (x, z, theta) + dt * (vx, vz, omega)
+
+What is designed and what is learned:
+* designed: the plant constants, the LQR gain K of the linearised discrete plant (the
+  teacher), the Lyapunov function V(s) = |L s|^2 with L^T L = P, the discrete Riccati
+  matrix of that LQR problem (no learned residual), and the controller's output offset
+  (its value at the origin is subtracted so that hover is an equilibrium);
+* learned: the controller's weights, a 6-16-16-2 LeakyReLU network trained with Adam to
+  imitate the clipped LQR law clip(-K s, -U_MAX, U_MAX) on the state box.
+
+The condition module maps s (N, 6) to (N, 1): (1 - kappa) V(s) - V(s'), which must be
+> 0 wherever the certificate claims decrease (the VNN-LIB asserts the violation <= 0).
+It is written so that its TorchScript ONNX export contains Gather, Slice, Unsqueeze,
+Concat, ConstantOfShape, Shape (a batch-sized reshape), Sin, Cos, Div, LeakyRelu, Mul,
+MatMul/Gemm and ReduceSum.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Tuple
+
+import numpy as np
+import scipy.linalg
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class Plant:
+    """Constants of the planar quadrotor (SI units) and the Euler step dt [s]."""
+
+    mass: float = 0.5        # kg
+    g: float = 9.81          # m/s^2
+    arm: float = 0.15        # m, rotor to centre of mass
+    inertia: float = 0.005   # kg m^2, about the pitch axis
+    dt: float = 0.05         # s
+
+    def linear(self) -> Tuple[np.ndarray, np.ndarray]:
+        """(A (6, 6), B (6, 2)) of the Euler step linearised at hover."""
+        ac = np.zeros((6, 6))
+        ac[0, 3] = ac[1, 4] = ac[2, 5] = 1.0
+        ac[3, 2] = -self.g
+        bc = np.zeros((6, 2))
+        bc[4, :] = 1.0 / self.mass
+        bc[5, 0], bc[5, 1] = self.arm / self.inertia, -self.arm / self.inertia
+        return np.eye(6) + self.dt * ac, self.dt * bc
+
+
+# LQR weights of the teacher: Q on (x, z, theta, vx, vz, omega), R on (u1, u2).
+Q_DIAG = (10.0, 10.0, 1.0, 1.0, 1.0, 0.1)
+R_DIAG = (0.5, 0.5)
+U_MAX = 2.0  # N: the teacher's clip on each rotor's thrust deviation
+
+
+def lqr(plant: Plant) -> Tuple[np.ndarray, np.ndarray]:
+    """(K (2, 6), P (6, 6)): discrete LQR gain (u = -K s) and Riccati matrix."""
+    a, b = plant.linear()
+    q, r = np.diag(Q_DIAG), np.diag(R_DIAG)
+    p = scipy.linalg.solve_discrete_are(a, b, q, r)
+    k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+    return k, p
+
+
+class Controller(nn.Module):
+    """u = net(s) - net(0): (N, 6) -> (N, 2) thrust deviations [N]; 6-16-16-2 LeakyReLU."""
+
+    def __init__(self, hidden: int = 16, slope: float = 0.1):
+        super().__init__()
+        self.l1, self.l2, self.l3 = nn.Linear(6, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, 2)
+        self.slope = slope
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        act = nn.functional.leaky_relu
+        h = act(self.l1(s), self.slope)
+        h = act(self.l2(h), self.slope)
+        return self.l3(h)
+
+    @torch.no_grad()
+    def centre(self) -> None:
+        """Fold -net(0) into the last bias, so that u(0) = 0 (hover is an equilibrium)."""
+        self.l3.bias -= self(torch.zeros(1, 6, dtype=self.l3.bias.dtype))[0]
+
+
+def train_controller(plant: Plant, box: np.ndarray, seed: int = 0, steps: int = 3000,
+                     lr: float = 3e-3) -> Tuple[Controller, float]:
+    """Imitate clip(-K s, -U_MAX, U_MAX) for s uniform in [-box, box] (box: (6,) half
+    widths).  Returns the centred controller and its RMS imitation error [N] on fresh
+    samples."""
+    k, _ = lqr(plant)
+    kt = torch.as_tensor(k, dtype=torch.float32)
+    half = torch.as_tensor(box, dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    net = Controller()
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+
+    def batch(n):
+        s = (torch.rand(n, 6, generator=gen) * 2 - 1) * half
+        return s, torch.clamp(-s @ kt.T, -U_MAX, U_MAX)
+
+    for _ in range(steps):
+        s, u = batch(512)
+        # the centred output is what is deployed, so train that (u(0) = 0 throughout)
+        loss = ((net(s) - net(torch.zeros(1, 6)) - u) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.centre()
+    with torch.no_grad():
+        s, u = batch(20000)
+        rms = float(((net(s) - u) ** 2).mean().sqrt())
+    return net, rms
+
+
+class ClosedLoopCondition(nn.Module):
+    """(N, 6) states -> (N, 1): (1 - kappa) V(s) - V(step(s, controller(s))).
+
+    ``controller_gain`` scales the controller's output (1 for the deployed controller;
+    other values give the perturbed variants used as known-sat checks).
+
+    ``form`` says how the two values of V are combined; both give the same function:
+    * "plain": (1 - kappa) |y|^2 - |y'|^2, with y = L s and y' = L s' (one square per
+      coordinate of each; CROWN relaxes each square with an error of order width^2,
+      while the decrease it must resolve is of order dt |s|^2);
+    * "difference": (y - y') . (y + y') - kappa |y|^2, the same value by
+      a^2 - b^2 = (a - b)(a + b): the factor y - y' = -L (s' - s) is of order dt, so the
+      product's relaxation error is of order dt width^2, like the decrease itself;
+    * "reference": the step split around the designed linear closed loop A_cl = A - B K
+      (the teacher's, linearised at hover): with r = L A_cl s and e = y' - r (the Lyapunov
+      layer on the next state minus its linear prediction),
+          (1 - kappa) |y|^2 - |y'|^2 = |G s|^2 - 2 r . e - |e|^2,
+      G^T G = (1 - kappa) P - A_cl^T P A_cl (positive definite for kappa below the LQR
+      decrease rate).  The large quadratic part is one designed sum of squares and only
+      the small nonlinear remainder e (controller imitation error, trigonometry, thrust
+      products; of order dt) enters products, so relaxation errors shrink with e.
+    """
+
+    FORMS = ("plain", "difference", "reference")
+
+    def __init__(self, plant: Plant, controller: Controller, p: np.ndarray, kappa: float,
+                 controller_gain: float = 1.0, form: str = "difference"):
+        super().__init__()
+        if form not in self.FORMS:
+            raise ValueError(f"form must be one of {self.FORMS}, got {form!r}")
+        self.plant, self.controller, self.kappa = plant, controller, float(kappa)
+        self.gain, self.form = float(controller_gain), form
+        chol = np.linalg.cholesky(p).T  # upper: P = chol^T chol, so V(s) = |chol s|^2
+        self.v_layer = nn.Linear(6, 6, bias=False)
+        with torch.no_grad():
+            self.v_layer.weight.copy_(torch.as_tensor(chol, dtype=torch.float32))
+        self.mix = nn.Linear(2, 1, bias=False)  # (V(s), V(s')) -> (1 - kappa) V(s) - V(s')
+        with torch.no_grad():
+            self.mix.weight.copy_(torch.tensor([[1.0 - self.kappa, -1.0]]))
+        if form == "reference":
+            a, b = plant.linear()
+            k, _ = lqr(plant)
+            acl = a - b @ k
+            m = (1.0 - self.kappa) * p - acl.T @ p @ acl
+            m = (m + m.T) / 2
+            if np.linalg.eigvalsh(m)[0] <= 0:
+                raise ValueError(f"kappa {kappa} is not below the LQR decrease rate: "
+                                 "(1 - kappa) P - A_cl^T P A_cl is not positive definite")
+            self.ref_layer = nn.Linear(6, 6, bias=False)   # s -> L A_cl s
+            self.gram_layer = nn.Linear(6, 6, bias=False)  # s -> G s
+            with torch.no_grad():
+                self.ref_layer.weight.copy_(torch.as_tensor(chol @ acl, dtype=torch.float32))
+                self.gram_layer.weight.copy_(torch.as_tensor(np.linalg.cholesky(m).T,
+                                                             dtype=torch.float32))
+
+    def step(self, s: torch.Tensor) -> torch.Tensor:
+        """(N, 6) -> (N, 6): the closed-loop Euler step."""
+        pl = self.plant
+        u = self.controller(s) * self.gain if self.gain != 1.0 else self.controller(s)
+        pos, vel = s[:, 0:3], s[:, 3:6]                      # Slice
+        theta = s[:, 2]                                       # Gather (scalar index)
+        n = s.shape[0]                                        # Shape + Gather
+        # hover thrust as a batch-sized column: ConstantOfShape fed by the batch size
+        hover = torch.zeros(n, 1, dtype=s.dtype) + pl.mass * pl.g
+        thrust = hover + u[:, 0:1] + u[:, 1:2]
+        sin_t = torch.sin(theta).unsqueeze(1)                 # Unsqueeze
+        cos_t = torch.cos(theta).unsqueeze(1)
+        acc_x = -(thrust * sin_t) / pl.mass                   # Div by the mass
+        acc_z = (thrust * cos_t) / pl.mass - pl.g
+        acc_w = (u[:, 0:1] - u[:, 1:2]) * (pl.arm / pl.inertia)
+        acc = torch.cat([acc_x, acc_z, acc_w], dim=1)         # Concat
+        return torch.cat([pos + pl.dt * vel, vel + pl.dt * acc], dim=1)
+
+    def lyapunov_layer(self, s: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
+        """(N, 6), (N, 6) -> (N, 2, 6): (L s, L s'), one Lyapunov layer on both states."""
+        n = s.shape[0]
+        pair = torch.cat([s, s_next], dim=1).reshape(n, 2, 6)  # batch-sized reshape
+        return self.v_layer(pair)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        y = self.lyapunov_layer(s, self.step(s))
+        if self.form == "plain":
+            return self.mix((y * y).sum(dim=2))                # ReduceSum: (V(s), V(s'))
+        y0, y1 = y[:, 0], y[:, 1]                              # Gather
+        if self.form == "reference":
+            r = self.ref_layer(s)
+            e = y1 - r
+            g = self.gram_layer(s)
+            return ((g * g).sum(dim=1, keepdim=True) - 2.0 * (r * e).sum(dim=1, keepdim=True)
+                    - (e * e).sum(dim=1, keepdim=True))
+        dec = ((y0 - y1) * (y0 + y1)).sum(dim=1, keepdim=True)
+        return dec - self.kappa * (y0 * y0).sum(dim=1, keepdim=True)
+
+
+def v_value(p: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """V(s) = s^T P s for s (N, 6) -> (N,)."""
+    return np.einsum("ni,ij,nj->n", s, p, s)
