@@ -30,7 +30,7 @@ sys.path.insert(0, str(HERE))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from quadrotor import ClosedLoopCondition, Plant, lqr, train_controller  # noqa: E402
+from quadrotor import ClosedLoopCondition, Plant, gram_gap, lqr, train_controller  # noqa: E402
 
 # Half widths of the training box, (x, z, theta, vx, vz, omega) in m, m, rad, m/s, m/s, rad/s.
 TRAIN_BOX = (0.5, 0.5, 0.3, 0.5, 0.5, 1.0)
@@ -108,6 +108,10 @@ def main(argv=None) -> int:
     cond = ClosedLoopCondition(plant, net, p, KAPPA, form="reference")
     weak = ClosedLoopCondition(plant, net, p, KAPPA, controller_gain=SAT_GAIN, form="reference")
     ops = export(cond, out / "closed_loop.onnx")
+    plain = ClosedLoopCondition(plant, net, p, KAPPA, form="plain")
+    gap = gram_gap(cond, plain)
+    if gap > 0:
+        raise SystemExit(f"build: reference - plain has a positive eigenvalue {gap:.3g}")
     for form in ("plain", "difference"):
         export(ClosedLoopCondition(plant, net, p, KAPPA, form=form), out / f"closed_loop_{form}.onnx")
     export(weak, out / "closed_loop_sat.onnx")
@@ -137,7 +141,7 @@ def main(argv=None) -> int:
     meta = {"plant": asdict(plant), "K": k.tolist(), "P": p.tolist(), "kappa": KAPPA,
             "train_box": list(TRAIN_BOX), "roa_scale": ROA_SCALE, "small_scale": SMALL_SCALE,
             "inner": INNER, "sat_gain": SAT_GAIN, "seed": a.seed, "adam_steps": a.steps,
-            "imitation_rms_N": rms, "train_s": round(train_s, 2), "onnx_ops": ops,
+            "imitation_rms_N": rms, "reference_minus_plain_max_eig": gap, "train_s": round(train_s, 2), "onnx_ops": ops,
             "expected": {v: e for _, v, e in rows}}
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     (out / "README.md").write_text(readme(meta))

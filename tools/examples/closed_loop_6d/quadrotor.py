@@ -122,6 +122,9 @@ def train_controller(plant: Plant, box: np.ndarray, seed: int = 0, steps: int = 
     return net, rms
 
 
+GRAM_SLACK = 1e-5  # fraction of V given up in the reference form's designed quadratic
+
+
 class ClosedLoopCondition(nn.Module):
     """(N, 6) states -> (N, 1): (1 - kappa) V(s) - V(step(s, controller(s))).
 
@@ -147,6 +150,7 @@ class ClosedLoopCondition(nn.Module):
 
     FORMS = ("plain", "difference", "reference")
 
+
     def __init__(self, plant: Plant, controller: Controller, p: np.ndarray, kappa: float,
                  controller_gain: float = 1.0, form: str = "difference"):
         super().__init__()
@@ -165,7 +169,9 @@ class ClosedLoopCondition(nn.Module):
             a, b = plant.linear()
             k, _ = lqr(plant)
             acl = a - b @ k
-            m = (1.0 - self.kappa) * p - acl.T @ p @ acl
+            # GRAM_SLACK x P less than the identity needs: the float32 weights are rounded,
+            # and this keeps reference <= plain for the rounded weights too (gram_gap()).
+            m = (1.0 - self.kappa - GRAM_SLACK) * p - acl.T @ p @ acl
             m = (m + m.T) / 2
             if np.linalg.eigvalsh(m)[0] <= 0:
                 raise ValueError(f"kappa {kappa} is not below the LQR decrease rate: "
@@ -214,6 +220,23 @@ class ClosedLoopCondition(nn.Module):
                     - (e * e).sum(dim=1, keepdim=True))
         dec = ((y0 - y1) * (y0 + y1)).sum(dim=1, keepdim=True)
         return dec - self.kappa * (y0 * y0).sum(dim=1, keepdim=True)
+
+
+def gram_gap(ref: ClosedLoopCondition, plain: ClosedLoopCondition) -> float:
+    """Largest eigenvalue of D, where reference(s) - plain(s) = s^T D s exactly for the
+    stored (float32) weights of the two modules; computed in float64.
+
+    Both forms run the same controller and plant step, so with y = L s, y' = L s',
+    r = L_ref s: reference - plain = |G s|^2 + |r|^2 - (1 - kappa) |L s|^2.  D <= 0
+    (a result <= 0) means reference(s) > 0 implies plain(s) > 0 for every s."""
+    g = ref.gram_layer.weight.double()
+    r = ref.ref_layer.weight.double()
+    if not torch.equal(ref.v_layer.weight, plain.v_layer.weight):
+        raise ValueError("gram_gap: the two modules have different Lyapunov layers")
+    lw = plain.v_layer.weight.double()
+    mix = plain.mix.weight.double()[0, 0]
+    d = g.T @ g + r.T @ r - mix * (lw.T @ lw)
+    return float(torch.linalg.eigvalsh((d + d.T) / 2).max())
 
 
 def v_value(p: np.ndarray, s: np.ndarray) -> np.ndarray:

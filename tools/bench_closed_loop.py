@@ -1,0 +1,91 @@
+"""Measure the verifier on the 6-D closed-loop Lyapunov query (tools/examples/closed_loop_6d)
+and print JSON: per run the form of the condition, the search settings, verdict, boxes,
+seconds and the load average around it.
+
+    python tools/bench_closed_loop.py [--dir DIR] [--query roa] [--max-boxes 400000]
+        [--cap 300] [--run FORM:METHOD:BRANCHING:BATCH ...]
+
+DIR (default /tmp/closed_loop_6d) is built with build.py unless it already holds the
+example.  FORM is the ONNX file: reference (closed_loop.onnx), difference or plain
+(closed_loop_difference.onnx / closed_loop_plain.onnx): three graphs of the same
+function (quadrotor.py, ClosedLoopCondition).  Each run uses a fresh Verifier with one
+thread, the box budget --max-boxes (the verdict and boxes do not depend on machine load)
+and the wall-clock safety cap --cap; seconds do depend on load, so read them with
+``loadavg``.  The default runs: today's default (`corwa verify`: crown, smart, 512) on
+each form, then widest branching and other batch sizes on the reference form.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+BUILD = ROOT / "tools" / "examples" / "closed_loop_6d" / "build.py"
+
+FILES = {"reference": "closed_loop.onnx", "difference": "closed_loop_difference.onnx",
+         "plain": "closed_loop_plain.onnx"}
+DEFAULT_RUNS = ("plain:crown:smart:512", "difference:crown:smart:512", "reference:crown:smart:512",
+                "reference:crown:widest:512", "reference:crown:widest:128",
+                "reference:crown:widest:2048", "reference:crown+ibp:widest:512")
+
+
+def ensure_example(d: Path) -> None:
+    """Build the example into ``d`` unless its files are there."""
+    need = [*FILES.values(), "roa.vnnlib", "roa_small.vnnlib", "meta.json"]
+    if all((d / f).is_file() for f in need):
+        return
+    subprocess.run([sys.executable, str(BUILD), "--out", str(d)], check=True,
+                   stdout=subprocess.DEVNULL)
+
+
+def run_one(d: Path, query: str, run: str, max_boxes: int, cap: float) -> dict:
+    from corwa_crown.spec.vnnlib import read_vnnlib
+    from corwa_crown.verify.api import Verifier, VerifyConfig
+    from corwa_crown.verify.bab import BabConfig
+
+    form, method, branching, batch = run.split(":")
+    cfg = VerifyConfig(bab=BabConfig(method=method, branching=branching, batch_size=int(batch),
+                                     max_boxes=max_boxes), threads=1)
+    load0 = [round(x, 2) for x in os.getloadavg()]
+    t0 = time.monotonic()
+    r = Verifier(cfg).verify(d / FILES[form], read_vnnlib(d / f"{query}.vnnlib"), timeout=cap)
+    wall = time.monotonic() - t0
+    return {"run": run, "form": form, "method": method, "branching": branching,
+            "batch_size": int(batch), "verdict": r.verdict, "boxes": r.boxes,
+            "search_boxes": r.search_boxes, "certified_fraction": round(r.certified_fraction, 5),
+            "stopped_by": r.stopped_by, "seconds": round(r.time_s, 2), "wall_s": round(wall, 2),
+            "boxes_per_s": round(r.boxes / max(r.time_s, 1e-9)),
+            "loadavg_before": load0, "loadavg_after": [round(x, 2) for x in os.getloadavg()]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dir", default="/tmp/closed_loop_6d", help="example folder (built if missing)")
+    p.add_argument("--query", default="roa", help="VNN-LIB name in DIR without .vnnlib (default roa)")
+    p.add_argument("--max-boxes", type=int, default=400_000, help="box budget per run")
+    p.add_argument("--cap", type=float, default=300.0, help="wall-clock safety cap per run [s]")
+    p.add_argument("--run", action="append", default=None, metavar="FORM:METHOD:BRANCHING:BATCH",
+                   help=f"a run (repeatable; default: {', '.join(DEFAULT_RUNS)})")
+    a = p.parse_args(argv)
+    d = Path(a.dir)
+    ensure_example(d)
+    import torch
+
+    rows = []
+    for run in a.run or DEFAULT_RUNS:
+        rows.append(run_one(d, a.query, run, a.max_boxes, a.cap))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # progress while it runs
+    print(json.dumps({"dir": str(d), "query": a.query, "max_boxes": a.max_boxes, "cap_s": a.cap,
+                      "threads": 1, "torch": torch.__version__, "cpus": os.cpu_count(),
+                      "runs": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
