@@ -12,7 +12,8 @@ function (quadrotor.py, ClosedLoopCondition).  Each run uses a fresh Verifier wi
 thread, the box budget --max-boxes (the verdict and boxes do not depend on machine load)
 and the wall-clock safety cap --cap; seconds do depend on load, so read them with
 ``loadavg``.  The default runs: today's default (`corwa verify`: crown, smart, 512) on
-each form, then widest branching and other batch sizes on the reference form.
+each form, then widest and mixed branching with batches of 512 and 8192 boxes on the
+reference form (mixed:8192 is the fastest measured; see the example's README).
 """
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ BUILD = ROOT / "tools" / "examples" / "closed_loop_6d" / "build.py"
 FILES = {"reference": "closed_loop.onnx", "difference": "closed_loop_difference.onnx",
          "plain": "closed_loop_plain.onnx"}
 DEFAULT_RUNS = ("plain:crown:smart:512", "difference:crown:smart:512", "reference:crown:smart:512",
-                "reference:crown:widest:512", "reference:crown:widest:128",
-                "reference:crown:widest:2048", "reference:crown+ibp:widest:512")
+                "reference:crown:widest:512", "reference:crown:widest:8192",
+                "reference:crown:mixed:8192")
 
 
 def ensure_example(d: Path) -> None:
@@ -53,13 +54,15 @@ def run_one(d: Path, query: str, run: str, max_boxes: int, cap: float) -> dict:
     cfg = VerifyConfig(bab=BabConfig(method=method, branching=branching, batch_size=int(batch),
                                      max_boxes=max_boxes), threads=1)
     load0 = [round(x, 2) for x in os.getloadavg()]
+    cpu0 = time.process_time()
     t0 = time.monotonic()
     r = Verifier(cfg).verify(d / FILES[form], read_vnnlib(d / f"{query}.vnnlib"), timeout=cap)
     wall = time.monotonic() - t0
+    cpu = time.process_time() - cpu0  # this process's CPU seconds: near wall = not starved
     return {"run": run, "form": form, "method": method, "branching": branching,
             "batch_size": int(batch), "verdict": r.verdict, "boxes": r.boxes,
             "search_boxes": r.search_boxes, "certified_fraction": round(r.certified_fraction, 5),
-            "stopped_by": r.stopped_by, "seconds": round(r.time_s, 2), "wall_s": round(wall, 2),
+            "stopped_by": r.stopped_by, "seconds": round(r.time_s, 2), "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
             "boxes_per_s": round(r.boxes / max(r.time_s, 1e-9)),
             "loadavg_before": load0, "loadavg_after": [round(x, 2) for x in os.getloadavg()]}
 

@@ -95,6 +95,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (created)")
     ap.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     ap.add_argument("--steps", type=int, default=1500, help="Adam steps (default 1500)")
+    ap.add_argument("--kappa", type=float, default=KAPPA, help=f"required decrease per step (default {KAPPA})")
+    ap.add_argument("--inner", type=float, default=INNER,
+                    help=f"excluded box around hover, as a fraction of the verified box (default {INNER})")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -105,15 +108,15 @@ def main(argv=None) -> int:
     t0 = time.monotonic()
     net, rms = train_controller(plant, np.asarray(TRAIN_BOX), seed=a.seed, steps=a.steps)
     train_s = time.monotonic() - t0
-    cond = ClosedLoopCondition(plant, net, p, KAPPA, form="reference")
-    weak = ClosedLoopCondition(plant, net, p, KAPPA, controller_gain=SAT_GAIN, form="reference")
+    cond = ClosedLoopCondition(plant, net, p, a.kappa, form="reference")
+    weak = ClosedLoopCondition(plant, net, p, a.kappa, controller_gain=SAT_GAIN, form="reference")
     ops = export(cond, out / "closed_loop.onnx")
-    plain = ClosedLoopCondition(plant, net, p, KAPPA, form="plain")
+    plain = ClosedLoopCondition(plant, net, p, a.kappa, form="plain")
     gap = gram_gap(cond, plain)
     if gap > 0:
         raise SystemExit(f"build: reference - plain has a positive eigenvalue {gap:.3g}")
     for form in ("plain", "difference"):
-        export(ClosedLoopCondition(plant, net, p, KAPPA, form=form), out / f"closed_loop_{form}.onnx")
+        export(ClosedLoopCondition(plant, net, p, a.kappa, form=form), out / f"closed_loop_{form}.onnx")
     export(weak, out / "closed_loop_sat.onnx")
     torch.save({"controller": net.state_dict(), "P": torch.as_tensor(p), "K": torch.as_tensor(k)},
                out / "nets.pt")
@@ -121,26 +124,26 @@ def main(argv=None) -> int:
     train_box = np.asarray(TRAIN_BOX)
     roa, small = train_box * ROA_SCALE, train_box * SMALL_SCALE
     queries = {
-        "roa.vnnlib": ("closed_loop.onnx", shell_boxes(roa, roa * INNER), "unsat",
-                       f"decrease on {ROA_SCALE} x the training box minus {INNER} x it"),
-        "roa_small.vnnlib": ("closed_loop.onnx", shell_boxes(small, small * INNER), "unsat",
-                             f"decrease on {SMALL_SCALE} x the training box minus {INNER} x it"),
-        "beyond.vnnlib": ("closed_loop.onnx", shell_boxes(train_box, train_box * INNER), "sat",
+        "roa.vnnlib": ("closed_loop.onnx", shell_boxes(roa, roa * a.inner), "unsat",
+                       f"decrease on {ROA_SCALE} x the training box minus {a.inner} x it"),
+        "roa_small.vnnlib": ("closed_loop.onnx", shell_boxes(small, small * a.inner), "unsat",
+                             f"decrease on {SMALL_SCALE} x the training box minus {a.inner} x it"),
+        "beyond.vnnlib": ("closed_loop.onnx", shell_boxes(train_box, train_box * a.inner), "sat",
                           "decrease on the whole training box (the teacher saturates): fails"),
-        "weak.vnnlib": ("closed_loop_sat.onnx", shell_boxes(roa, roa * INNER), "sat",
+        "weak.vnnlib": ("closed_loop_sat.onnx", shell_boxes(roa, roa * a.inner), "sat",
                         f"controller output x {SAT_GAIN}: decrease fails on the roa box"),
     }
     rows = []
     for name, (onnx_name, boxes, expect, what) in queries.items():
         comment = (f"closed_loop_6d (planar quadrotor, tools/examples/closed_loop_6d): {what}.\n"
-                   f"Y_0 = (1 - {KAPPA}) V(s) - V(s'); this file asserts Y_0 <= 0 somewhere in "
+                   f"Y_0 = (1 - {a.kappa}) V(s) - V(s'); this file asserts Y_0 <= 0 somewhere in "
                    f"{len(boxes)} boxes.\nExpected: {expect}.")
         (out / name).write_text(vnnlib_text(boxes, comment))
         rows.append((onnx_name, name, expect))
     (out / "instances.csv").write_text("".join(f"{o},{v},120\n" for o, v, _ in rows))
-    meta = {"plant": asdict(plant), "K": k.tolist(), "P": p.tolist(), "kappa": KAPPA,
+    meta = {"plant": asdict(plant), "K": k.tolist(), "P": p.tolist(), "kappa": a.kappa,
             "train_box": list(TRAIN_BOX), "roa_scale": ROA_SCALE, "small_scale": SMALL_SCALE,
-            "inner": INNER, "sat_gain": SAT_GAIN, "seed": a.seed, "adam_steps": a.steps,
+            "inner": a.inner, "sat_gain": SAT_GAIN, "seed": a.seed, "adam_steps": a.steps,
             "imitation_rms_N": rms, "reference_minus_plain_max_eig": gap, "train_s": round(train_s, 2), "onnx_ops": ops,
             "expected": {v: e for _, v, e in rows}}
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
