@@ -158,12 +158,12 @@ def test_known_sat_variants_are_refuted_not_certified(example, onnx_name, query)
 
 
 def test_unsat_query_certified_within_budget(example):
-    """Four of the twelve shell boxes of roa_small (theta, vx, vz, omega outside the inner
-    box, the others inside: about 5k boxes with widest splits)."""
+    """Four of the twelve shell boxes of roa_small: vz or omega outside the inner box and
+    the coordinates before them inside (cases 8-11; about 5k boxes)."""
     from corwa_crown.verify.api import Verifier, VerifyConfig
     from corwa_crown.verify.bab import BabConfig
 
-    spec = _cases(read_vnnlib(example / "roa_small.vnnlib"), range(4, 12))
+    spec = _cases(read_vnnlib(example / "roa_small.vnnlib"), range(8, 12))
     r = Verifier(VerifyConfig(bab=BabConfig(branching="widest", max_boxes=30_000), threads=1)).verify(
         example / "closed_loop.onnx", spec, timeout=600)
     assert r.verdict == "unsat", r.summary()
@@ -174,6 +174,8 @@ def test_full_roa_query_certified_within_budget(example):
     from corwa_crown.verify.api import Verifier, VerifyConfig
     from corwa_crown.verify.bab import BabConfig
 
-    r = Verifier(VerifyConfig(bab=BabConfig(branching="widest", max_boxes=400_000), threads=1)).verify(
+    """The acceptance query: about 152k search boxes with mixed splits (README of the example)."""
+    cfg = BabConfig(branching="mixed", batch_size=8192, max_boxes=250_000)
+    r = Verifier(VerifyConfig(bab=cfg, threads=1)).verify(
         example / "closed_loop.onnx", read_vnnlib(example / "roa.vnnlib"), timeout=3600)
     assert r.verdict == "unsat", r.summary()

@@ -4,6 +4,8 @@
 
 Writes to DIR:
   closed_loop.onnx      condition module (N, 6) -> (N, 1): (1 - kappa) V(s) - V(s')
+  closed_loop_plain.onnx, closed_loop_difference.onnx
+                        the same function written as plain V(s), V(s') or as a difference
   closed_loop_sat.onnx  the same with the controller's output scaled (a known-sat variant)
   roa.vnnlib            the decrease query on the sub-box minus the inner box (unsat)
   roa_small.vnnlib      the same on a sub-box half as wide (the fast test)
@@ -30,7 +32,7 @@ sys.path.insert(0, str(HERE))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from quadrotor import ClosedLoopCondition, Plant, gram_gap, lqr, train_controller  # noqa: E402
+from quadrotor import GRAM_SLACK, ClosedLoopCondition, Plant, gram_gap, lqr, train_controller  # noqa: E402
 
 # Half widths of the training box, (x, z, theta, vx, vz, omega) in m, m, rad, m/s, m/s, rad/s.
 TRAIN_BOX = (0.5, 0.5, 0.3, 0.5, 0.5, 1.0)
@@ -181,6 +183,19 @@ of a quadratic V cannot be proven at the equilibrium itself), written as 12 disj
 """ + "".join(f"| {v} | {'closed_loop_sat.onnx' if v == 'weak.vnnlib' else 'closed_loop.onnx'} | {e} |\n"
               for v, e in meta["expected"].items()) + f"""
 ONNX operators: {', '.join(meta['onnx_ops'])}.
+
+Three graphs of the same condition (quadrotor.py, ClosedLoopCondition):
+`closed_loop_plain.onnx` squares L s and L s' separately; `closed_loop_difference.onnx`
+writes (L s - L s') . (L s + L s'); `closed_loop.onnx` (the "reference" form) splits the
+step around the teacher's linear closed loop A_cl, so that only the small nonlinear
+remainder e = L s' - L A_cl s enters products:
+|G s|^2 - 2 (L A_cl s) . e - |e|^2 with G^T G = (1 - kappa - {GRAM_SLACK}) P - A_cl^T P A_cl.
+For the stored float32 weights, reference(s) - plain(s) = s^T D s with D negative definite
+(largest eigenvalue {meta['reference_minus_plain_max_eig']:.3g}, checked by build.py), so a
+proof for closed_loop.onnx is one for the plain condition too.  CROWN needs far fewer boxes
+on it (tools/bench_closed_loop.py):
+
+    corwa verify closed_loop.onnx roa.vnnlib --branching mixed --batch-size 8192
 """
 
 

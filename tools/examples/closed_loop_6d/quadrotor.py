@@ -131,7 +131,8 @@ class ClosedLoopCondition(nn.Module):
     ``controller_gain`` scales the controller's output (1 for the deployed controller;
     other values give the perturbed variants used as known-sat checks).
 
-    ``form`` says how the two values of V are combined; both give the same function:
+    ``form`` says how the two values of V are combined; all three give the same function
+    (the reference form up to GRAM_SLACK x V(s), on the safe side, see gram_gap):
     * "plain": (1 - kappa) |y|^2 - |y'|^2, with y = L s and y' = L s' (one square per
       coordinate of each; CROWN relaxes each square with an error of order width^2,
       while the decrease it must resolve is of order dt |s|^2);
@@ -142,17 +143,16 @@ class ClosedLoopCondition(nn.Module):
       (the teacher's, linearised at hover): with r = L A_cl s and e = y' - r (the Lyapunov
       layer on the next state minus its linear prediction),
           (1 - kappa) |y|^2 - |y'|^2 = |G s|^2 - 2 r . e - |e|^2,
-      G^T G = (1 - kappa) P - A_cl^T P A_cl (positive definite for kappa below the LQR
-      decrease rate).  The large quadratic part is one designed sum of squares and only
+      G^T G = (1 - kappa - GRAM_SLACK) P - A_cl^T P A_cl (positive definite for kappa below
+      the LQR decrease rate, 5.8 % per step here).  The large quadratic part is one designed sum of squares and only
       the small nonlinear remainder e (controller imitation error, trigonometry, thrust
       products; of order dt) enters products, so relaxation errors shrink with e.
     """
 
     FORMS = ("plain", "difference", "reference")
 
-
     def __init__(self, plant: Plant, controller: Controller, p: np.ndarray, kappa: float,
-                 controller_gain: float = 1.0, form: str = "difference"):
+                 controller_gain: float = 1.0, form: str = "reference"):
         super().__init__()
         if form not in self.FORMS:
             raise ValueError(f"form must be one of {self.FORMS}, got {form!r}")
@@ -229,12 +229,12 @@ def gram_gap(ref: ClosedLoopCondition, plain: ClosedLoopCondition) -> float:
     Both forms run the same controller and plant step, so with y = L s, y' = L s',
     r = L_ref s: reference - plain = |G s|^2 + |r|^2 - (1 - kappa) |L s|^2.  D <= 0
     (a result <= 0) means reference(s) > 0 implies plain(s) > 0 for every s."""
-    g = ref.gram_layer.weight.double()
-    r = ref.ref_layer.weight.double()
+    g = ref.gram_layer.weight.detach().double()
+    r = ref.ref_layer.weight.detach().double()
     if not torch.equal(ref.v_layer.weight, plain.v_layer.weight):
         raise ValueError("gram_gap: the two modules have different Lyapunov layers")
-    lw = plain.v_layer.weight.double()
-    mix = plain.mix.weight.double()[0, 0]
+    lw = plain.v_layer.weight.detach().double()
+    mix = plain.mix.weight.detach().double()[0, 0]
     d = g.T @ g + r.T @ r - mix * (lw.T @ lw)
     return float(torch.linalg.eigvalsh((d + d.T) / 2).max())
 
