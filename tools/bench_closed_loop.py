@@ -14,6 +14,21 @@ and the wall-clock safety cap --cap; seconds do depend on load, so read them wit
 ``loadavg``.  The default runs: today's default (`corwa verify`: crown, smart, 512) on
 each form, then widest and mixed branching with batches of 512 and 8192 boxes on the
 reference form (mixed:8192 is the fastest measured; see the example's README).
+
+Measured (query roa, seed 0, one thread, 2-core machine shared with other jobs, load
+average 4.4-7; search boxes are load-independent, seconds are not; cpu_s is the CPU time
+of this process):
+
+| form:method:branching:batch | verdict | search boxes | all boxes | wall s | CPU s |
+|---|---|---|---|---|---|
+| plain:crown:smart:512 (today's default) | unknown, 21.7 % certified | 400,000 (budget) | 466,161 | 120.7 | 62.0 |
+| difference:crown:smart:512 | unknown, 39.7 % certified | 400,000 (budget) | 522,617 | 83.9 | 69.3 |
+| reference:crown:smart:512 | unsat | 216,874 | 325,316 | 48.8 | 44.3 |
+| reference:crown:widest:512 | unsat | 183,582 | 275,379 | 49.6 | 39.8 |
+| reference:crown:widest:8192 | unsat | 183,582 | 275,379 | 24.1 | 22.5 |
+| reference:crown:mixed:8192 | unsat | 152,264 | 228,401 | 28.9 | 22.1 |
+
+("all boxes" adds the float64 re-bounds of certified boxes.)
 """
 from __future__ import annotations
 

@@ -159,7 +159,8 @@ def test_known_sat_variants_are_refuted_not_certified(example, onnx_name, query)
 
 def test_unsat_query_certified_within_budget(example):
     """Four of the twelve shell boxes of roa_small: vz or omega outside the inner box and
-    the coordinates before them inside (cases 8-11; about 5k boxes)."""
+    the coordinates before them inside (cases 8-11).  Measured: 1,434 search boxes; the
+    plain form of the same condition certifies 3.9 % of them within this budget."""
     from corwa_crown.verify.api import Verifier, VerifyConfig
     from corwa_crown.verify.bab import BabConfig
 
