@@ -80,11 +80,17 @@ def export(module: torch.nn.Module, path: Path) -> List[str]:
     """TorchScript export with a symbolic batch; returns the graph's operator types."""
     import onnx
 
+    import warnings
+
     module = module.eval()
-    torch.onnx.export(module, (torch.zeros(2, 6),), str(path), input_names=["state"],
-                      output_names=["condition"], dynamic_axes={"state": {0: "batch"},
-                                                                "condition": {0: "batch"}},
-                      opset_version=17, dynamo=False)
+    with warnings.catch_warnings():
+        # the TorchScript exporter's deprecation notices: this graph needs its op set
+        # (the dynamo exporter writes other operators), so the notice is expected
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(module, (torch.zeros(2, 6),), str(path), input_names=["state"],
+                          output_names=["condition"], dynamic_axes={"state": {0: "batch"},
+                                                                    "condition": {0: "batch"}},
+                          opset_version=17, dynamo=False)
     ops = sorted({n.op_type for n in onnx.load(str(path)).graph.node})
     missing = [o for o in REQUIRED_OPS if o not in ops]
     if missing:
