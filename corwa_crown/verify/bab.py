@@ -54,6 +54,22 @@ class BabConfig:
     treat ``stopped_by == "wall_cap"`` as a failed run to report, not as a verdict.
     The falsification before the search (``VerifyConfig.probe_samples``,
     ``attack_restarts``, ``attack_steps``) is count-based already.
+
+    **Selective alpha-CROWN** (``alpha_depth`` not None; off by default).  Every box is
+    bounded with ``method`` first.  A box at split depth >= ``alpha_depth`` (the case
+    box has depth 0, each split adds 1) that this bound leaves open, and whose
+    objective bound is >= ``-alpha_gap`` (when set), is bounded again with alpha-CROWN
+    (``alpha_iters`` Adam steps); its row bounds become the elementwise max of both
+    (each is sound).  Such a box costs ``1 + alpha_iters`` boxes of the budget (and of
+    ``boxes``): one step costs about 1-2.5 CROWN passes of wall time on this machine,
+    so the count is a lower estimate of the real work.  When the budget left cannot
+    pay for all candidates of a batch, the ones with the highest bound get alpha
+    (deterministic), the rest stay as bounded.  A float32 box certified only thanks
+    to alpha-CROWN is re-checked in float64 with CROWN and, where that fails, with
+    alpha-CROWN (``alpha_iters`` steps; plain CROWN would almost always fail it); that
+    re-check is not counted against the budget, like every float64 re-check, but it
+    is counted in ``boxes``.  The float64-only search applies the same rule.
+    With ``alpha_depth=None`` the search is exactly the plain one.
     """
 
     batch_size: int = 512          # boxes bounded per CROWN call (small batches are faster per box)
@@ -79,10 +95,19 @@ class BabConfig:
                                    # states of size 10 is lost in float32 rounding)
     seed: int = 0
     max_boxes: Optional[int] = None  # work budget per query, in bounded boxes (see above)
+    alpha_depth: Optional[int] = None  # alpha-CROWN on open boxes this deep (None: never; see above)
+    alpha_iters: int = 5               # Adam steps per alpha-CROWN bound (each box costs 1 + this)
+    alpha_gap: Optional[float] = None  # only boxes whose bound is >= -alpha_gap (None: any)
 
     def __post_init__(self) -> None:
         if self.max_boxes is not None and int(self.max_boxes) < 1:
             raise ValueError(f"max_boxes must be >= 1 (or None), got {self.max_boxes}")
+        if self.alpha_depth is not None and int(self.alpha_depth) < 0:
+            raise ValueError(f"alpha_depth must be >= 0 (or None), got {self.alpha_depth}")
+        if int(self.alpha_iters) < 1:
+            raise ValueError(f"alpha_iters must be >= 1, got {self.alpha_iters}")
+        if self.alpha_gap is not None and not float(self.alpha_gap) >= 0:
+            raise ValueError(f"alpha_gap must be >= 0 (or None), got {self.alpha_gap}")
 
 
 @dataclass
@@ -95,6 +120,8 @@ class CaseOutcome:
     message: str = ""
     search_boxes: int = 0                  # boxes counted against the budget
     stopped_by: Optional[str] = None       # see result.VerifyResult.stopped_by
+    alpha_boxes: int = 0                   # alpha-CROWN box bounds (search and float64 re-check)
+    alpha_certified: int = 0               # of those, boxes whose certificate needed alpha
 
 
 class CaseSearch:
@@ -124,6 +151,12 @@ class CaseSearch:
         # zero-width dimensions never need splitting: give them an infinite scale
         self.rel_scale = torch.where(self.case_w > 0, self.case_w, torch.full_like(self.case_w, torch.inf))
         self.boxes = 0
+        self.alpha_boxes = 0
+        self.alpha_certified = 0
+        # alpha-CROWN only tightens ReLU/Tanh/Sigmoid-like nodes; without them it would
+        # only spend budget on a second CROWN pass
+        self.alpha_on = (cfg.alpha_depth is not None and cfg.method != "ibp"
+                         and getattr(bounder32, "has_optimizable", True))
         self.certified = 0.0
         self.cex: List[Counterexample] = []
         self.min_lb: Optional[float] = None
@@ -178,13 +211,55 @@ class CaseSearch:
         return self._try_candidates(xb)
 
     # -- bounding ------------------------------------------------------------
-    def _bound(self, bounder, lo, hi, dtype, need_A):
+    def _bound(self, bounder, lo, hi, dtype, need_A, method=None):
         C = self.C32 if dtype == torch.float32 else self.C64
         d = self.d32 if dtype == torch.float32 else self.d64
-        method = self.cfg.method if dtype == torch.float32 else "crown"
-        res = bounder.bound(lo.to(dtype), hi.to(dtype), C=C, method=method, need_A=need_A)
+        if method is None:
+            method = self.cfg.method if dtype == torch.float32 else "crown"
+        extra = {"alpha_iters": self.cfg.alpha_iters} if method == "alpha-crown" else {}
+        res = bounder.bound(lo.to(dtype), hi.to(dtype), C=C, method=method, need_A=need_A, **extra)
         row_lb = res.lower - d
         return row_lb, self.rows.reduce(row_lb), res.A
+
+    def _alpha_pass(self, lo, hi, depth, bounds, bounder, dtype, margin, pay: bool):
+        """Re-bound with alpha-CROWN the open boxes that qualify (see BabConfig).
+
+        lo, hi: (N, n); depth: (N,) int64; bounds: (row_lb (N, m), val (N,), A or None).
+        pay: charge ``alpha_iters`` per box to the budget (search) or not (re-check).
+        Returns the new bounds and a (N,) bool mask of the boxes alpha-CROWN bounded.
+        """
+        cfg = self.cfg
+        row_lb, val, A = bounds
+        used = torch.zeros(val.shape[0], dtype=torch.bool)
+        if not self.alpha_on or val.shape[0] == 0:
+            return bounds, used
+        cand = (val <= margin) & (depth >= cfg.alpha_depth)
+        if cfg.alpha_gap is not None:
+            cand &= val >= -float(cfg.alpha_gap)
+        idx = cand.nonzero().flatten()
+        if pay:
+            room = self._budget_left()
+            if room < float(idx.numel() * cfg.alpha_iters):
+                # the budget pays for only some: those closest to certification
+                keep = int(max(0.0, room) // cfg.alpha_iters)
+                order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
+                idx = idx[order].sort().values
+        if idx.numel() == 0:
+            return bounds, used
+        r2, _, A2 = self._bound(bounder, lo[idx], hi[idx], dtype, self.need_A, method="alpha-crown")
+        k = int(idx.numel())
+        self.alpha_boxes += k
+        self.boxes += k * cfg.alpha_iters
+        if pay:
+            self.search_boxes += k * cfg.alpha_iters
+        row_lb = row_lb.clone()
+        # both are sound lower bounds of the same rows, so their max is one too
+        row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
+        if A is not None and A2 is not None:
+            A = A.clone()
+            A[idx] = A2.to(A.dtype)
+        used[idx] = True
+        return (row_lb, self.rows.reduce(row_lb), A), used
 
     def _rank_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
         """(N, n) preference for splitting each dimension of each box (higher first)."""
@@ -259,7 +334,8 @@ class CaseSearch:
         self.need_A = cfg.branching != "widest" and cfg.method != "ibp"
         main = Frontier(max_boxes=cfg.max_frontier)
         strict = Frontier(max_boxes=cfg.max_frontier)   # float64-only boxes
-        self._pending: List[tuple] = []                  # provisionally certified (float32)
+        # provisionally certified (float32): (lo, hi, vol, depth, certified only by alpha)
+        self._pending: List[tuple] = []
         sink = self._pending if cfg.confirm_float64 else None
         try:
             with self.deadline.in_phase("branch-and-bound"):
@@ -275,15 +351,16 @@ class CaseSearch:
     def _search(self, lo0, hi0, main: Frontier, strict: Frontier, sink) -> CaseOutcome:
         cfg = self.cfg
         vol0 = torch.ones(1, dtype=torch.float64)
+        d0 = torch.zeros(1, dtype=torch.int64)
         if self.budget is not None and self.budget < 1:
             return self._outcome(UNKNOWN, "box budget spent before this case", BUDGET)
         self.search_boxes += 1
         if cfg.search_float64:
             lo0 = torch.as_tensor(self.case.lower, dtype=torch.float64).unsqueeze(0)
             hi0 = torch.as_tensor(self.case.upper, dtype=torch.float64).unsqueeze(0)
-            if self._classify(lo0, hi0, vol0, self.b64, torch.float64, strict, None):
+            if self._classify(lo0, hi0, vol0, d0, self.b64, torch.float64, strict, None):
                 return self._outcome(SAT)
-        elif self._classify(lo0, hi0, vol0, self.b32, torch.float32, main, sink):
+        elif self._classify(lo0, hi0, vol0, d0, self.b32, torch.float32, main, sink):
             return self._outcome(SAT)
         while len(main) or len(strict) or self._pending:
             self.deadline.check()
@@ -318,30 +395,37 @@ class CaseSearch:
     def _budget_left(self) -> float:
         return float("inf") if self.budget is None else self.budget - self.search_boxes
 
-    def _classify(self, lo, hi, vol, bounder, dtype, frontier: Frontier, sink,
-                  bounds=None) -> bool:
-        """Bound boxes (unless ``bounds`` are given), book the certified ones, probe the
-        open ones for counterexamples and push them.  True on a confirmed SAT."""
+    def _classify(self, lo, hi, vol, depth, bounder, dtype, frontier: Frontier, sink,
+                  bounds=None, alpha_used=None) -> bool:
+        """Bound boxes (unless ``bounds`` are given; then ``alpha_used`` (N,) marks the
+        boxes whose bounds include alpha-CROWN), book the certified ones, probe the open
+        ones for counterexamples and push them.  depth: (N,) split depth of each box.
+        True on a confirmed SAT."""
+        margin = 0.0 if dtype == torch.float32 else self.cfg.float64_margin
         if bounds is None:
+            # only the case box comes here (its count was charged by the caller)
             bounds = self._bound(bounder, lo, hi, dtype, self.need_A)
             self.boxes += lo.shape[0]
+            bounds, alpha_used = self._alpha_pass(lo, hi, depth, bounds, bounder, dtype, margin, pay=True)
         row_lb, val, A = bounds
-        margin = 0.0 if dtype == torch.float32 else self.cfg.float64_margin
         cert = val > margin
+        if alpha_used is None:
+            alpha_used = torch.zeros_like(cert)
         if bool(cert.any()):
             if sink is None:
                 self.certified += float(vol[cert].sum())
+                self.alpha_certified += int((cert & alpha_used).sum())
             else:
-                sink.append((lo[cert], hi[cert], vol[cert]))
+                sink.append((lo[cert], hi[cert], vol[cert], depth[cert], alpha_used[cert]))
         op = ~cert
         if bool(op.any()):
-            lo, hi, vol, row_lb, val = lo[op], hi[op], vol[op], row_lb[op], val[op]
+            lo, hi, vol, row_lb, val, depth = lo[op], hi[op], vol[op], row_lb[op], val[op], depth[op]
             A = A[op] if A is not None else None
             vmin = float(val.min())
             self.min_lb = vmin if self.min_lb is None else min(self.min_lb, vmin)
             if self._try_candidates(self._minimiser_points(lo.float(), hi.float(), row_lb, A)):
                 return True
-            frontier.push(lo=lo, hi=hi, vol=vol, row_lb=row_lb, val=val, A=A)
+            frontier.push(lo=lo, hi=hi, vol=vol, row_lb=row_lb, val=val, A=A, depth=depth)
         self._report()
         return False
 
@@ -355,7 +439,7 @@ class CaseSearch:
         # checked that at least one split fits)
         room = min(cfg.batch_size, self._budget_left())
         box = frontier.pop(max(1, int(room // (2 * k))))
-        lo, hi, vol = box["lo"], box["hi"], box["vol"]
+        lo, hi, vol, depth = box["lo"], box["hi"], box["vol"], box["depth"]
         if self._batches % cfg.attack_every == 0:
             worst = torch.argsort(box["val"])[: cfg.attack_boxes]
             if self.attack(lo[worst].float(), hi[worst].float()):
@@ -375,6 +459,7 @@ class CaseSearch:
             d1 = self._candidate_dims(lo, hi, row_lb0, A0)[:, 0]
             lo, hi = split_boxes(lo, hi, d1)
             vol = torch.cat([0.5 * vol, 0.5 * vol])
+            depth = torch.cat([depth + 1, depth + 1])
             row_lb0 = torch.cat([row_lb0, row_lb0])
             A0 = torch.cat([A0, A0]) if A0 is not None else None
             levels += 1
@@ -397,7 +482,11 @@ class CaseSearch:
             clo, chi, row_lb, val = clo[sel], chi[sel], row_lb[sel], val[sel]
             A = A[sel] if A is not None else None
         cvol = torch.cat([0.5 * vol, 0.5 * vol])
-        return self._classify(clo, chi, cvol, bounder, dtype, frontier, sink, bounds=(row_lb, val, A))
+        cdepth = torch.cat([depth + 1, depth + 1])
+        margin = 0.0 if dtype == torch.float32 else cfg.float64_margin
+        bounds, used = self._alpha_pass(clo, chi, cdepth, (row_lb, val, A), bounder, dtype, margin, pay=True)
+        return self._classify(clo, chi, cvol, cdepth, bounder, dtype, frontier, sink,
+                              bounds=bounds, alpha_used=used)
 
     def _confirm64(self, strict: Frontier) -> bool:
         """Re-bound provisionally certified float32 boxes in float64; a box that fails is
@@ -405,8 +494,33 @@ class CaseSearch:
         lo = torch.cat([p[0] for p in self._pending]).double()
         hi = torch.cat([p[1] for p in self._pending]).double()
         vol = torch.cat([p[2] for p in self._pending])
+        depth = torch.cat([p[3] for p in self._pending])
+        by_alpha = torch.cat([p[4] for p in self._pending])
         self._pending.clear()
-        return self._classify(lo, hi, vol, self.b64, torch.float64, strict, None)
+        bounds = self._bound(self.b64, lo, hi, torch.float64, self.need_A)
+        self.boxes += lo.shape[0]
+        used = torch.zeros_like(by_alpha)
+        if bool(by_alpha.any()):
+            # float32 needed alpha-CROWN for these: plain CROWN in float64 would almost
+            # always fail them again, so re-check them the same way (not charged: at most
+            # one re-check per certified box, as for plain boxes)
+            row_lb, val, A = bounds
+            cand = by_alpha & ~(val > self.cfg.float64_margin)
+            idx = cand.nonzero().flatten()
+            if idx.numel():
+                r2, _, A2 = self._bound(self.b64, lo[idx], hi[idx], torch.float64, self.need_A,
+                                        method="alpha-crown")
+                self.alpha_boxes += int(idx.numel())
+                self.boxes += int(idx.numel()) * self.cfg.alpha_iters
+                row_lb = row_lb.clone()
+                row_lb[idx] = torch.maximum(row_lb[idx], r2)
+                if A is not None and A2 is not None:
+                    A = A.clone()
+                    A[idx] = A2.to(A.dtype)
+                used[idx] = True
+                bounds = (row_lb, self.rows.reduce(row_lb), A)
+        return self._classify(lo, hi, vol, depth, self.b64, torch.float64, strict, None,
+                              bounds=bounds, alpha_used=used)
 
     def _report(self) -> None:
         if self.progress is not None:
@@ -416,4 +530,5 @@ class CaseSearch:
         return CaseOutcome(verdict=verdict, boxes=self.boxes,
                            certified_volume=1.0 if verdict == UNSAT else min(self.certified, 1.0),
                            counterexamples=self.cex, min_lower_bound=self.min_lb, message=message,
-                           search_boxes=self.search_boxes, stopped_by=stopped_by)
+                           search_boxes=self.search_boxes, stopped_by=stopped_by,
+                           alpha_boxes=self.alpha_boxes, alpha_certified=self.alpha_certified)

@@ -562,23 +562,30 @@ class CrownBounder:
         return no_nan(lb), -no_nan(-ub)
 
     def bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
-              method: str = "crown", need_A: bool = False) -> BoundResult:
+              method: str = "crown", need_A: bool = False,
+              alpha_iters: Optional[int] = None) -> BoundResult:
         """Sound lower bounds of C @ f(x) over the boxes [lo, hi] (see BoundResult).
 
         lo, hi: (N, n_in), finite, lo <= hi; C: (N, m, n_out), (m, n_out) or None (identity,
         m = n_out).  method: "ibp", "crown", "crown+ibp" (elementwise max of both) or
-        "alpha-crown" (20 Adam steps; falls back to CROWN when the graph has nothing alpha can
-        optimise).  need_A: also return the CROWN plane A x + bias (not for "ibp").
+        "alpha-crown" (``alpha_iters`` Adam steps, default 20; falls back to CROWN when the
+        graph has nothing alpha can optimise).  Every alpha-CROWN iterate is a sound bound
+        (any slope in the relaxation's range gives one), and auto_LiRPA keeps each box's
+        best, so the result is never below the CROWN bound it starts from (up to rounding).
+        need_A: also return the CROWN plane A x + bias (not for "ibp"; for alpha-crown
+        it is the last iterate's plane, which need not match ``lower``).
         A NaN bound is returned as -inf (with A = 0, bias = -inf).  Raises ValueError for bad
         arguments and LirpaUnsupported (a NotImplementedError) where some box of the batch
         reaches an undefined point (a denominator interval containing 0, log/sqrt of a value
         that may be <= 0) or an operator we refuse to bound.
         """
+        if alpha_iters is not None and int(alpha_iters) < 1:
+            raise ValueError(f"CrownBounder.bound: alpha_iters must be >= 1, got {alpha_iters!r}")
         with default_dtype(self.dtype):
-            return self._bound(lo, hi, C, method, need_A)
+            return self._bound(lo, hi, C, method, need_A, alpha_iters)
 
     def _bound(self, lo: torch.Tensor, hi: torch.Tensor, C: Optional[torch.Tensor],
-               method: str, need_A: bool) -> BoundResult:
+               method: str, need_A: bool, alpha_iters: Optional[int] = None) -> BoundResult:
         if method not in METHODS:
             raise ValueError(f"CrownBounder.bound: method must be one of {METHODS}, got {method!r}")
         if need_A and method == "ibp":
@@ -619,7 +626,14 @@ class CrownBounder:
             with torch.no_grad():
                 ret = self.lirpa.compute_bounds(**kwargs)
         else:  # alpha-CROWN optimises with autograd
-            ret = self.lirpa.compute_bounds(**kwargs)
+            # the iteration count lives in the module's options: set it for this call only
+            opt = self.lirpa.bound_opts["optimize_bound_args"]
+            saved = opt["iteration"]
+            opt["iteration"] = saved if alpha_iters is None else int(alpha_iters)
+            try:
+                ret = self.lirpa.compute_bounds(**kwargs)
+            finally:
+                opt["iteration"] = saved
         lb = ret[0].detach()
         A = bias = None
         if need_A:
