@@ -246,7 +246,9 @@ class CaseSearch:
                 idx = idx[order].sort().values
         if idx.numel() == 0:
             return bounds, used
-        r2, _, A2 = self._bound(bounder, lo[idx], hi[idx], dtype, self.need_A, method="alpha-crown")
+        # need_A=False: alpha-CROWN's plane is its last iterate's and, measured on a
+        # ReLU net, steered the split choice badly (1.8x more splits than CROWN's plane)
+        r2, _, _ = self._bound(bounder, lo[idx], hi[idx], dtype, False, method="alpha-crown")
         k = int(idx.numel())
         self.alpha_boxes += k
         self.boxes += k * cfg.alpha_iters
@@ -255,9 +257,6 @@ class CaseSearch:
         row_lb = row_lb.clone()
         # both are sound lower bounds of the same rows, so their max is one too
         row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
-        if A is not None and A2 is not None:
-            A = A.clone()
-            A[idx] = A2.to(A.dtype)
         used[idx] = True
         return (row_lb, self.rows.reduce(row_lb), A), used
 
@@ -508,15 +507,12 @@ class CaseSearch:
             cand = by_alpha & ~(val > self.cfg.float64_margin)
             idx = cand.nonzero().flatten()
             if idx.numel():
-                r2, _, A2 = self._bound(self.b64, lo[idx], hi[idx], torch.float64, self.need_A,
-                                        method="alpha-crown")
+                r2, _, _ = self._bound(self.b64, lo[idx], hi[idx], torch.float64, False,
+                                       method="alpha-crown")
                 self.alpha_boxes += int(idx.numel())
                 self.boxes += int(idx.numel()) * self.cfg.alpha_iters
                 row_lb = row_lb.clone()
                 row_lb[idx] = torch.maximum(row_lb[idx], r2)
-                if A is not None and A2 is not None:
-                    A = A.clone()
-                    A[idx] = A2.to(A.dtype)
                 used[idx] = True
                 bounds = (row_lb, self.rows.reduce(row_lb), A)
         return self._classify(lo, hi, vol, depth, self.b64, torch.float64, strict, None,
