@@ -32,6 +32,9 @@ def config_from_args(args):
     return VerifyConfig(bab=BabConfig(batch_size=args.batch_size, branching=args.branching,
                                       method=args.method,
                                       max_boxes=getattr(args, "max_boxes", None),
+                                      alpha_depth=getattr(args, "alpha_depth", None),
+                                      alpha_iters=getattr(args, "alpha_iters", 5),
+                                      alpha_gap=getattr(args, "alpha_gap", None),
                                       search_float64=bool(getattr(args, "float64_search", False))),
                         threads=getattr(args, "threads", None))
 
@@ -50,6 +53,15 @@ def _add(p: argparse.ArgumentParser) -> None:
                         "core was busy; see README)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verify_options(p)
+    # only here, not in add_verify_options: `corwa batch` builds its BabConfig from a
+    # fixed list of options and would silently ignore these
+    p.add_argument("--alpha-depth", type=int, default=None, metavar="D",
+                   help="bound open boxes at split depth >= D again with alpha-CROWN (default: "
+                        "never); each such box costs 1 + --alpha-iters boxes of --max-boxes")
+    p.add_argument("--alpha-iters", type=int, default=5,
+                   help="alpha-CROWN optimisation steps per box (default 5)")
+    p.add_argument("--alpha-gap", type=float, default=None, metavar="G",
+                   help="with --alpha-depth: only boxes whose CROWN bound is >= -G (default: any)")
 
 
 # The in-process hard stop (SIGALRM, 0.5 s after the deadline) cannot interrupt one long C

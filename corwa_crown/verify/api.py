@@ -10,9 +10,9 @@ from __future__ import annotations
 import copy
 from collections import OrderedDict
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Optional, Union
+from typing import Callable, Optional, Union
 
 import numpy as np
 import torch
@@ -148,6 +148,9 @@ class Verifier:
                     "batch_size": cfg.bab.batch_size, "max_boxes": cfg.bab.max_boxes,
                     # False only on request: then unsat rests on float32 bounds alone
                     "unsat_confirmed_in_float64": cfg.bab.confirm_float64}
+        if cfg.bab.alpha_depth is not None:  # absent when off: records stay as before
+            settings.update(alpha_depth=cfg.bab.alpha_depth, alpha_iters=cfg.bab.alpha_iters,
+                            alpha_gap=cfg.bab.alpha_gap)
         with torch_threads(cfg.threads) as n_threads:
             settings["threads"] = n_threads
             res, stop = None, None

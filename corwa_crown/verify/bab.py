@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, List, Optional, Union
 
-import numpy as np
 import torch
 
 from ..spec.spec import Case
