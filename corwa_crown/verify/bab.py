@@ -24,6 +24,12 @@ from .objective import CaseRows
 from .result import (BUDGET, SAT, SEARCH_LIMIT, TIMEOUT, UNKNOWN, UNSAT, WALL_CAP,
                      Counterexample)
 
+def _alpha_unavailable(exc: BaseException) -> bool:
+    """lirpa_adapter.AlphaUnavailable, recognised by its marker so that this module does
+    not import auto_LiRPA (the verify command arms its deadline before that import)."""
+    return bool(getattr(exc, "alpha_unavailable", False))
+
+
 BRANCHING = ("smart", "widest", "mixed", "fsb")
 
 
@@ -253,7 +259,14 @@ class CaseSearch:
             return bounds, used
         # need_A=False: alpha-CROWN's plane is its last iterate's and, measured on a
         # ReLU net, steered the split choice badly (1.8x more splits than CROWN's plane)
-        r2, _, _ = self._bound(bounder, lo[idx], hi[idx], dtype, False, method="alpha-crown")
+        try:
+            r2, _, _ = self._bound(bounder, lo[idx], hi[idx], dtype, False, method="alpha-crown")
+        except Exception as exc:
+            if not _alpha_unavailable(exc):
+                raise
+            # the CROWN bounds stand; do not try again in this search
+            self.alpha_on = False
+            return bounds, used
         k = int(idx.numel())
         self.alpha_boxes += k
         self.boxes += k * cfg.alpha_iters
@@ -540,9 +553,17 @@ class CaseSearch:
             row_lb, val, A = bounds
             cand = by_alpha & ~(val > self.cfg.float64_margin)
             idx = cand.nonzero().flatten()
+            r2 = None
             if idx.numel():
-                r2, _, _ = self._bound(self.b64, lo[idx], hi[idx], torch.float64, False,
-                                       method="alpha-crown")
+                try:
+                    r2, _, _ = self._bound(self.b64, lo[idx], hi[idx], torch.float64, False,
+                                           method="alpha-crown")
+                except Exception as exc:
+                    if not _alpha_unavailable(exc):
+                        raise
+                    # these boxes stay uncertified and are searched in float64 (sound;
+                    # the float32 gain is lost)
+            if r2 is not None:
                 self.alpha_boxes += int(idx.numel())
                 self.boxes += int(idx.numel()) * self.cfg.alpha_iters
                 row_lb = row_lb.clone()

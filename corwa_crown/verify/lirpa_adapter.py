@@ -468,6 +468,11 @@ from auto_LiRPA.perturbations import PerturbationLpNorm  # noqa: E402
 METHODS = ("ibp", "crown", "crown+ibp", "alpha-crown")
 
 
+class AlphaUnavailable(RuntimeError):
+    """alpha-CROWN failed inside auto_LiRPA on this graph (no bound was computed)."""
+    alpha_unavailable = True  # what bab checks (it does not import this module)
+
+
 class CrownBounder:
     """CROWN / IBP lower bounds of a fixed model over batches of input boxes.
 
@@ -514,6 +519,7 @@ class CrownBounder:
         self._output_name = self.lirpa.output_name[0]
         # G/H: alpha-CROWN only has something to optimise with ReLU/Tanh/Sigmoid-like nodes.
         self.has_optimizable = ("H" in _skipped) or len(self.lirpa.optimizable_activations) > 0
+        self._alpha_mode = "refs"  # "refs" -> "no-refs" -> "broken", see _alpha_bounds
 
     # ---------------------------------------------------------------- helpers
     def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -552,6 +558,41 @@ class CrownBounder:
         refs = rules.node_intervals(self.lirpa)
         return no_nan(lb.detach()), refs
 
+    def _alpha_bounds(self, kwargs: Dict, alpha_iters: Optional[int]):
+        """compute_bounds with alpha-CROWN, working around 0.3's alpha bookkeeping.
+
+        On some graphs (the platoon condition modules) 0.3 asks, mid-optimisation, for
+        the alpha of a start node it never created (KeyError): with the IBP reference
+        bounds in float32, and on the float64 ONNX-loaded copy even without them.  Then
+        this retries without reference bounds, and where that fails too it raises
+        AlphaUnavailable (the caller keeps its CROWN bound).  A failure is remembered,
+        so later calls go straight to what worked; the order of calls fixes the result.
+        """
+        if self._alpha_mode == "broken":
+            raise AlphaUnavailable("alpha-CROWN failed on this graph before")
+        opt = self.lirpa.bound_opts["optimize_bound_args"]
+        saved = opt["iteration"]
+        opt["iteration"] = saved if alpha_iters is None else int(alpha_iters)
+        try:
+            while True:
+                kw = dict(kwargs)
+                if self._alpha_mode == "no-refs":
+                    kw.pop("reference_bounds", None)
+                try:
+                    return self.lirpa.compute_bounds(**kw)
+                except KeyError as exc:
+                    # leave no node in the 'opt'/'init' stage: later CROWN calls would
+                    # otherwise try to use the half-built alphas
+                    for node in self.lirpa.optimizable_activations:
+                        node.opt_end()
+                    if self._alpha_mode == "refs" and "reference_bounds" in kwargs:
+                        self._alpha_mode = "no-refs"
+                        continue
+                    self._alpha_mode = "broken"
+                    raise AlphaUnavailable(f"auto_LiRPA 0.3 alpha-CROWN failed ({exc!r})") from exc
+        finally:
+            opt["iteration"] = saved
+
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
@@ -574,6 +615,7 @@ class CrownBounder:
         best, so the result is never below the CROWN bound it starts from (up to rounding).
         need_A: also return the CROWN plane A x + bias (not for "ibp"; for alpha-crown
         it is the last iterate's plane, which need not match ``lower``).
+        Raises AlphaUnavailable where auto_LiRPA's alpha-CROWN breaks on the graph.
         A NaN bound is returned as -inf (with A = 0, bias = -inf).  Raises ValueError for bad
         arguments and LirpaUnsupported (a NotImplementedError) where some box of the batch
         reaches an undefined point (a denominator interval containing 0, log/sqrt of a value
@@ -626,14 +668,7 @@ class CrownBounder:
             with torch.no_grad():
                 ret = self.lirpa.compute_bounds(**kwargs)
         else:  # alpha-CROWN optimises with autograd
-            # the iteration count lives in the module's options: set it for this call only
-            opt = self.lirpa.bound_opts["optimize_bound_args"]
-            saved = opt["iteration"]
-            opt["iteration"] = saved if alpha_iters is None else int(alpha_iters)
-            try:
-                ret = self.lirpa.compute_bounds(**kwargs)
-            finally:
-                opt["iteration"] = saved
+            ret = self._alpha_bounds(kwargs, alpha_iters)
         lb = ret[0].detach()
         A = bias = None
         if need_A:

@@ -236,3 +236,32 @@ def test_fsb_on_deep_boxes_is_sound_and_within_budget():
     assert res.verdict != "unsat", res.summary()
     with pytest.raises(ValueError):
         BabConfig(fsb_depth=-2)
+
+
+def test_alpha_on_a_platoon_condition_network_falls_back_and_stays_sound():
+    """0.3's alpha-CROWN raises KeyError mid-optimisation on these graphs with IBP
+    reference bounds; the bounder retries without them.  The bounds must stay below
+    samples and CROWN must still work after the failed attempt."""
+    from pathlib import Path
+    from corwa_crown.spec.onnx_load import load_onnx
+    from corwa_crown.spec.vnnlib import read_vnnlib
+    root = Path(__file__).resolve().parents[3] / "vnnlib" / "corwa_platoon"
+    case = read_vnnlib(root / "vnnlib" / "relu_cert_lyapunov_3_b9.vnnlib").cases[0]
+    for dt in (torch.float32, torch.float64):
+        m = load_onnx(str(root / "onnx" / "relu_cert_lyapunov_3.onnx"), check=False, dtype=dt)
+        b = CrownBounder(m, m.n_in, dtype=dt)
+        lo0 = torch.as_tensor(case.lower, dtype=torch.float64)
+        hi0 = torch.as_tensor(case.upper, dtype=torch.float64)
+        g = torch.Generator().manual_seed(1)
+        c = lo0 + (hi0 - lo0) * torch.rand(4, lo0.shape[0], generator=g, dtype=torch.float64)
+        w = 0.1 * (hi0 - lo0)
+        lo, hi = torch.maximum(c - w, lo0), torch.minimum(c + w, hi0)
+        crown = b.bound(lo.to(dt), hi.to(dt), method="crown").lower.double()
+        alpha = b.bound(lo.to(dt), hi.to(dt), method="alpha-crown", alpha_iters=5).lower.double()
+        again = b.bound(lo.to(dt), hi.to(dt), method="crown").lower.double()
+        assert torch.equal(crown, again)
+        ref = load_onnx(str(root / "onnx" / "relu_cert_lyapunov_3.onnx"), check=False, dtype=torch.float64)
+        true_min = _sampled_min(ref, torch.eye(crown.shape[1], dtype=torch.float64), lo, hi, n=20_000)
+        tol = 1e-5 if dt == torch.float32 else 1e-9
+        assert bool((alpha <= true_min + tol).all())
+        assert bool((alpha >= crown - tol).all())
