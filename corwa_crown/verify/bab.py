@@ -103,18 +103,12 @@ class BabConfig:
     alpha_depth: Optional[int] = None  # alpha-CROWN on open boxes this deep (None: never; see above)
     alpha_iters: int = 5               # Adam steps per alpha-CROWN bound (each box costs 1 + this)
     alpha_gap: Optional[float] = None  # only boxes whose bound is >= -alpha_gap (None: any)
-    fsb_depth: Optional[int] = None    # "fsb" splits for boxes this deep, ``branching`` above
-                                       # (None: ``branching`` everywhere); boxes of a batch
-                                       # are popped as if all were fsb (2 * fsb_candidates
-                                       # children each, see the budget above)
 
     def __post_init__(self) -> None:
         if self.max_boxes is not None and int(self.max_boxes) < 1:
             raise ValueError(f"max_boxes must be >= 1 (or None), got {self.max_boxes}")
         if self.alpha_depth is not None and int(self.alpha_depth) < 0:
             raise ValueError(f"alpha_depth must be >= 0 (or None), got {self.alpha_depth}")
-        if self.fsb_depth is not None and int(self.fsb_depth) < 0:
-            raise ValueError(f"fsb_depth must be >= 0 (or None), got {self.fsb_depth}")
         if int(self.alpha_iters) < 1:
             raise ValueError(f"alpha_iters must be >= 1, got {self.alpha_iters}")
         if self.alpha_gap is not None and not float(self.alpha_gap) >= 0:
@@ -309,12 +303,11 @@ class CaseSearch:
             return rel
         return score
 
-    def _candidate_dims(self, lo, hi, row_lb, A, fsb: Optional[bool] = None) -> torch.Tensor:
-        """(N, k) dimensions whose split is tried; k = 1 except for fsb (None: fsb when
-        ``branching`` is "fsb")."""
+    def _candidate_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
+        """(N, k) dimensions whose split is tried; k = 1 except for fsb."""
         rank = self._rank_dims(lo, hi, row_lb, A)
         k = 1
-        if self.cfg.branching == "fsb" if fsb is None else fsb:
+        if self.cfg.branching == "fsb":
             k = min(self.cfg.fsb_candidates, int((self.case_w > 0).sum()) or 1, rank.shape[1])
         dims = torch.topk(rank, k, dim=1).indices
         if k > 1:
@@ -408,8 +401,7 @@ class CaseSearch:
 
     def _k(self) -> int:
         """Children bounded per split: 2 per candidate dimension."""
-        deep_fsb = self.cfg.fsb_depth is not None
-        return self.cfg.fsb_candidates if self.cfg.branching == "fsb" or deep_fsb else 1
+        return self.cfg.fsb_candidates if self.cfg.branching == "fsb" else 1
 
     def _budget_left(self) -> float:
         return float("inf") if self.budget is None else self.budget - self.search_boxes
@@ -482,53 +474,26 @@ class CaseSearch:
             row_lb0 = torch.cat([row_lb0, row_lb0])
             A0 = torch.cat([A0, A0]) if A0 is not None else None
             levels += 1
-        if cfg.fsb_depth is None or cfg.branching == "fsb":
-            groups = [torch.arange(lo.shape[0])]
-            fsb = [None]
-        else:
-            # strong branching only where CROWN has already failed a few times
-            deep = depth >= cfg.fsb_depth
-            groups = [(~deep).nonzero().flatten(), deep.nonzero().flatten()]
-            fsb = [False, True]
-        parts = []
-        for g, f in zip(groups, fsb):
-            if g.numel() == 0:
-                continue
-            dims = self._candidate_dims(lo[g], hi[g], row_lb0[g], A0[g] if A0 is not None else None, fsb=f)
-            kids_lo, kids_hi = [], []
-            for j in range(dims.shape[1]):
-                a, b = split_boxes(lo[g], hi[g], dims[:, j])
-                kids_lo.append(a); kids_hi.append(b)
-            parts.append((g, dims.shape[1], torch.cat(kids_lo), torch.cat(kids_hi)))  # (k*2N, n)
-        allo = torch.cat([p[2] for p in parts])
-        alhi = torch.cat([p[3] for p in parts])
-        row_lb_all, val_all, A_all = self._bound(bounder, allo, alhi, dtype, self.need_A)
-        self.boxes += allo.shape[0]
-        self.search_boxes += allo.shape[0]
-        out = {"lo": [], "hi": [], "row_lb": [], "val": [], "A": [], "vol": [], "depth": []}
-        start = 0
-        for g, k, clo, chi in parts:
-            N, m = g.numel(), clo.shape[0]
-            sl = slice(start, start + m)
-            start += m
-            row_lb, val = row_lb_all[sl], val_all[sl]
-            A = A_all[sl] if A_all is not None else None
-            if k > 1:
-                # keep, per parent, the split whose worse child has the highest bound
-                v = val.view(k, 2, N)
-                pick = v.min(dim=1).values.argmax(dim=0)                      # (N,)
-                sel = (pick.view(1, N) * 2 * N + torch.arange(N).view(1, N)
-                       + torch.tensor([0, N]).view(2, 1)).reshape(-1)         # left kids, then right
-                clo, chi, row_lb, val = clo[sel], chi[sel], row_lb[sel], val[sel]
-                A = A[sel] if A is not None else None
-            for key, t in (("lo", clo), ("hi", chi), ("row_lb", row_lb), ("val", val), ("A", A),
-                           ("vol", torch.cat([0.5 * vol[g], 0.5 * vol[g]])),
-                           ("depth", torch.cat([depth[g] + 1, depth[g] + 1]))):
-                out[key].append(t)
-        clo, chi = torch.cat(out["lo"]), torch.cat(out["hi"])
-        row_lb, val = torch.cat(out["row_lb"]), torch.cat(out["val"])
-        A = torch.cat(out["A"]) if A_all is not None else None
-        cvol, cdepth = torch.cat(out["vol"]), torch.cat(out["depth"])
+        dims = self._candidate_dims(lo, hi, row_lb0, A0)   # (N, k)
+        N, k = dims.shape
+        kids_lo, kids_hi = [], []
+        for j in range(k):
+            a, b = split_boxes(lo, hi, dims[:, j])
+            kids_lo.append(a); kids_hi.append(b)
+        clo, chi = torch.cat(kids_lo), torch.cat(kids_hi)            # (k*2N, n)
+        row_lb, val, A = self._bound(bounder, clo, chi, dtype, self.need_A)
+        self.boxes += clo.shape[0]
+        self.search_boxes += clo.shape[0]
+        if k > 1:
+            # keep, per parent, the split whose worse child has the highest bound
+            v = val.view(k, 2, N)
+            pick = v.min(dim=1).values.argmax(dim=0)                      # (N,)
+            sel = (pick.view(1, N) * 2 * N + torch.arange(N).view(1, N)
+                   + torch.tensor([0, N]).view(2, 1)).reshape(-1)         # left kids, then right
+            clo, chi, row_lb, val = clo[sel], chi[sel], row_lb[sel], val[sel]
+            A = A[sel] if A is not None else None
+        cvol = torch.cat([0.5 * vol, 0.5 * vol])
+        cdepth = torch.cat([depth + 1, depth + 1])
         margin = 0.0 if dtype == torch.float32 else cfg.float64_margin
         bounds, used = self._alpha_pass(clo, chi, cdepth, (row_lb, val, A), bounder, dtype, margin, pay=True)
         return self._classify(clo, chi, cvol, cdepth, bounder, dtype, frontier, sink,

@@ -215,29 +215,6 @@ def test_alpha_config_is_checked():
         BabConfig(alpha_gap=-0.1)
 
 
-def test_fsb_on_deep_boxes_is_sound_and_within_budget():
-    """fsb_depth: strong branching below a depth; same verdicts, budget kept, and the
-    Bump (violated near one point) is never certified."""
-    net, spec = _tight_relu_net()
-    # (plain fsb stalls on this net at 0.9999985 certified, so a budget bounds the run)
-    s, *_ = _case_search(net, spec, BabConfig(fsb_depth=2, max_boxes=1500))
-    out = s.run()
-    assert out.verdict == "unsat" or out.stopped_by == "budget", out.message
-    assert out.certified_volume > 0.999
-    for budget in (5, 60):
-        s, *_ = _case_search(net, spec, BabConfig(fsb_depth=1, max_boxes=budget))
-        out = s.run()
-        assert out.search_boxes <= budget
-    with torch.no_grad():
-        net[-1].bias -= 0.011
-    cfg = VerifyConfig(bab=BabConfig(fsb_depth=1, alpha_depth=3, max_boxes=4000),
-                       attack_restarts=1, attack_steps=1, probe_samples=64)
-    res = verify(net, spec, timeout=20, config=cfg)
-    assert res.verdict != "unsat", res.summary()
-    with pytest.raises(ValueError):
-        BabConfig(fsb_depth=-2)
-
-
 def test_alpha_on_a_platoon_condition_network_falls_back_and_stays_sound():
     """0.3's alpha-CROWN raises KeyError mid-optimisation on these graphs with IBP
     reference bounds; the bounder retries without them.  The bounds must stay below
