@@ -519,7 +519,6 @@ class CrownBounder:
         self._output_name = self.lirpa.output_name[0]
         # G/H: alpha-CROWN only has something to optimise with ReLU/Tanh/Sigmoid-like nodes.
         self.has_optimizable = ("H" in _skipped) or len(self.lirpa.optimizable_activations) > 0
-        self._alpha_mode = "refs"  # "refs" -> "no-refs" -> "broken", see _alpha_bounds
 
     # ---------------------------------------------------------------- helpers
     def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -561,35 +560,31 @@ class CrownBounder:
     def _alpha_bounds(self, kwargs: Dict, alpha_iters: Optional[int]):
         """compute_bounds with alpha-CROWN, working around 0.3's alpha bookkeeping.
 
-        On some graphs (the platoon condition modules) 0.3 asks, mid-optimisation, for
-        the alpha of a start node it never created (KeyError): with the IBP reference
-        bounds in float32, and on the float64 ONNX-loaded copy even without them.  Then
-        this retries without reference bounds, and where that fails too it raises
-        AlphaUnavailable (the caller keeps its CROWN bound).  A failure is remembered,
-        so later calls go straight to what worked; the order of calls fixes the result.
+        On some graphs (the platoon condition modules) 0.3 fails mid-optimisation: it
+        asks for the alpha of a start node it never created (KeyError; its set-up pass
+        runs without our IBP reference bounds, so the two passes disagree on which
+        neurons are unstable), or multiplies tensors of two batch sizes (RuntimeError).
+        Then this retries without reference bounds, and where that fails too it raises
+        AlphaUnavailable (the caller keeps its CROWN bound).  Nothing is remembered
+        between calls, so one call's result does not depend on earlier calls.
         """
-        if self._alpha_mode == "broken":
-            raise AlphaUnavailable("alpha-CROWN failed on this graph before")
         opt = self.lirpa.bound_opts["optimize_bound_args"]
         saved = opt["iteration"]
         opt["iteration"] = saved if alpha_iters is None else int(alpha_iters)
+        tries = [kwargs]
+        if "reference_bounds" in kwargs:
+            tries.append({k: v for k, v in kwargs.items() if k != "reference_bounds"})
         try:
-            while True:
-                kw = dict(kwargs)
-                if self._alpha_mode == "no-refs":
-                    kw.pop("reference_bounds", None)
+            for i, kw in enumerate(tries):
                 try:
                     return self.lirpa.compute_bounds(**kw)
-                except KeyError as exc:
+                except (KeyError, RuntimeError) as exc:  # (DeadlineExceeded is a BaseException)
                     # leave no node in the 'opt'/'init' stage: later CROWN calls would
                     # otherwise try to use the half-built alphas
                     for node in self.lirpa.optimizable_activations:
                         node.opt_end()
-                    if self._alpha_mode == "refs" and "reference_bounds" in kwargs:
-                        self._alpha_mode = "no-refs"
-                        continue
-                    self._alpha_mode = "broken"
-                    raise AlphaUnavailable(f"auto_LiRPA 0.3 alpha-CROWN failed ({exc!r})") from exc
+                    if i == len(tries) - 1:
+                        raise AlphaUnavailable(f"auto_LiRPA 0.3 alpha-CROWN failed ({exc!r})") from exc
         finally:
             opt["iteration"] = saved
 
