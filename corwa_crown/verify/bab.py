@@ -74,7 +74,11 @@ class BabConfig:
     alpha-CROWN (``alpha_iters`` steps; plain CROWN would almost always fail it); that
     re-check is not counted against the budget, like every float64 re-check, but it
     is counted in ``boxes``.  The float64-only search applies the same rule.
-    With ``alpha_depth=None`` the search is exactly the plain one.
+    With ``alpha_depth=None`` the search is exactly the plain one.  Off by default
+    because it did not pay where measured (tools/bench_bounds.py, alpha_depth=10,
+    alpha_gap=0.05, 2026-12-25): 3.5x the seconds on the 12 hardest corwa_platoon
+    instances (2x the budget), 2.8x on an ACAS Xu sample, and at equal seconds plain
+    CROWN certified more of the two open ACAS Xu prop_2 instances.
     """
 
     batch_size: int = 512          # boxes bounded per CROWN call (small batches are faster per box)
