@@ -468,6 +468,11 @@ from auto_LiRPA.perturbations import PerturbationLpNorm  # noqa: E402
 METHODS = ("ibp", "crown", "crown+ibp", "alpha-crown")
 
 
+class AlphaUnavailable(RuntimeError):
+    """alpha-CROWN failed inside auto_LiRPA on this graph (no bound was computed)."""
+    alpha_unavailable = True  # what bab checks (it does not import this module)
+
+
 class CrownBounder:
     """CROWN / IBP lower bounds of a fixed model over batches of input boxes.
 
@@ -552,6 +557,37 @@ class CrownBounder:
         refs = rules.node_intervals(self.lirpa)
         return no_nan(lb.detach()), refs
 
+    def _alpha_bounds(self, kwargs: Dict, alpha_iters: Optional[int]):
+        """compute_bounds with alpha-CROWN, working around 0.3's alpha bookkeeping.
+
+        On some graphs (the platoon condition modules) 0.3 fails mid-optimisation: it
+        asks for the alpha of a start node it never created (KeyError; its set-up pass
+        runs without our IBP reference bounds, so the two passes disagree on which
+        neurons are unstable), or multiplies tensors of two batch sizes (RuntimeError).
+        Then this retries without reference bounds, and where that fails too it raises
+        AlphaUnavailable (the caller keeps its CROWN bound).  Nothing is remembered
+        between calls, so one call's result does not depend on earlier calls.
+        """
+        opt = self.lirpa.bound_opts["optimize_bound_args"]
+        saved = opt["iteration"]
+        opt["iteration"] = saved if alpha_iters is None else int(alpha_iters)
+        tries = [kwargs]
+        if "reference_bounds" in kwargs:
+            tries.append({k: v for k, v in kwargs.items() if k != "reference_bounds"})
+        try:
+            for i, kw in enumerate(tries):
+                try:
+                    return self.lirpa.compute_bounds(**kw)
+                except (KeyError, RuntimeError) as exc:  # (DeadlineExceeded is a BaseException)
+                    # leave no node in the 'opt'/'init' stage: later CROWN calls would
+                    # otherwise try to use the half-built alphas
+                    for node in self.lirpa.optimizable_activations:
+                        node.opt_end()
+                    if i == len(tries) - 1:
+                        raise AlphaUnavailable(f"auto_LiRPA 0.3 alpha-CROWN failed ({exc!r})") from exc
+        finally:
+            opt["iteration"] = saved
+
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
@@ -562,23 +598,31 @@ class CrownBounder:
         return no_nan(lb), -no_nan(-ub)
 
     def bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
-              method: str = "crown", need_A: bool = False) -> BoundResult:
+              method: str = "crown", need_A: bool = False,
+              alpha_iters: Optional[int] = None) -> BoundResult:
         """Sound lower bounds of C @ f(x) over the boxes [lo, hi] (see BoundResult).
 
         lo, hi: (N, n_in), finite, lo <= hi; C: (N, m, n_out), (m, n_out) or None (identity,
         m = n_out).  method: "ibp", "crown", "crown+ibp" (elementwise max of both) or
-        "alpha-crown" (20 Adam steps; falls back to CROWN when the graph has nothing alpha can
-        optimise).  need_A: also return the CROWN plane A x + bias (not for "ibp").
+        "alpha-crown" (``alpha_iters`` Adam steps, default 20; falls back to CROWN when the
+        graph has nothing alpha can optimise).  Every alpha-CROWN iterate is a sound bound
+        (any slope in the relaxation's range gives one), and auto_LiRPA keeps each box's
+        best, so the result is never below the CROWN bound it starts from (up to rounding).
+        need_A: also return the CROWN plane A x + bias (not for "ibp"; for alpha-crown
+        it is the last iterate's plane, which need not match ``lower``).
+        Raises AlphaUnavailable where auto_LiRPA's alpha-CROWN breaks on the graph.
         A NaN bound is returned as -inf (with A = 0, bias = -inf).  Raises ValueError for bad
         arguments and LirpaUnsupported (a NotImplementedError) where some box of the batch
         reaches an undefined point (a denominator interval containing 0, log/sqrt of a value
         that may be <= 0) or an operator we refuse to bound.
         """
+        if alpha_iters is not None and int(alpha_iters) < 1:
+            raise ValueError(f"CrownBounder.bound: alpha_iters must be >= 1, got {alpha_iters!r}")
         with default_dtype(self.dtype):
-            return self._bound(lo, hi, C, method, need_A)
+            return self._bound(lo, hi, C, method, need_A, alpha_iters)
 
     def _bound(self, lo: torch.Tensor, hi: torch.Tensor, C: Optional[torch.Tensor],
-               method: str, need_A: bool) -> BoundResult:
+               method: str, need_A: bool, alpha_iters: Optional[int] = None) -> BoundResult:
         if method not in METHODS:
             raise ValueError(f"CrownBounder.bound: method must be one of {METHODS}, got {method!r}")
         if need_A and method == "ibp":
@@ -619,7 +663,7 @@ class CrownBounder:
             with torch.no_grad():
                 ret = self.lirpa.compute_bounds(**kwargs)
         else:  # alpha-CROWN optimises with autograd
-            ret = self.lirpa.compute_bounds(**kwargs)
+            ret = self._alpha_bounds(kwargs, alpha_iters)
         lb = ret[0].detach()
         A = bias = None
         if need_A:
