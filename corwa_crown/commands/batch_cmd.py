@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from . import register
-from .verify_cmd import EXIT_ERROR, add_verify_options
+from .verify_cmd import EXIT_ERROR, add_verify_options, bab_options
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -44,12 +44,11 @@ def _run(args) -> int:
         return EXIT_ERROR
     inst = Path(args.instances)
     root = Path(args.root) if args.root else inst.parent
-    opts = {"branching": args.branching, "method": args.method, "batch_size": args.batch_size,
-            "search_float64": args.float64_search, "max_boxes": args.max_boxes}
     try:
         summary = run_batch(inst, root, Path(args.results), workers=args.workers,
                             threads=args.threads, cex_dir=args.cex_dir,
-                            show_progress=not args.no_progress, options=opts,
+                            show_progress=not args.no_progress, options=bab_options(args),
+                            verify_options={"probe_samples": args.probe_samples},
                             backend=args.backend, address=args.address)
     except (InstancesError, ExecutorError) as exc:
         print(f"error: {exc}", file=sys.stderr)

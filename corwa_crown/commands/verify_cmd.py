@@ -9,6 +9,17 @@ from . import register
 EXIT_ERROR = 2
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an int >= 1 (a clear usage error, exit 2, for 0 or a negative)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
 def add_verify_options(p: argparse.ArgumentParser) -> None:
     """Search options shared by ``verify`` and ``batch``."""
     p.add_argument("--branching", choices=["smart", "widest", "mixed"], default="smart",
@@ -16,26 +27,45 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
                         "raises the worst bound (default); widest = widest dimension")
     p.add_argument("--method", choices=["crown", "ibp", "crown+ibp", "alpha-crown"], default="crown",
                    help="bound method for the float32 search (default crown)")
-    p.add_argument("--batch-size", type=int, default=512, help="boxes per bound call (default 512)")
-    p.add_argument("--max-boxes", type=int, default=None,
+    p.add_argument("--batch-size", type=positive_int, default=512, help="boxes per bound call (default 512)")
+    p.add_argument("--max-boxes", type=positive_int, default=None,
                    help="work budget per instance in bounded boxes (default: none); the search "
                         "ends 'unknown' once spent, the same on a quiet or a busy machine, while "
                         "--timeout stays a wall-clock cap")
     p.add_argument("--float64-search", action="store_true",
                    help="branch and bound in float64 from the start (for margins below float32 "
                         "resolution, e.g. the band-chain queries of corwa band-certify)")
+    p.add_argument("--probe-samples", type=positive_int, default=CLI_PROBE_SAMPLES, metavar="N",
+                   help=f"uniform samples per case box before the first PGD (default {CLI_PROBE_SAMPLES}; "
+                        "the Python API's VerifyConfig keeps 131072)")
+    p.add_argument("--alpha-depth", type=int, default=None, metavar="D",
+                   help="bound open boxes at split depth >= D again with alpha-CROWN (default: "
+                        "never; it did not pay on the measured benchmarks, see README); each "
+                        "such box costs 1 + --alpha-iters boxes of --max-boxes")
+    p.add_argument("--alpha-iters", type=positive_int, default=5,
+                   help="alpha-CROWN optimisation steps per box (default 5)")
+    p.add_argument("--alpha-gap", type=float, default=None, metavar="G",
+                   help="with --alpha-depth: only boxes whose CROWN bound is >= -G (default: any)")
+
+
+#: probe samples of the command line's falsification.  ACAS Xu (one thread, load 5-7):
+#: 16,384 found all 47 sat instances as 131,072 did (sat total 32.2 s vs 34.0 s) and
+#: took 40.9 s instead of 59.8 s on 30 unsat instances, where sampling is pure cost.
+CLI_PROBE_SAMPLES = 16384
+
+
+def bab_options(args) -> dict:
+    """The BabConfig fields set by :func:`add_verify_options` (shared by verify and batch)."""
+    return {"batch_size": args.batch_size, "branching": args.branching, "method": args.method,
+            "max_boxes": args.max_boxes, "search_float64": bool(args.float64_search),
+            "alpha_depth": args.alpha_depth, "alpha_iters": args.alpha_iters,
+            "alpha_gap": args.alpha_gap}
 
 
 def config_from_args(args):
     from ..verify.api import VerifyConfig
     from ..verify.bab import BabConfig
-    return VerifyConfig(bab=BabConfig(batch_size=args.batch_size, branching=args.branching,
-                                      method=args.method,
-                                      max_boxes=getattr(args, "max_boxes", None),
-                                      alpha_depth=getattr(args, "alpha_depth", None),
-                                      alpha_iters=getattr(args, "alpha_iters", 5),
-                                      alpha_gap=getattr(args, "alpha_gap", None),
-                                      search_float64=bool(getattr(args, "float64_search", False))),
+    return VerifyConfig(bab=BabConfig(**bab_options(args)), probe_samples=args.probe_samples,
                         threads=getattr(args, "threads", None))
 
 
@@ -53,15 +83,6 @@ def _add(p: argparse.ArgumentParser) -> None:
                         "core was busy; see README)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verify_options(p)
-    # only here, not in add_verify_options: `corwa batch` builds its BabConfig from a
-    # fixed list of options and would silently ignore these
-    p.add_argument("--alpha-depth", type=int, default=None, metavar="D",
-                   help="bound open boxes at split depth >= D again with alpha-CROWN (default: "
-                        "never); each such box costs 1 + --alpha-iters boxes of --max-boxes")
-    p.add_argument("--alpha-iters", type=int, default=5,
-                   help="alpha-CROWN optimisation steps per box (default 5)")
-    p.add_argument("--alpha-gap", type=float, default=None, metavar="G",
-                   help="with --alpha-depth: only boxes whose CROWN bound is >= -G (default: any)")
 
 
 # The in-process hard stop (SIGALRM, 0.5 s after the deadline) cannot interrupt one long C

@@ -108,8 +108,10 @@ def load_done(results: Path) -> Dict[Tuple[str, str], dict]:
     return done
 
 
-def _worker_init(threads: int, options: Optional[dict] = None) -> None:
-    """Per-process set-up: thread count and one Verifier that caches networks."""
+def _worker_init(threads: int, options: Optional[dict] = None,
+                 verify_options: Optional[dict] = None) -> None:
+    """Per-process set-up: thread count and one Verifier that caches networks
+    (options: BabConfig fields; verify_options: other VerifyConfig fields)."""
     import warnings
     import torch
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from auto_LiRPA
@@ -119,7 +121,8 @@ def _worker_init(threads: int, options: Optional[dict] = None) -> None:
     from .bab import BabConfig
     from .preload import preload_heavy_modules
     preload_heavy_modules()  # here, where no instance's hard stop can cut an import short
-    _VERIFIER = Verifier(VerifyConfig(bab=BabConfig(**(options or {})), threads=threads))
+    _VERIFIER = Verifier(VerifyConfig(bab=BabConfig(**(options or {})), threads=threads,
+                                      **(verify_options or {})))
 
 
 _VERIFIER = None
@@ -184,10 +187,12 @@ def _star(args):
 def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
               threads: Optional[int] = None, cex_dir: Optional[Path] = None,
               show_progress: bool = True, options: Optional[dict] = None,
+              verify_options: Optional[dict] = None,
               backend: str = "process", address: Optional[str] = None) -> dict:
     """Run every instance not yet in ``results``; returns the summary of the whole file.
 
-    options: BabConfig fields (branching, method, batch_size, ...) for every instance.
+    options: BabConfig fields (branching, method, batch_size, ...) for every instance;
+    verify_options: other VerifyConfig fields (probe_samples, ...).
     backend: "process" (local pool, ``workers`` processes) or "ray" (one task per
              instance on the cluster at ``address``; None starts a local Ray with
              ``workers`` CPUs); see verify/executor.py.  Only this process writes
@@ -212,7 +217,7 @@ def run_batch(instances_csv: Path, root: Path, results: Path, workers: int = 1,
     t0 = time.monotonic()
     cex_str = str(cex_dir) if cex_dir else None
     # Made before the results file is touched: a missing backend leaves nothing behind.
-    ex = make_executor(backend, workers, address, init=_worker_init, initargs=(threads, options),
+    ex = make_executor(backend, workers, address, init=_worker_init, initargs=(threads, options, verify_options),
                        threads=threads) if todo else None
     with open(results, "a", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)

@@ -57,14 +57,14 @@ def slow_instances(tmp_path_factory):
     return out
 
 
-def _verify_cli(onnx_path, spec_path, timeout, pythonpath_front=()):
+def _verify_cli(onnx_path, spec_path, timeout, pythonpath_front=(), extra=()):
     """Run ``corwa verify`` as a new process; (seconds from launch to exit, stdout).
     The clock starts before the process is spawned, as VNN-COMP's does: interpreter
     start-up and every import count.  pythonpath_front: folders searched first."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(f) for f in pythonpath_front] + [str(REPO)]))
     t = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "corwa_crown.cli", "verify", str(onnx_path),
-                        str(spec_path), "--timeout", str(timeout), "--no-progress"],
+                        str(spec_path), "--timeout", str(timeout), "--no-progress", *extra],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     return time.monotonic() - t, p
 
@@ -109,8 +109,11 @@ def test_timeout_10_within_12_s_with_both_cores_busy(slow_instances, phase, tmp_
     burners = _burners(2)
     try:
         time.sleep(0.5)
+        # the falsification instance is sized for the API's 131,072 probe samples (the
+        # command line's default is smaller)
+        extra = ("--probe-samples", "131072") if phase == "falsification" else ()
         elapsed, p = _verify_cli(*slow_instances["load" if phase == "start-up" else phase], timeout=10,
-                                 pythonpath_front=front)
+                                 pythonpath_front=front, extra=extra)
         # for the failure message: what interpreter start-up + `import torch` alone cost now
         t = time.monotonic()
         subprocess.run([sys.executable, "-c", "import torch"], check=True, timeout=120)
