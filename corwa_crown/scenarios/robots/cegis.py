@@ -26,7 +26,7 @@ import torch
 
 from .certificate import RobotCertConfig, RobotCertificate
 from .queries import RobotQuery, build_queries
-from .policy import robot_features
+from .policy import RegionGate, robot_features, twist_clamp
 from .system import RobotTeamSystem
 from .nominal import apf_velocity, visited_states
 from ...certificate.query import QueryResult
@@ -129,10 +129,22 @@ class RobotCegisResult:
         return d
 
 
+def role_scales(cc: RobotCertConfig, p: torch.Tensor, leader: bool) -> torch.Tensor:
+    """(N, 1) role scale at positions p (N, 2), the same as TwistCore.role_scale."""
+    c = cc
+    if not leader:
+        return torch.ones(p.shape[0], 1, dtype=p.dtype)
+    if not c.leader_gated or c.gate is None:
+        return torch.full((p.shape[0], 1), float(c.leader_scale), dtype=p.dtype)
+    with torch.no_grad():
+        g = RegionGate(c.gate, c.gate_ramp)(p)
+    return c.leader_scale + (1.0 - c.leader_scale) * g
+
+
 def imitation_data(system: RobotTeamSystem, cfg: RobotCegisConfig):
     """(features (N, 4 + 3K), target twists (N, 2), role scales (N, 1)) for all robots on
     APF-visited states; targets are clipped to what the role can command in free space
-    (s v_box per component)."""
+    (s v_box per component, s the role's scale at the sample's position)."""
     nom = dataclasses.replace(system.cfg.nominal, k_form=cfg.k_form, k_target=cfg.k_form, compensate_drift=False)
     teacher = RobotTeamSystem(dataclasses.replace(system.cfg, nominal=nom))
     xs = visited_states(system, None, n_runs=cfg.imitation_runs, stride=cfg.imitation_stride, seed=cfg.seed)
@@ -142,9 +154,12 @@ def imitation_data(system: RobotTeamSystem, cfg: RobotCegisConfig):
         y = torch.cat([xs[:, i], ws[i]], dim=1)
         feats.append(robot_features(system, i, y, cfg.cert, blind=cfg.blind))
         v = apf_velocity(teacher, i, xs[:, i], ws[i])[:, :2]
-        s = cfg.cert.leader_scale if i == 0 else 1.0
-        targets.append(torch.clamp(v, -s * cfg.cert.v_box, s * cfg.cert.v_box))
-        scales.append(torch.full((v.shape[0], 1), s))
+        # the role's scale at each sample (the leader's rises outside Q: TwistCore.role_scale)
+        s = role_scales(cfg.cert, xs[:, i, :2], i == 0).to(v.dtype)
+        lim = s * cfg.cert.v_box
+        # and to the speed envelope (the octagon), which the core's output always lies in
+        targets.append(twist_clamp(torch.maximum(torch.minimum(v, lim), -lim), cfg.cert.v_box, cfg.cert.v_sum))
+        scales.append(s)
     return torch.cat(feats).float(), torch.cat(targets).float(), torch.cat(scales).float()
 
 

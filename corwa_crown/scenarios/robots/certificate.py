@@ -31,14 +31,22 @@ from .system import RobotTeamSystem
 class RobotCertConfig:
     """Constants of the robot certificate (units m, s, rad).
 
-    v_box: |v_x|, |v_y| bound of the policy twist [m/s]; omega_max [rad/s];
-    k_heading [1/s]: omega = -omega_max tanh(k_heading wrap(theta) / omega_max);
-    leader_scale: the leader's twist is leader_scale * v (leaves followers authority);
+    v_box: |v_x|, |v_y| bound of the policy twist [m/s]; v_sum [m/s] (None: none): also
+    |v_x| + |v_y| <= v_sum (octagonal envelope, :func:`~corwa_crown.scenarios.robots.policy.twist_clamp`);
+    omega_max [rad/s]; k_heading [1/s]: omega = -omega_max tanh(k_heading wrap(theta) / omega_max);
+    the defaults keep (||v|| + L omega_max) / r = (0.773 + 0.02) / 0.02 = 39.6 < u_max = 40 rad/s,
+    so the wheel limits never act (the heading is free in the paper; a small omega_max leaves
+    the wheels' speed to translation);
+    leader_scale: the leader's learned term is scaled by it inside the gate region Q (leaves
+    followers authority there); leader_gated: outside Q the scale rises with the gate to 1
+    (:meth:`~corwa_crown.scenarios.robots.policy.TwistCore.role_scale`; False: leader_scale everywhere);
     e_clamp: E_c, policy input clamp of the formation error [m];
-    push_gain [1/s], push_band [m]: safety push G relu(band - |face distance|) near
-    each face / wall; wall [m]: width of the unsafe strips inside X; h_margin [m]:
-    the h prior is (L-inf distance to the unsafe set) - h_margin; safe_margin [m]:
-    S_0 distance; eps0: h > eps0 on S_0; a_h [1/s]: barrier decay; mu_c [1/s]:
+    push_gain [1/s], push_band [m]: safety push: radial from each obstacle disc, zero beyond
+    R + push_band, G (push_band - h_margin) on the circle R + h_margin; per axis G relu(band -
+    |wall distance|) from each wall; wall [m]: width of the unsafe strips inside X; h_margin [m]:
+    the h prior is min(wall distance - h_margin, (|p - c|^2 - (R + h_margin)^2) / (2 (R + h_margin))
+    per disc); safe_margin [m]:
+    S_0 distance (L-inf, from the discs' bounding squares); eps0: h > eps0 on S_0; a_h [1/s]: barrier decay; mu_c [1/s]:
     shared barrier coupling weight (0: non-cooperative); a_V [1/s], delta, b:
     Lyapunov decay, slack and domain level; lam_c: shared Lyapunov coupling
     weight (only enlarges the right-hand side, see :mod:`~corwa_crown.scenarios.robots.queries`);
@@ -68,10 +76,12 @@ class RobotCertConfig:
     the region where the followers' Lyapunov queries take the leader to be (the
     leader's speed there is at most leader_scale v_box + K gain)."""
 
-    v_box: float = 0.5
-    omega_max: float = 0.4
+    v_box: float = 0.72
+    v_sum: Optional[float] = 1.0
+    omega_max: float = 0.1
     k_heading: float = 1.0
-    leader_scale: float = 0.4
+    leader_scale: float = 0.3
+    leader_gated: bool = True
     e_clamp: float = 3.0
     push_gain: float = 10.0
     push_band: float = 0.6
@@ -101,8 +111,8 @@ class RobotCertConfig:
     agent_gain: float = 4.0
     agent_slope: float = 10.0
     k_prior: float = 5.0
-    gate: Optional[List[float]] = field(default_factory=lambda: [16.0, 23.0, -4.0, 4.0])
-    gate_ramp: float = 1.0
+    gate: Optional[List[float]] = field(default_factory=lambda: [17.0, 23.0, -4.0, 4.0])
+    gate_ramp: float = 0.5
     # inter-robot DL-VCBF (scenarios.robots.pair_barrier): h_ij = |p_j - p_i|^2 - pair_distance^2,
     # decay a_pair [1/s]; pair_region: where its queries take p: 'push_free' (every obstacle / wall
     # push 0), 'X', or boxes [[x_lo, x_hi, y_lo, y_hi], ...]
@@ -143,6 +153,10 @@ class RobotCertConfig:
             raise ValueError(f"gate must be [x_lo, x_hi, y_lo, y_hi] with lo < hi, got {self.gate}")
         if not self.pair_distance > 0 or self.a_pair < 0:
             raise ValueError("pair_distance must be > 0 and a_pair >= 0")
+        if self.v_sum is not None and not self.v_sum >= self.v_box:
+            raise ValueError(f"v_sum must be >= v_box, got {self.v_sum} < {self.v_box}")
+        if not self.push_band > self.h_margin:
+            raise ValueError("push_band must be > h_margin (the push must reach beyond the barrier's zero level)")
         if self.gate is not None and not self.gate_ramp > 0:
             raise ValueError("gate_ramp must be > 0")
 
@@ -155,45 +169,68 @@ class RobotCertConfig:
 # -- geometry -------------------------------------------------------------------------------
 @dataclass
 class RobotGeometry:
-    """Squares (centre (2,), half-width) covering the obstacle discs, the operating box
-    X (x, y) and the inner box X_in (X shrunk by ``wall``)."""
+    """The obstacle discs (centre x, y [m], radius [m]), the operating box X (x, y) and the
+    inner box X_in (X shrunk by ``wall``).  The barrier and the push use the discs
+    themselves (Euclidean); the *boxes* the queries are posed on are cut from the discs'
+    bounding squares (:attr:`squares`, the same tuples read as centre and half-width), which
+    cover the discs: a query whose module restricts itself to the disc (barrier_unsafe) is
+    exact, one posed outside the squares (barrier_safe, the push-free boxes) is conservative."""
 
-    squares: List[Tuple[float, float, float]]
+    discs: List[Tuple[float, float, float]]
     X: Box
     X_in: Box
+
+    @property
+    def squares(self) -> List[Tuple[float, float, float]]:
+        """Bounding squares (centre x, y, half-width) of the discs."""
+        return list(self.discs)
 
     @classmethod
     def from_system(cls, system: RobotTeamSystem, cfg: RobotCertConfig) -> "RobotGeometry":
         op = system.operating_box(0)
         X = Box(op.lo[:2], op.hi[:2])
         X_in = Box(X.lo + cfg.wall, X.hi - cfg.wall)
-        sq = [(float(c[0]), float(c[1]), float(r)) for c, r in zip(system.obstacle_centres, system.obstacle_radii)]
-        return cls(squares=sq, X=X, X_in=X_in)
+        d = [(float(c[0]), float(c[1]), float(r)) for c, r in zip(system.obstacle_centres, system.obstacle_radii)]
+        return cls(discs=d, X=X, X_in=X_in)
 
     def unsafe_boxes(self, grow: float = 0.0) -> List[Box]:
-        """Obstacle squares clipped to X, and the four wall strips X minus int X_in;
-        ``grow`` [m] >= 0 widens every square and strip by that much (inside X), so that
-        a point outside the grown set is at L-inf distance >= grow from the unsafe set."""
+        """Bounding squares of the discs grown by ``grow`` [m] >= 0, clipped to X, and the four
+        wall strips X minus int X_in grown inwards by ``grow``: boxes covering the unsafe set
+        grown by ``grow`` (a point outside the grown set is at distance >= grow from the unsafe
+        set).  The squares' corners are not unsafe: barrier_unsafe's module drops them."""
         if grow < 0:
             raise ValueError(f"grow must be >= 0, got {grow}")
         if not np.all(self.X_in.width > 2 * grow):
             raise ValueError(f"grow = {grow} m leaves nothing of X_in")
         out = []
-        for cx, cy, r in self.squares:
+        for cx, cy, r in self.discs:
             w = r + grow
             b = self.X.intersect(Box(np.array([cx - w, cy - w]), np.array([cx + w, cy + w])))
             if b is not None:
                 out.append(b)
         return out + self.X.minus_interior(Box(self.X_in.lo + grow, self.X_in.hi - grow))
 
-    def linf_to_unsafe(self, p: np.ndarray) -> np.ndarray:
-        """(N,) min over squares of (L-inf distance - half-width) and over walls of the
-        distance to X_in's boundary (negative outside X_in): the h prior plus h_margin."""
+    def wall_distance(self, p: np.ndarray) -> np.ndarray:
+        """(N,) distance to X_in's boundary (negative outside X_in)."""
         p = np.atleast_2d(p)
-        d = np.stack([p[:, 0] - self.X_in.lo[0], self.X_in.hi[0] - p[:, 0],
-                      p[:, 1] - self.X_in.lo[1], self.X_in.hi[1] - p[:, 1]], axis=1).min(axis=1)
-        for cx, cy, r in self.squares:
+        return np.stack([p[:, 0] - self.X_in.lo[0], self.X_in.hi[0] - p[:, 0],
+                         p[:, 1] - self.X_in.lo[1], self.X_in.hi[1] - p[:, 1]], axis=1).min(axis=1)
+
+    def linf_to_unsafe(self, p: np.ndarray) -> np.ndarray:
+        """(N,) min over the bounding squares of (L-inf distance - half-width) and the wall
+        distance: the distance that defines S_0 and the push-free boxes."""
+        p = np.atleast_2d(p)
+        d = self.wall_distance(p)
+        for cx, cy, r in self.discs:
             d = np.minimum(d, np.maximum(np.abs(p[:, 0] - cx), np.abs(p[:, 1] - cy)) - r)
+        return d
+
+    def distance_to_unsafe(self, p: np.ndarray) -> np.ndarray:
+        """(N,) min over the discs of the Euclidean distance to the rim and the wall distance."""
+        p = np.atleast_2d(p)
+        d = self.wall_distance(p)
+        for cx, cy, r in self.discs:
+            d = np.minimum(d, np.hypot(p[:, 0] - cx, p[:, 1] - cy) - r)
         return d
 
     def safe_boxes(self, margin: float) -> List[Box]:
@@ -226,15 +263,10 @@ class RobotGeometry:
         return out
 
     def push_regions(self, band: float) -> List[Box]:
-        """Where each square face's push is non-zero (for the overlap check)."""
-        out = []
-        for cx, cy, r in self.squares:
-            w = r + band
-            out += [Box(np.array([cx + r - band, cy - w]), np.array([cx + r + band, cy + w])),
-                    Box(np.array([cx - r - band, cy - w]), np.array([cx - r + band, cy + w])),
-                    Box(np.array([cx - w, cy + r - band]), np.array([cx + w, cy + r + band])),
-                    Box(np.array([cx - w, cy - r - band]), np.array([cx + w, cy - r + band]))]
-        return out
+        """Boxes outside which each disc's push is zero: the bounding squares of the discs grown
+        by ``band`` (the push is non-zero only inside the open disc of radius R + band)."""
+        return [Box(np.array([cx - r - band, cy - r - band]), np.array([cx + r + band, cy + r + band]))
+                for cx, cy, r in self.discs]
 
     def wall_push_regions(self, band: float) -> List[Box]:
         """Where each wall push of X_in is non-zero (strips of half-width band, unbounded along the wall)."""
@@ -253,16 +285,17 @@ class RobotGeometry:
         return True
 
     def check_pushes_separate(self, band: float) -> None:
-        """Raise unless the push regions of different squares are disjoint (so no two
-        obstacles' pushes can cancel)."""
-        regs = self.push_regions(band)
-        for a in range(len(self.squares)):
-            for b in range(a + 1, len(self.squares)):
-                for ra in regs[4 * a:4 * a + 4]:
-                    for rb in regs[4 * b:4 * b + 4]:
-                        lo, hi = np.maximum(ra.lo, rb.lo), np.minimum(ra.hi, rb.hi)
-                        if np.all(lo < hi):
-                            raise ValueError(f"push regions of obstacles {a} and {b} overlap; use a smaller push_band")
+        """Raise unless the push discs (radius R + band) of different obstacles are disjoint and
+        each lies inside X_in shrunk by band (so no two pushes, obstacle or wall, can cancel)."""
+        for a in range(len(self.discs)):
+            ax, ay, ar = self.discs[a]
+            if not (np.all(np.array([ax, ay]) - ar - band >= self.X_in.lo + band) and
+                    np.all(np.array([ax, ay]) + ar + band <= self.X_in.hi - band)):
+                raise ValueError(f"the push of obstacle {a} meets a wall push; use a smaller push_band")
+            for b in range(a + 1, len(self.discs)):
+                bx, by, br = self.discs[b]
+                if np.hypot(ax - bx, ay - by) < ar + br + 2 * band:
+                    raise ValueError(f"push regions of obstacles {a} and {b} overlap; use a smaller push_band")
 
 
 # -- coupling matrices ------------------------------------------------------------------------------

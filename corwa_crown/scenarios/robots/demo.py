@@ -112,7 +112,7 @@ def budgets_report(b: RobotBudgets, pair_barrier: bool, cegis: Dict[str, dict], 
                                   "pair": b.pair_timeout_s, "per_variant": b.budget_per_variant_s},
             "wall_clock_caps_hit": hit, "training_cut_by_time_budget": cut}
 
-METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
+METRICS = ("mean_speed", "mean_speed_episode", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
            "final_formation_error", "leader_final_distance")
 
 PROVEN = (
@@ -178,11 +178,12 @@ def _variants(encoders: Sequence[str], noncoop: bool) -> List[dict]:
 
 
 def markdown_table(rows: Dict[str, Dict[str, float]]) -> str:
-    head = "| controller | mean speed [m/s] | min obstacle dist [m] | min inter-agent dist [m] | formation err [m] | leader reached |"
-    lines = [head, "|---|---|---|---|---|---|"]
+    head = ("| controller | mean speed, 30 s episode [m/s] | mean speed, whole run [m/s] | min obstacle dist [m] | "
+            "min inter-agent dist [m] | formation err [m] | leader reached |")
+    lines = [head, "|---|---|---|---|---|---|---|"]
     for name, s in rows.items():
         f = lambda k: f"{s[k]:.3f} ± {s[k + '_std']:.3f}"  # noqa: E731
-        lines.append(f"| {name} | {f('mean_speed')} | {f('min_obstacle_distance')} | "
+        lines.append(f"| {name} | {f('mean_speed_episode')} | {f('mean_speed')} | {f('min_obstacle_distance')} | "
                      f"{f('min_inter_agent_distance')} | {f('formation_error')} | {s['leader_reached_frac']:.2f} |")
     return "\n".join(lines)
 

@@ -13,14 +13,16 @@ period):
    R(omega s) v and of the drift f(s).  Every f(s) lies in the box D_K (at most K
    neighbours, each pushing with norm < k), and a box is convex, so fbar lies in
    D_K too: no margin.  ||R(phi) - I|| = 2 |sin(phi / 2)| <= |phi| gives
-   ||vbar - v|| <= (1/T) int_0^T |omega| s ||v|| ds = T omega_max ||v|| / 2 =: eta.
+   ||vbar - v|| <= (1/T) int_0^T |omega| s ||v|| ds = T omega_max ||v|| / 2 =: eta
+   (with ||v|| <= v_bar, below).
    Widening every drift input of the queries by eta per axis therefore makes an
    all-unsat set a statement about the continuous plant at the sample instants,
    with no Lipschitz constant of V, h or their derivatives: every constant is a
    bound from the policy's clamps.  Between samples a robot moves at most
-   T (sqrt(2) v_box + K k) (``step_reach``); the barrier_unsafe query is posed
+   T (v_bar + K k) (``step_reach``; v_bar the largest ||v|| of the twist envelope,
+   sqrt(v_box^2 + (v_sum - v_box)^2) for the octagon); the barrier_unsafe query is posed
    on the unsafe set grown by that much, so h >= 0 at kT keeps the whole period
-   out of the obstacle squares and the walls.
+   out of the obstacle discs and the walls.
 2. **The paper's Theorem 3 margins** (:func:`theorem3_margins`): e^V =
    T (L_V L_x + L_Vdot) M_x / 2 + L_V eps_hat and e^h likewise, subtracted from the
    decrease conditions.  Their premise (Assumption 1 (iii)-(iv): Vdot and hdot
@@ -68,14 +70,16 @@ def sampled_data_bound(system, cfg) -> SampledDataBound:
     constants ``cfg`` (:class:`~corwa_crown.scenarios.robots.certificate.RobotCertConfig`)."""
     T = float(system.dt)
     K, k = int(system.n_slots), float(system.cfg.interaction_gain)
-    v = math.sqrt(2.0) * float(cfg.v_box)          # |v_x|, |v_y| <= v_box
+    from .policy import twist_norm_bound
+    v = twist_norm_bound(float(cfg.v_box), cfg.v_sum)   # max ||v|| over the policy's twist envelope
     f = K * k                                     # K terms, each of norm < k
     eta = 0.5 * T * float(cfg.omega_max) * v
     return SampledDataBound(
         eta=eta, step_reach=T * (v + f), twist_bound=v, drift_bound=f, omega_max=float(cfg.omega_max), dt=T,
         assumptions=[
             "wheel speeds computed at kT from the state at kT and held constant over [kT, (k+1)T)",
-            "the policy's twist clamps hold (|v_x|, |v_y| <= v_box, |omega| <= omega_max), so wheel "
+            "the policy's twist clamps hold (|v_x|, |v_y| <= v_box, |v_x| + |v_y| <= v_sum, |omega| <= "
+            "omega_max), so wheel "
             "saturation and the 1 m/s speed clip never act (checked in robots_queries / tests)",
             "the interaction term f_i acts continuously; each of its at most K terms has norm < k "
             "(per-count queries n_k additionally take the neighbour selection held over the period; "

@@ -90,6 +90,9 @@ class RobotMetrics:
     """Per-run metrics, each a (B,) array.
 
     mean_speed [m/s]: mean over robots and steps of ||p(k+1) - p(k)|| / dt;
+    mean_speed_episode [m/s]: the same over the first ``cfg.n_steps`` steps only (600 steps,
+    30 s: the paper's episode, over which its Table 3 speeds are taken; a longer rollout
+    mostly adds time parked at the goal, which mean_speed averages in);
     min_obstacle_distance [m]: min over robots, obstacles, times of centre distance
     minus radius (< 0: inside an obstacle); min_inter_agent_distance [m]: min centre
     distance between two robots; formation_error [m]: mean over time and followers
@@ -99,6 +102,7 @@ class RobotMetrics:
     tolerance (-1 if never)."""
 
     mean_speed: np.ndarray
+    mean_speed_episode: np.ndarray
     min_obstacle_distance: np.ndarray
     min_inter_agent_distance: np.ndarray
     formation_error: np.ndarray
@@ -110,7 +114,7 @@ class RobotMetrics:
     def summary(self) -> Dict[str, float]:
         """Means over runs (and the std where B > 1), plus the fraction of runs that reached."""
         out: Dict[str, float] = {}
-        for name in ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
+        for name in ("mean_speed", "mean_speed_episode", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
                      "final_formation_error", "leader_final_distance"):
             a = getattr(self, name)
             out[name] = float(np.mean(a))
@@ -142,7 +146,9 @@ def robot_metrics(system: RobotTeamSystem, r: RobotRollout, tolerance: Optional[
     # first step after which the leader never leaves the tolerance disc
     outside_after = np.flip(np.cumsum(np.flip(~inside, axis=1), axis=1), axis=1)  # count of later exits
     reach = np.where(inside[:, -1], np.argmax(outside_after == 0, axis=1), -1)
-    return RobotMetrics(mean_speed=speed.mean(axis=(1, 2)), min_obstacle_distance=min_obs,
+    ep = max(1, min(int(system.cfg.n_steps), speed.shape[1]))
+    return RobotMetrics(mean_speed=speed.mean(axis=(1, 2)), mean_speed_episode=speed[:, :ep].mean(axis=(1, 2)),
+                        min_obstacle_distance=min_obs,
                         min_inter_agent_distance=min_ag, formation_error=ferr.mean(axis=(1, 2)),
                         final_formation_error=ferr[:, -1].mean(axis=1), leader_final_distance=lead[:, -1],
                         leader_reached=inside[:, -1], reach_step=reach)

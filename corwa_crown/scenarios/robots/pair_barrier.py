@@ -37,7 +37,9 @@ potential edge is mutual (a one-way edge cannot be split: it is reported, and su
 is not covered).
 
 **Forms.**  Through the policy (default): inputs (p, e^, r_1..r_k, s), v the deployed twist with
-the learned encoder.  Agnostic (``agnostic=True``, p in the push-free boxes): inputs (r_1..r_k, t),
+the learned encoder (the gated leader, whose scale rises from leader_scale in Q to 1 outside it,
+takes s in [leader_scale, 1]).  Agnostic (``agnostic=True``, p in the push-free boxes): inputs
+(r_1..r_k, t[, s]),
 t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder
 (a proof does not depend on training).  ``pair_far``: the outer ring |r|_inf >= rho_far, where the
 condition holds for every twist.  ``pair_crowd`` (k >= 2): the other present slots are split into
@@ -76,7 +78,7 @@ import torch
 
 from .certificate import RobotCertificate
 from .margins import sampled_data_bound
-from .policy import _absd, _clamp, _max
+from .policy import _absd, _clamp, _max, twist_norm_bound
 from .queries import RobotQuery, _Query, _cat_boxes
 from ...systems.base import Box
 
@@ -114,23 +116,29 @@ class PairBarrierQuery(_Query):
 
 class PairAgnosticQuery(_Query):
     """Policy-agnostic form of :class:`PairBarrierQuery` for p in the push-free boxes:
-    z = (r_1..r_k, t) (N, 2k + 2) -> (N, 1), the same output with v = clamp(s clamp(t + agent_push(r)))
+    z = (r_1..r_k, t[, s]) (N, 2k + 2 [+ 1]) -> (N, 1), the same output with
+    v = twist_clamp(s clamp(t + agent_push(r))) (s the role scale: a constant, or with scale_input
+    the last input, for the gated leader whose scale lies in [leader_scale, 1] outside Q)
     and t a free input in [-v_box, v_box]^2 standing for v_box tanh(gate enc + (1 - gate) prior),
     which lies there whatever the encoder weights, p and e^ (push(p) = 0 on those boxes, so this
     is the policy's twist exactly).  A proof holds for every encoder."""
     policy_free = True
 
-    def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float, scale: float) -> None:
+    def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float, scale: float,
+                 scale_input: bool = False) -> None:
         super().__init__(cert, k)
         self.slot, self.drift, self.scale = int(slot), float(drift), float(scale)
+        # scale_input: the role scale is the last input (the gated leader's s in [leader_scale, 1])
+        self.scale_input = bool(scale_input)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         c, k = self.cfg, self.k
         rs = self.rs(z, 0)
         t = z[:, 2 * k:2 * k + 2]
+        scale = z[:, 2 * k + 2:2 * k + 3] if self.scale_input else self.scale
         ap = self.core.agent([] if self.blind else rs)
         a = t if ap is None else _clamp(t + ap, -c.v_box, c.v_box)
-        v = _clamp(self.scale * a, -c.v_box, c.v_box)
+        v = self.core.clamp(scale * a)
         r = rs[self.slot]
         rx, ry = r[:, 0:1], r[:, 1:2]
         h = rx * rx + ry * ry - float(c.pair_distance) ** 2
@@ -175,7 +183,7 @@ class PairQuery(RobotQuery):
         import hashlib
         m = self.module
         extra = repr((type(m).__name__, getattr(m, "slot", None), getattr(m, "drift", None),
-                      getattr(m, "scale", None), GUARD))
+                      getattr(m, "scale", None), getattr(m, "scale_input", None), GUARD))
         return hashlib.sha256(super().fingerprint_material() + extra.encode()).digest()
 
 
@@ -252,6 +260,10 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
     # one query per role: s is the leader's scale or the followers' 1 (a zero-width input, so the
     # product s a is exact in the bounds instead of a bilinear relaxation)
     roles = [("leader", c.leader_scale), ("follower", 1.0)] if c.leader_scale != 1.0 else [("all", 1.0)]
+    # the gated leader's scale rises from leader_scale (in Q) to 1 (TwistCore.role_scale); the pair
+    # boxes reach outside Q, so its query takes s in [leader_scale, 1] (an input; sound, looser)
+    s_lo = {role: sv for role, sv in roles}
+    s_hi = {role: (1.0 if role == "leader" and c.leader_gated and c.gate is not None else sv) for role, sv in roles}
     inner = [(b.lo, b.hi) for b in pair_ring(cert, True)]
     # the other present slots: anywhere in the sensing square outside the hole |r|_inf < d / sqrt(2)
     # (under the induction every pair has |r| >= d, so those states are unreachable)
@@ -290,19 +302,22 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
                         # has neighbour push exactly 0, and the agnostic form sees the other slots
                         # only through that push, so the query is slot l's alone (with D_k)
                         T = ([-c.v_box] * 2, [c.v_box] * 2)
-                        m = PairAgnosticQuery(cert, 1, 0, pair_drift(cert, k), sv)
+                        m = PairAgnosticQuery(cert, 1, 0, pair_drift(cert, k), sv, s_hi[role] != sv)
                         m.origin_slot = l
+                        S = [([sv], [s_hi[role]])] if m.scale_input else []
                         out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k, m,
-                                             [_cat_boxes([rb, T]) for rb in inner], ["r_x", "r_y", "t_x", "t_y"]))
+                                             [_cat_boxes([rb, T] + S) for rb in inner],
+                                             ["r_x", "r_y", "t_x", "t_y"] + ["s"] * len(S)))
                         continue
                     if agnostic:
                         T = ([-c.v_box] * 2, [c.v_box] * 2)
-                        boxes = [_cat_boxes(list(rb) + [T]) for rb in itertools.product(*slots)]
-                        nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"]
-                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
-                                             PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv), boxes, nm))
+                        m = PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv, s_hi[role] != sv)
+                        S = [([sv], [s_hi[role]])] if m.scale_input else []
+                        boxes = [_cat_boxes(list(rb) + [T] + S) for rb in itertools.product(*slots)]
+                        nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"] + ["s"] * len(S)
+                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k, m, boxes, nm))
                         continue
-                    boxes = [_cat_boxes([pb, Ec] + list(rb) + [([sv], [sv])]) for pb in P
+                    boxes = [_cat_boxes([pb, Ec] + list(rb) + [([s_lo[role]], [s_hi[role]])]) for pb in P
                              for rb in itertools.product(*slots)]
                     out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
                                          PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
@@ -324,7 +339,8 @@ def pair_coupling_report(cert: RobotCertificate) -> dict:
     one_way = [(i, j) for i in range(sysm.q) for j in range(sysm.q) if i != j and comm[i, j] and not comm[j, i]]
     Ta = sysm.dt * c.a_pair
     sd = sampled_data_bound(sysm, c) if c.plant_model == "sampled" else None
-    reach = sd.step_reach if sd is not None else sysm.dt * (np.sqrt(2.0) * c.v_box + cert.K * sysm.cfg.interaction_gain)
+    reach = sd.step_reach if sd is not None else sysm.dt * (twist_norm_bound(c.v_box, c.v_sum) +
+                                                             cert.K * sysm.cfg.interaction_gain)
     return {"pairs": len(pairs), "one_way_edges": one_way, "T_a_pair": Ta, "Upsilon_pair_diag": -c.a_pair,
             "pair_distance": c.pair_distance, "between_samples_distance": c.pair_distance - 2 * reach,
             "slot_assumption_distance": c.pair_distance + 2 * reach,

@@ -55,48 +55,91 @@ def _clamp(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     """clip(x, lo, hi), nested so that interval bounds stay inside [lo, hi]."""
     return hi - torch.relu((hi - lo) - torch.relu(x - lo))
 
+def twist_clamp(raw: torch.Tensor, v_box: float, v_sum: Optional[float]) -> torch.Tensor:
+    """The policy's speed envelope (N, 2): |v_x|, |v_y| <= v_box and, with v_sum, also
+    |v_x| + |v_y| <= v_sum (an octagon).  First u = clip(raw, +-v_box) per axis; then, if
+    |u_x| + |u_y| exceeds v_sum by x, each component loses x / 2 of its magnitude:
+    v_a = clip(u_a, +-m_a), m_a = min(|u_a|, (v_sum + |u_a| - |u_b|) / 2) >= (v_sum - v_box) / 2 > 0
+    (the Euclidean projection onto the octagon's slanted face, symmetric in x and y).  Why an
+    octagon: the wheel limit bounds the Euclidean speed (||v|| <= r u_max - L omega_max for any
+    heading); a box gets only 1/sqrt(2) of it along an axis, the octagon drives along an
+    axis at v_box and diagonally at v_sum / 2 per axis, with
+    ||v|| <= sqrt(v_box^2 + (v_sum - v_box)^2) (:func:`twist_norm_bound`).  The map is the
+    identity on the octagon."""
+    ux = _clamp(raw[:, 0:1], -v_box, v_box)
+    uy = _clamp(raw[:, 1:2], -v_box, v_box)
+    if v_sum is None or v_sum >= 2.0 * v_box:
+        return torch.cat([ux, uy], dim=1)
+    ax, ay = _absd(ux, 0.0), _absd(uy, 0.0)
+    mx = _min(ax, (ax - ay + v_sum) * 0.5)
+    my = _min(ay, (ay - ax + v_sum) * 0.5)
+    return torch.cat([_min(_max(ux, -mx), mx), _min(_max(uy, -my), my)], dim=1)
+
+
+def twist_norm_bound(v_box: float, v_sum: Optional[float]) -> float:
+    """max ||v|| [m/s] over the envelope of :func:`twist_clamp` (attained at a vertex)."""
+    if v_sum is None or v_sum >= 2.0 * v_box:
+        return float(np.sqrt(2.0) * v_box)
+    return float(np.hypot(v_box, v_sum - v_box))
+
+
 # -- fixed modules ----------------------------------------------------------------------------
 class SafetyPush(nn.Module):
-    """Piecewise-linear push (N, 2) [m/s] away from squares and walls.
+    """Push (N, 2) [m/s] away from the obstacle discs (radial) and the walls (per axis).
 
-    Per square face: G relu(min(band - |distance to the face plane|, r + band -
-    |tangential offset|)) along the outward normal; per wall of X_in:
-    G relu(band - |distance to the wall|) inwards.  Every push increases |dx| or |dy|
-    of its square (or the wall distance) while band < r, so it never reduces the
-    L-inf distance it is responsible for."""
+    Disc (c, R): push = G (band - inner) s(p) (p - c) / (R + inner), with the ramp
+    s(p) = clip((rho_o^2 - |p - c|^2) / (rho_o^2 - rho_i^2), 0, 1), rho_o = R + band,
+    rho_i = R + inner: zero outside the disc of radius R + band, of magnitude
+    G (band - inner) on the circle R + inner (the zero level of the barrier prior), and
+    along p - c everywhere, so it never reduces the Euclidean distance to the disc.  Why
+    radial: the old per-face pushes on bounding squares made the paths staircases; a
+    radial push is continuous and follows the round rim.  It is written with products
+    and relu / clamp only (s(p) times p - c is a product of two bounded terms, which
+    CROWN relaxes).  Wall of X_in: G relu(band - |distance to the wall|) inwards."""
 
-    def __init__(self, geom: RobotGeometry, gain: float, band: float) -> None:
+    def __init__(self, geom: RobotGeometry, gain: float, band: float, inner: float = 0.0) -> None:
         super().__init__()
-        self.geom, self.gain, self.band = geom, float(gain), float(band)
-        if any(band >= r for _, _, r in geom.squares):
-            raise ValueError("push_band must be smaller than every square half-width")
+        self.geom, self.gain, self.band, self.inner = geom, float(gain), float(band), float(inner)
+        if not band > inner:
+            raise ValueError(f"push_band ({band}) must be larger than h_margin ({inner})")
 
     def forward(self, p: torch.Tensor) -> torch.Tensor:
         x, y = p[:, 0:1], p[:, 1:2]
         B = self.band
         px = None
         py = None
-        for cx, cy, r in self.geom.squares:
-            gy = (r + B) - _absd(y, cy)
-            gx = (r + B) - _absd(x, cx)
-            right = torch.relu(_min(B - _absd(x, cx + r), gy))
-            left = torch.relu(_min(B - _absd(x, cx - r), gy))
-            top = torch.relu(_min(B - _absd(y, cy + r), gx))
-            bottom = torch.relu(_min(B - _absd(y, cy - r), gx))
-            tx, ty = right - left, top - bottom
+        amp = self.gain * (self.band - self.inner)
+        for cx, cy, r in self.geom.discs:
+            ro2, ri2 = (r + B) ** 2, (r + self.inner) ** 2
+            dx, dy = x - float(cx), y - float(cy)
+            s = _clamp((ro2 - (dx * dx + dy * dy)) * (1.0 / (ro2 - ri2)), 0.0, 1.0)
+            k = s * (amp / (r + self.inner))
+            tx, ty = k * dx, k * dy
             px = tx if px is None else px + tx
             py = ty if py is None else py + ty
         lo, hi = self.geom.X_in.lo, self.geom.X_in.hi
-        wx = torch.relu(B - _absd(x, lo[0])) - torch.relu(B - _absd(x, hi[0]))
-        wy = torch.relu(B - _absd(y, lo[1])) - torch.relu(B - _absd(y, hi[1]))
+        G = self.gain
+        wx = (torch.relu(B - _absd(x, lo[0])) - torch.relu(B - _absd(x, hi[0]))) * G
+        wy = (torch.relu(B - _absd(y, lo[1])) - torch.relu(B - _absd(y, hi[1]))) * G
         px = wx if px is None else px + wx
         py = wy if py is None else py + wy
-        return torch.cat([px, py], dim=1) * self.gain
+        return torch.cat([px, py], dim=1)
+
+
+def disc_barrier(x: torch.Tensor, y: torch.Tensor, cx: float, cy: float, rh: float) -> torch.Tensor:
+    """(|p - c|^2 - rh^2) / (2 rh) (N, 1) [m]: < 0 inside the disc of radius rh, and equal
+    to the Euclidean distance to its rim up to second order near the rim (hence the
+    1 / (2 rh): the value is in metres there, comparable with the wall terms)."""
+    dx, dy = x - float(cx), y - float(cy)
+    return (dx * dx + dy * dy - rh * rh) * (0.5 / rh)
 
 
 class UnsafeDistancePrior(nn.Module):
-    """h prior (N, 1): min(walls of X_in, L-inf distance to each square) - h_margin [m];
-    < 0 on every square and outside X_in."""
+    """h prior (N, 1) [m]: min(distance to the walls of X_in - h_margin, disc_barrier of each
+    obstacle disc grown by h_margin); < 0 on every disc grown by h_margin and outside X_in.
+    Why a squared distance: it is smooth and convex, it needs no square root (CROWN
+    bounds products well), and its one-step change is exact algebra,
+    h(p + dp) = h(p) + (p - c).dp / rh + |dp|^2 / (2 rh)."""
 
     def __init__(self, geom: RobotGeometry, margin: float) -> None:
         super().__init__()
@@ -105,10 +148,10 @@ class UnsafeDistancePrior(nn.Module):
     def forward(self, p: torch.Tensor) -> torch.Tensor:
         x, y = p[:, 0:1], p[:, 1:2]
         lo, hi = self.geom.X_in.lo, self.geom.X_in.hi
-        d = _min(_min(x - float(lo[0]), float(hi[0]) - x), _min(y - float(lo[1]), float(hi[1]) - y))
-        for cx, cy, r in self.geom.squares:
-            d = _min(d, _max(_absd(x, cx), _absd(y, cy)) - r)
-        return d - self.margin
+        d = _min(_min(x - float(lo[0]), float(hi[0]) - x), _min(y - float(lo[1]), float(hi[1]) - y)) - self.margin
+        for cx, cy, r in self.geom.discs:
+            d = _min(d, disc_barrier(x, y, cx, cy, r + self.margin))
+        return d
 
 
 class AgentPush(nn.Module):
@@ -159,11 +202,11 @@ class TwistCore(nn.Module):
 
         a = clamp(v_box tanh(g enc(feat) - (1 - g) k_prior e^ / v_box) + agent_push(r), -v_box, v_box),
         g = gate(p)
-        v = clamp(push(p) + s a, -v_box, v_box)                                   componentwise.
+        v = twist_clamp(push(p) + s a)     (|v_x|, |v_y| <= v_box, |v_x| + |v_y| <= v_sum)
 
-    |a| <= v_box whatever the weights (the policy-agnostic barrier queries use only
-    that); the obstacle / wall push is not scaled by s (the leader, s = leader_scale,
-    is slow in free space but escapes as fast as a follower)."""
+    |a| <= v_box componentwise whatever the weights (the policy-agnostic barrier queries
+    use only that); the obstacle / wall push is not scaled by s (the leader is slow in Q,
+    s = leader_scale, but escapes as fast as a follower; :meth:`role_scale`)."""
 
     def __init__(self, geom: RobotGeometry, cfg: RobotCertConfig, n_slots: int, sensing_radius: float,
                  encoder: str = "deepsets", hidden: Sequence[int] = (32, 32), **enc_kwargs) -> None:
@@ -175,7 +218,9 @@ class TwistCore(nn.Module):
                                          self_scale=np.r_[0.5 * X.width, cfg.e_clamp, cfg.e_clamp],
                                          slot_centre=np.zeros(2), slot_scale=np.full(2, sensing_radius))
         self.enc = make_encoder(encoder, self.layout, 2, hidden=hidden, norm=norm, **enc_kwargs)
-        self.push = SafetyPush(geom, cfg.push_gain, cfg.push_band)
+        self.push = SafetyPush(geom, cfg.push_gain, cfg.push_band, cfg.h_margin)
+        self.v_sum = None if cfg.v_sum is None else float(cfg.v_sum)
+        self.leader_scale, self.leader_gated = float(cfg.leader_scale), bool(cfg.leader_gated)
         self.agent = AgentPush(cfg.agent_gain, cfg.agent_band, cfg.agent_slope)
         self.k_prior = float(cfg.k_prior)
         self.gate = RegionGate(cfg.gate, cfg.gate_ramp) if cfg.gate is not None else None
@@ -203,9 +248,25 @@ class TwistCore(nn.Module):
             a = _clamp(a + ap, -self.v_box, self.v_box)
         return a
 
+    def role_scale(self, p: torch.Tensor, leader: bool):
+        """s (float or (N, 1)): 1 for followers; for the leader leader_scale inside the gate region
+        Q, rising with the gate to 1 at distance >= gate_ramp from Q (leader_gated), else
+        leader_scale everywhere.  Why: the followers' Lyapunov queries need the leader slow only
+        in Q (they bound its speed there by leader_scale v_box); outside Q a slow leader only
+        slows the team (issue 16: the paper's speeds)."""
+        if not leader:
+            return 1.0
+        if not self.leader_gated or self.gate is None:
+            return self.leader_scale
+        return self.leader_scale + (1.0 - self.leader_scale) * self.gate(p)
+
+    def clamp(self, raw: torch.Tensor) -> torch.Tensor:
+        """The speed envelope (:func:`twist_clamp`)."""
+        return twist_clamp(raw, self.v_box, self.v_sum)
+
     def forward(self, feat: torch.Tensor, scale=1.0, use_enc: bool = True, use_agent: bool = True) -> torch.Tensor:
         raw = self.push(feat[:, 0:2]) + scale * self.learned(feat, use_enc, use_agent)
-        return _clamp(raw, -self.v_box, self.v_box)
+        return self.clamp(raw)
 
 
 class RobotPolicy(nn.Module):
@@ -218,7 +279,7 @@ class RobotPolicy(nn.Module):
                  blind: bool = False) -> None:
         super().__init__()
         self.system, self.i, self.core, self.cfg, self.blind = system, int(i), core, cfg, bool(blind)
-        self.scale = cfg.leader_scale if i == 0 else 1.0
+        self.scale = cfg.leader_scale if i == 0 else 1.0   # inside Q; see TwistCore.role_scale
 
     def features(self, y: torch.Tensor) -> torch.Tensor:
         return robot_features(self.system, self.i, y, self.cfg, blind=self.blind)
@@ -226,7 +287,8 @@ class RobotPolicy(nn.Module):
     def twist(self, y: torch.Tensor) -> torch.Tensor:
         """World twist (N, 3) the policy asks for: (v, omega)."""
         dt = next(self.core.parameters()).dtype
-        v = self.core(self.features(y).to(dt), self.scale).to(y.dtype)
+        feat = self.features(y).to(dt)
+        v = self.core(feat, self.core.role_scale(feat[:, 0:2], self.i == 0)).to(y.dtype)
         th = torch.atan2(torch.sin(y[:, 2]), torch.cos(y[:, 2]))
         om = -self.cfg.omega_max * torch.tanh(self.cfg.k_heading * th / self.cfg.omega_max)
         return torch.cat([v, om.unsqueeze(1)], dim=1)

@@ -21,10 +21,11 @@ continuous-time plant (next paragraph).  All robots (leader and followers) run t
 *world-frame* twist and turns it into wheel speeds u = W R(theta)^T (v, omega),
 W = (J^T R_w^{-1}) the wheel map.
 Then g_i(theta) u = R(theta) B W R(theta)^T (v, omega) = (v, omega) (B W = I,
-R R^T = I; float64 round-off ~1e-15 m, checked in the tests), and because
-|v_x|, |v_y| <= ``v_box`` = 0.5 m/s and |omega| <= ``omega_max`` = 0.4 rad/s the
-wheel speeds stay <= (||v|| + L |omega|) / r = 39.4 < u_max = 40 rad/s and
-||v|| <= 0.71 < v_max = 1 m/s: neither the wheel saturation nor the speed clip
+R R^T = I; float64 round-off ~1e-15 m, checked in the tests), and because the
+twist lies in the octagon |v_x|, |v_y| <= ``v_box`` = 0.72 m/s, |v_x| + |v_y| <= ``v_sum``
+= 1.0 m/s (||v|| <= 0.773 m/s) and |omega| <= ``omega_max`` = 0.1 rad/s, the wheel
+speeds stay <= (||v|| + L |omega|) / r = 39.6 < u_max = 40 rad/s and
+||v|| < v_max = 1 m/s: neither the wheel saturation nor the speed clip
 ever acts.  So, exactly, p_i+ = p_i + T (v_i + f_i), f_i the interaction drift.
 The heading never enters the position dynamics under this policy, so the
 certificates are over positions only.
@@ -32,11 +33,11 @@ certificates are over positions only.
 **Continuous-time plant** (``plant_model: sampled``, the default).  With the wheel
 speeds held over each period the twist rotates with the heading and f_i varies;
 the period-mean velocity is v_i + fbar_i + r_i with fbar_i in D_K (convexity) and
-|r_i| <= eta = T omega_max sqrt(2) v_box / 2 (7.1e-3 m/s), a bound
+|r_i| <= eta = T omega_max ||v||_max / 2 (1.9e-3 m/s), a bound
 (:func:`~corwa_crown.scenarios.robots.margins.sampled_data_bound`).  Every drift
 input below is therefore widened by eta (the followers' w by 2 eta: theirs and the
 leader's), and ``barrier_unsafe`` is posed on the unsafe set grown by one period's
-reach T (sqrt(2) v_box + K gain) (0.040 m), so that h >= 0 at a sample keeps the
+reach T (||v||_max + K gain) (0.043 m), so that h >= 0 at a sample keeps the
 robot out of the unsafe set until the next one.  ``plant_model: euler`` drops both
 (eta = 0, no growth): the forward-Euler model only.  The paper's Theorem 3 margins
 e^V, e^h (cfg.e_V, e_h, subtracted below) are not needed by either reading; their
@@ -46,9 +47,12 @@ constants are computed and reported by :mod:`corwa_crown.scenarios.robots.theore
 (``leader_scale`` for the leader, 1 else):
 
     a = clamp(v_box tanh(gate(p) enc(feat) - (1 - gate(p)) k_prior e^ / v_box) + agent_push(r_1..r_k), +-v_box)
-    v = clamp(push(p) + s a, +-v_box)
+    v = twist_clamp(push(p) + s a)     (the octagon above; :func:`~corwa_crown.scenarios.robots.policy.twist_clamp`)
 
-push: fixed obstacle / wall push (:class:`~corwa_crown.scenarios.robots.policy.SafetyPush`);
+s = 1 for followers; for the leader s = leader_scale in Q, rising with the gate to 1 outside
+(``leader_gated``), so it lies in [leader_scale, 1];
+push: fixed obstacle / wall push (:class:`~corwa_crown.scenarios.robots.policy.SafetyPush`:
+radial from each obstacle disc, per axis from each wall);
 agent_push: fixed neighbour repulsion (:class:`~corwa_crown.scenarios.robots.policy.AgentPush`,
 zero at L-inf distance >= agent_band); enc: the learned encoder (MLP / DeepSets / GNN);
 gate(p) = 0 on the region Q (``gate``, free of every push) and 1 at distance >= gate_ramp
@@ -83,7 +87,7 @@ ring and checks it against the reduced modules.
 |---|---|---|---|
 | ``barrier_decrease`` (guarded) | p, a, d | X x A x D_K | h(p+) - (1 - T a_h) h(p) - T mu_c K H, p+ = p + T (clamp(push(p) + a) + d) |
 | ``barrier_hmax`` | p | X | H - h(p) |
-| ``barrier_unsafe`` | p | obstacle squares, wall strips (in X), grown by the reach | -h(p) - m_unsafe |
+| ``barrier_unsafe`` | p | bounding squares of the discs, wall strips (in X), grown by the reach | max(-h(p) - m_unsafe, outside(p)) |
 | ``barrier_safe`` | p | boxes covering S_0 (see below) | h(p) - eps0 |
 | ``lyap_leader_n{k}`` (guarded) | e, d | E_L x D_k | (1 - T a_V) V(e) + T delta - V(e+), e+ = e + T (v + d) |
 | ``lyap_follower{i}_n{k}`` (guarded) | e, w | E_L x W_k | same, e+ = e + T (v + w), W_k = D_k - V_0 |
@@ -98,9 +102,12 @@ inequality is claimed where h(p) >= 0; Lyapunov: max(out, V(e) - b), claimed on
 {V <= b}; reach: max(out, b - V(e)), claimed where V(e) >= b.  E_R = [-reach_box,
 reach_box]^2 (target + E_R lies in Q, so the reduction holds there too); E_big' =
 [-reach_level/eps_V, reach_level/eps_V]^2.  X: the operating box (x, y); X_in: X shrunk by ``wall``; unsafe set U =
-obstacle bounding squares (they cover the discs) u (X minus X_in); S_0 =
-positions at L-inf distance >= ``safe_margin`` from every square and from the
-boundary of X_in (initial positions must lie there).  P_L (leader): the arrival
+the obstacle discs u (X minus X_in); outside(p) > 0 iff p is off U grown by the reach (so
+``barrier_unsafe`` claims h < -m_unsafe exactly on the grown U, its boxes covering it);
+h = min(wall distance - h_margin, (|p - c|^2 - (R + h_margin)^2) / (2 (R + h_margin)) per disc)
+(the Euclidean distance to the grown disc near its rim); S_0 =
+positions at L-inf distance >= ``safe_margin`` from every disc's bounding square and from the
+boundary of X_in (initial positions must lie there; a subset of the Euclidean one).  P_L (leader): the arrival
 box; P_i (follower i): (Q shrunk by e_box) + o_i, cut to Q; E_L = [-e_box, e_box]^2;
 G_e = [-goal, goal]^2; E_big = [-b/eps_V, b/eps_V]^2 (V(e) >= eps_V |e|_1 by
 construction of LyapunovNet, so {V <= b} lies inside E_big anyway).
@@ -109,12 +116,12 @@ construction of LyapunovNet, so {V <= b} lies inside E_big anyway).
 sequence, Lambda = diag(-a_V) plus any lam_c >= 0 off the diagonal, Upsilon =
 diag(-a_h) plus mu_c on every present neighbour, with 0 <= T a_h, T a_V <= 1):
 1. Safety: if every robot starts in S_0, then h(p_i(k)) >= 0 for every robot and
-   every k, hence no robot ever enters an obstacle's bounding square or leaves
+   every k, hence no robot ever enters an obstacle disc or leaves
    X_in.  Induction: all h >= 0 at k puts every p_i in X_in (barrier_unsafe), so
    robot i's step is covered by barrier_decrease (its learned term lies in A, its
    drift, plus the sampled-data deviation, in D_K widened by eta); with barrier_hmax,
    h_i(k+1) >= (1 - T a_h) h_i(k) + T mu_c sum_j h_j(k) >= 0.  p_i(k+1) stays in X
-   because one step moves at most the reach 0.040 m < ``wall``, and (sampled) p_i(s)
+   because one step moves at most the reach 0.043 m < ``wall``, and (sampled) p_i(s)
    between samples lies within the reach of p_i(k), outside the unsafe set because
    p_i(k) is outside its grown copy.  This holds for every encoder.
 2. Formation (reach to a level set, conditional): whenever robot i is in its box
@@ -152,7 +159,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .policy import _clamp, _max
+from .policy import _max, _min
 from ...systems.base import Box
 from .system import RobotTeamSystem
 from .margins import sampled_data_bound
@@ -175,7 +182,7 @@ def prior_twist(core, e: torch.Tensor, scale: float, v_box: float, K: int) -> to
     formation error e (N, 2) only."""
     zero = e * 0.0
     feat = _slot_feat(zero, e, [], K)
-    return _clamp(scale * core.learned(feat, False, False), -v_box, v_box)
+    return core.clamp(scale * core.learned(feat, False, False))
 
 
 class _Query(nn.Module):
@@ -226,7 +233,7 @@ class BarrierQuery(_Query):
         p = z[:, 0:2]
         if self.agnostic:
             d = z[:, 4:6]
-            v = _clamp(self.core.push(p) + z[:, 2:4], -c.v_box, c.v_box)
+            v = self.core.clamp(self.core.push(p) + z[:, 2:4])
         else:
             e, rs = z[:, 2:4], self.rs(z, 4)
             d, s = z[:, 4 + 2 * k:6 + 2 * k], z[:, 6 + 2 * k:7 + 2 * k]
@@ -312,10 +319,29 @@ class BarrierMaxQuery(_Query):
 
 
 class BarrierUnsafeQuery(_Query):
+    """z = p (N, 2) -> max(-h(p) - m_unsafe, outside(p)) (N, 1), where outside(p) > 0 iff p is
+    outside the unsafe set grown by ``grow``: min(min over discs of |p - c|^2 - (R + grow)^2,
+    distance of p inside X_in shrunk by grow).  So "> 0 on a box" says exactly "h < -m_unsafe at
+    every point of the box that lies in the grown unsafe set", and the boxes (the discs'
+    bounding squares and the wall strips, :meth:`RobotGeometry.unsafe_boxes`) cover that set:
+    the squares' corners outside the discs are dropped by the module, not by the boxes."""
     policy_free = True
 
+    def __init__(self, cert: RobotCertificate, grow: float = 0.0) -> None:
+        super().__init__(cert)
+        self.grow = float(grow)
+        g = cert.geom
+        self.discs = [(float(cx), float(cy), float(r)) for cx, cy, r in g.discs]
+        self.inner = (g.X_in.lo + self.grow, g.X_in.hi - self.grow)
+
     def forward(self, z):
-        return -self.h(z) - self.cfg.unsafe_margin
+        x, y = z[:, 0:1], z[:, 1:2]
+        lo, hi = self.inner
+        out = _min(_min(x - float(lo[0]), float(hi[0]) - x), _min(y - float(lo[1]), float(hi[1]) - y))
+        for cx, cy, r in self.discs:
+            dx, dy = x - cx, y - cy
+            out = _min(out, dx * dx + dy * dy - (r + self.grow) ** 2)
+        return _max(-self.h(z) - self.cfg.unsafe_margin, out)
 
 
 class BarrierSafeQuery(_Query):
@@ -385,7 +411,7 @@ class RobotQuery:
         skip_h = reduced or self.kind in ("lyap_level", "lyap_goal", "lyap_reach_level")
         hsh = hashlib.sha256()
         flags = {k: getattr(m, k, None) for k in ("agnostic", "leader", "reduced", "use_enc", "use_agent", "blind",
-                                                  "h_max", "level", "k", "K", "T")}
+                                                  "h_max", "level", "k", "K", "T", "grow")}
         if not reduced:
             flags["p_ref"] = getattr(m, "p_ref", None)
         # every constant of the config, also for reduced queries: a hand-picked subset would
@@ -518,7 +544,7 @@ def build_queries(cert: RobotCertificate, kinds: Optional[Sequence[str]] = None,
     if ok("barrier_hmax") and c.mu_c > 0:
         out.append(RobotQuery("barrier_hmax", "barrier_hmax", None, BarrierMaxQuery(cert, h_max), [X], ["p_x", "p_y"]))
     if ok("barrier_unsafe"):
-        out.append(RobotQuery("barrier_unsafe", "barrier_unsafe", None, BarrierUnsafeQuery(cert),
+        out.append(RobotQuery("barrier_unsafe", "barrier_unsafe", None, BarrierUnsafeQuery(cert, reach),
                               [(b.lo, b.hi) for b in g.unsafe_boxes(reach)], ["p_x", "p_y"]))
     if ok("barrier_safe"):
         out.append(RobotQuery("barrier_safe", "barrier_safe", None, BarrierSafeQuery(cert),

@@ -70,14 +70,14 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
         slots = [] if m.blind else [r.numpy() for r in rs]
         ap = torch.as_tensor(agent_push_numpy(c, slots), dtype=z.dtype) if slots else 0.0
         a = torch.clamp(c.v_box * torch.tanh(pre) + ap, -c.v_box, c.v_box)
-        return torch.clamp(push + scale * a, -c.v_box, c.v_box)
+        return twist_clamp_numpy(push + scale * a, c.v_box, c.v_sum)
 
     k = q.k or 0
     if q.kind == "barrier":
         p = z[:, 0:2]
         if getattr(m, "agnostic", False):
             push = torch.as_tensor(push_numpy(geom, c, p.numpy()), dtype=z.dtype)
-            v = torch.clamp(push + z[:, 2:4], -c.v_box, c.v_box)
+            v = twist_clamp_numpy(push + z[:, 2:4], c.v_box, c.v_sum)
             d = z[:, 4:6]
         else:
             e = z[:, 2:4]
@@ -101,7 +101,13 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
     if q.kind == "barrier_hmax":
         return m.h_max - h(z)
     if q.kind == "barrier_unsafe":
-        return -h(z) - c.unsafe_margin
+        # max(-h - m, outside): outside > 0 exactly off the unsafe set grown by m.grow
+        pn, g = z.numpy(), m.grow
+        lo, hi = geom.X_in.lo + g, geom.X_in.hi - g
+        out = np.min(np.stack([pn[:, 0] - lo[0], hi[0] - pn[:, 0], pn[:, 1] - lo[1], hi[1] - pn[:, 1]], 1), 1)
+        for cx, cy, r in geom.discs:
+            out = np.minimum(out, (pn[:, 0] - cx) ** 2 + (pn[:, 1] - cy) ** 2 - (r + g) ** 2)
+        return torch.maximum(-h(z) - c.unsafe_margin, torch.as_tensor(out, dtype=z.dtype)[:, None])
     if q.kind == "barrier_safe":
         return h(z) - c.eps0
     if q.kind == "lyap_level":
@@ -145,16 +151,28 @@ def full_lyapunov_inputs(q: RobotQuery, z: torch.Tensor, generator: Optional[tor
 
 
 def push_numpy(geom: RobotGeometry, cfg: RobotCertConfig, p: np.ndarray) -> np.ndarray:
-    """SafetyPush evaluated with numpy min/abs (reference for the tests)."""
-    B, G = cfg.push_band, cfg.push_gain
+    """SafetyPush evaluated with numpy (reference for the tests): radial from each disc with the
+    ramp clip((rho_o^2 - |p - c|^2) / (rho_o^2 - rho_i^2), 0, 1), per axis from each wall."""
+    B, G, m = cfg.push_band, cfg.push_gain, cfg.h_margin
     x, y = p[:, 0], p[:, 1]
     vx, vy = np.zeros_like(x), np.zeros_like(y)
-    for cx, cy, r in geom.squares:
+    for cx, cy, r in geom.discs:
         dx, dy = x - cx, y - cy
-        gy, gx = r + B - np.abs(dy), r + B - np.abs(dx)
-        vx += np.maximum(np.minimum(B - np.abs(dx - r), gy), 0) - np.maximum(np.minimum(B - np.abs(dx + r), gy), 0)
-        vy += np.maximum(np.minimum(B - np.abs(dy - r), gx), 0) - np.maximum(np.minimum(B - np.abs(dy + r), gx), 0)
+        ro2, ri2 = (r + B) ** 2, (r + m) ** 2
+        s = np.clip((ro2 - dx * dx - dy * dy) / (ro2 - ri2), 0.0, 1.0)
+        k = G * (B - m) * s / (r + m)
+        vx, vy = vx + k * dx, vy + k * dy
     lo, hi = geom.X_in.lo, geom.X_in.hi
-    vx += np.maximum(B - np.abs(x - lo[0]), 0) - np.maximum(B - np.abs(x - hi[0]), 0)
-    vy += np.maximum(B - np.abs(y - lo[1]), 0) - np.maximum(B - np.abs(y - hi[1]), 0)
-    return G * np.stack([vx, vy], axis=1)
+    vx += G * (np.maximum(B - np.abs(x - lo[0]), 0) - np.maximum(B - np.abs(x - hi[0]), 0))
+    vy += G * (np.maximum(B - np.abs(y - lo[1]), 0) - np.maximum(B - np.abs(y - hi[1]), 0))
+    return np.stack([vx, vy], axis=1)
+
+
+def twist_clamp_numpy(raw, v_box: float, v_sum: Optional[float]):
+    """twist_clamp with plain ops: clip per axis, then, beyond |v_x| + |v_y| = v_sum, take half
+    the excess off each magnitude (torch (N, 2) -> (N, 2))."""
+    u = torch.clamp(raw, -v_box, v_box)
+    if v_sum is None:
+        return u
+    excess = torch.clamp(u.abs().sum(dim=1, keepdim=True) - v_sum, min=0.0)
+    return torch.sign(u) * torch.clamp(u.abs() - 0.5 * excess, min=0.0)

@@ -129,10 +129,16 @@ def test_policy_plant_identity_and_no_saturation(system):
     assert float(err.abs().max()) < 1e-12
     c = cert.cfg
     assert float(tw[..., :2].abs().max()) <= c.v_box + 1e-9
-    # the leader is slow (leader_scale v_box) wherever no obstacle / wall push acts
-    free = np.array([cert.geom.push_free(Box(p, p), c.push_band) for p in x[:, 0, :2].numpy()])
-    assert free.sum() > 10
-    assert float(tw[free, 0, :2].abs().max()) <= c.leader_scale * c.v_box + 1e-9
+    # the twist lies in the octagon the queries assume
+    assert float(tw[..., :2].abs().sum(dim=-1).max()) <= c.v_sum + 1e-9
+    # the leader is slow (leader_scale v_box) in the gate region Q, where no push acts
+    xl, xh, yl, yh = c.gate
+    x[:, 0, 0] = torch.rand(x.shape[0], dtype=x.dtype) * (xh - xl) + xl
+    x[:, 0, 1] = torch.rand(x.shape[0], dtype=x.dtype) * (yh - yl) + yl
+    ws = system.observations(x)
+    with torch.no_grad():
+        tw0 = pols[0].twist(torch.cat([x[:, 0], ws[0]], 1))
+    assert float(tw0[:, :2].abs().max()) <= c.leader_scale * c.v_box + 1e-9
     # the interaction drift lies in the box the queries use
     K = system.n_slots
     assert float(f[..., :2].abs().max()) <= K * system.cfg.interaction_gain
@@ -149,16 +155,66 @@ def test_geometry_pushes_and_safe_set(system):
     for b in geom.safe_boxes(cfg.safe_margin):
         pts = rng.uniform(b.lo, b.hi, size=(500, 2))
         assert geom.linf_to_unsafe(pts).min() >= cfg.safe_margin - 1e-9
-    # pushes never reduce the L-inf distance of the square (or wall) they act for
+    # pushes never reduce the Euclidean distance of the disc (or wall) they act for
     p = rng.uniform(geom.X.lo, geom.X.hi, size=(20000, 2))
     v = push_numpy(geom, cfg, p)
-    d0 = geom.linf_to_unsafe(p)
-    d1 = geom.linf_to_unsafe(p + 1e-4 * v / np.maximum(np.abs(v).max(axis=1, keepdims=True), 1e-12))
+    d0 = geom.distance_to_unsafe(p)
+    d1 = geom.distance_to_unsafe(p + 1e-4 * v / np.maximum(np.abs(v).max(axis=1, keepdims=True), 1e-12))
     near = (d0 > 0) & (d0 < cfg.push_band - 0.05) & (np.abs(v).max(axis=1) > 0)
     assert near.sum() > 100
     assert np.all(d1[near] >= d0[near] - 1e-9)
     with pytest.raises(ValueError):
         geom.check_pushes_separate(2.0)
+
+
+def test_obstacle_push_is_radial_and_zero_outside_its_disc(system):
+    """The disc push points along p - c, vanishes beyond R + push_band (so the push-free boxes,
+    cut from bounding squares, are push-free) and has magnitude G (band - h_margin) on the
+    barrier's zero circle R + h_margin."""
+    cfg = RobotCertConfig()
+    geom = RobotGeometry.from_system(system, cfg)
+    rng = np.random.default_rng(1)
+    for cx, cy, r in geom.discs:
+        ang = rng.uniform(0, 2 * np.pi, 400)
+        for rad, mag in ((r + cfg.h_margin, cfg.push_gain * (cfg.push_band - cfg.h_margin)),
+                         (r + cfg.push_band + 1e-6, 0.0), (r + 0.5 * (cfg.h_margin + cfg.push_band), None)):
+            p = np.stack([cx + rad * np.cos(ang), cy + rad * np.sin(ang)], 1)
+            v = push_numpy(geom, cfg, p)
+            n = (p - [cx, cy]) / rad
+            np.testing.assert_allclose(v[:, 0] * n[:, 1] - v[:, 1] * n[:, 0], 0.0, atol=1e-9)   # radial
+            assert np.all((v * n).sum(1) >= 0)
+            if mag is not None:
+                np.testing.assert_allclose(np.linalg.norm(v, axis=1), mag, rtol=1e-9, atol=1e-12)
+    with torch.no_grad():
+        pt = torch.tensor(rng.uniform(geom.X.lo, geom.X.hi, (5000, 2)))
+        cert = RobotCertificate(system, cfg)
+        np.testing.assert_allclose(cert.core.push(pt).numpy(), push_numpy(geom, cfg, pt.numpy()), atol=1e-9)
+
+
+def test_twist_envelope_keeps_wheels_inside_limits(system):
+    """twist_clamp: the identity on the octagon, into it from anywhere, symmetric, and every
+    twist of the envelope with |omega| <= omega_max needs |u_k| < u_max at every heading."""
+    from corwa_crown.scenarios.robots.policy import twist_clamp, twist_norm_bound
+    from corwa_crown.scenarios.robots.reference import twist_clamp_numpy
+    from corwa_crown.scenarios.robots.system import wheels_for_twist
+    c = RobotCertConfig()
+    g = torch.Generator().manual_seed(0)
+    raw = (torch.rand(20000, 2, generator=g, dtype=torch.float64) * 2 - 1) * 3.0
+    v = twist_clamp(raw, c.v_box, c.v_sum)
+    np.testing.assert_allclose(v.numpy(), twist_clamp_numpy(raw, c.v_box, c.v_sum).numpy(), atol=1e-12)
+    assert float(v.abs().max()) <= c.v_box + 1e-12
+    assert float(v.abs().sum(1).max()) <= c.v_sum + 1e-12
+    np.testing.assert_allclose(twist_clamp(v, c.v_box, c.v_sum).numpy(), v.numpy(), atol=1e-12)
+    nb = twist_norm_bound(c.v_box, c.v_sum)
+    assert float(v.norm(dim=1).max()) <= nb + 1e-12
+    assert float(v.norm(dim=1).max()) >= nb - 1e-2     # the vertices are reached
+    assert (nb + system.cfg.wheel_distance * c.omega_max) / system.cfg.wheel_radius < system.cfg.u_max
+    th = torch.rand(20000, generator=g, dtype=torch.float64) * 2 * np.pi - np.pi
+    om = (torch.rand(20000, 1, generator=g, dtype=torch.float64) * 2 - 1) * c.omega_max
+    x = torch.cat([torch.zeros(20000, 2, dtype=torch.float64), th[:, None]], 1)
+    u = wheels_for_twist(system, x.unsqueeze(1), torch.cat([v, om], 1).unsqueeze(1))
+    assert float(u.abs().max()) < system.cfg.u_max
+    assert nb < system.cfg.v_max
 
 
 def _dense_ok(q, n=100_000, seed=0):
