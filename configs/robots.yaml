@@ -55,9 +55,11 @@ system:
 # wall-clock safety caps only, generous on purpose, listed in report.json "budgets" when
 # they stop anything.  Sized from measured box counts of this query set (the queries do
 # not depend on the trained encoder: every variant verifies the same functions):
-#   barrier_decrease  176,897 boxes (mu_c > 0), 133,865 (noncoop, mu_c = 0): unsat, 288 s and 159 s
-#                     on a loaded machine (load 3-4), where the old 150 s timeout stopped both
-#   every other query 8 .. 28,475 boxes (lyap_reach_n2 28,475; lyap_follower1_n2 27,425)
+#   barrier_decrease  122,114 boxes (mu_c > 0), 92,493 (noncoop, mu_c = 0): unsat, 433 s and 282 s
+#                     at load 5-8 on 2 cores (round obstacles, octagonal twist envelope, issue 16;
+#                     the L-inf square barrier before needed 176,897 and 133,865)
+#   every other query 5 .. 20,207 boxes (lyap_reach_n2 20,207; lyap_follower1_n2 12,413;
+#                     lyap_reach_n1 7,967; barrier_unsafe 1,082; barrier_safe 314)
 # pair_max_boxes (pair queries, off by default) was not measured: null = max_boxes.
 budgets:
   default:

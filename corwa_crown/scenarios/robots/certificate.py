@@ -108,7 +108,7 @@ class RobotCertConfig:
     reach_rate: float = 0.05
     reach_level: float = 9.0
     agent_band: float = 0.5
-    agent_gain: float = 4.0
+    agent_gain: float = 6.0
     agent_slope: float = 10.0
     k_prior: float = 5.0
     gate: Optional[List[float]] = field(default_factory=lambda: [17.0, 23.0, -4.0, 4.0])

@@ -128,9 +128,9 @@ def test_policy_plant_identity_and_no_saturation(system):
     err = xn[..., :2] - (x[..., :2] + system.dt * (tw[..., :2] + f[..., :2]))
     assert float(err.abs().max()) < 1e-12
     c = cert.cfg
-    assert float(tw[..., :2].abs().max()) <= c.v_box + 1e-9
+    assert float(tw[..., :2].abs().max()) <= c.v_box + 1e-6      # float32 nets: v_box rounds up by 3e-8
     # the twist lies in the octagon the queries assume
-    assert float(tw[..., :2].abs().sum(dim=-1).max()) <= c.v_sum + 1e-9
+    assert float(tw[..., :2].abs().sum(dim=-1).max()) <= c.v_sum + 1e-6
     # the leader is slow (leader_scale v_box) in the gate region Q, where no push acts
     xl, xh, yl, yh = c.gate
     x[:, 0, 0] = torch.rand(x.shape[0], dtype=x.dtype) * (xh - xl) + xl
@@ -138,7 +138,7 @@ def test_policy_plant_identity_and_no_saturation(system):
     ws = system.observations(x)
     with torch.no_grad():
         tw0 = pols[0].twist(torch.cat([x[:, 0], ws[0]], 1))
-    assert float(tw0[:, :2].abs().max()) <= c.leader_scale * c.v_box + 1e-9
+    assert float(tw0[:, :2].abs().max()) <= c.leader_scale * c.v_box + 1e-6
     # the interaction drift lies in the box the queries use
     K = system.n_slots
     assert float(f[..., :2].abs().max()) <= K * system.cfg.interaction_gain
@@ -232,7 +232,9 @@ def test_unsat_verdicts_survive_dense_sampling(system):
     qs = build_queries(cert, kinds=["barrier_unsafe", "barrier_safe", "barrier_hmax", "lyap_level", "lyap_goal",
                                     "lyap_leader", "lyap_follower"])
     qs = [q for q in qs if q.kind not in ("lyap_leader", "lyap_follower") or q.k == system.n_slots]
-    res = verify_queries(qs, timeout=15.0, cache={})
+    # a box budget decides the verdicts (the timeout is only a safety cap), so a busy machine
+    # cannot turn an unsat into a timeout
+    res = verify_queries(qs, timeout=900.0, cache={}, max_boxes=60000)
     n_unsat = 0
     for q, r in zip(qs, res):
         assert r.verdict != "error", r.message

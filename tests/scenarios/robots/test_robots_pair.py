@@ -35,17 +35,21 @@ def _random_team(system, n, gen, spread=1.2):
 
 
 def _local(system, cert, x):
-    """Per robot i: (p, e^, slots r (N, K, 2), mask (N, K), twist v (N, 2), scale) from the real pipeline."""
+    """Per robot i: (p, e^, slots r (N, K, 2), mask (N, K), twist v (N, 2), scale (N, 1), the query's
+    lowest scale) from the real pipeline (the gated leader's scale depends on p)."""
     ws = system.observations(x.float())
     out = []
     for i in range(system.q):
         y = torch.cat([x[:, i].float(), ws[i]], 1)
         feat = robot_features(system, i, y, cert.cfg)
         K = cert.K
-        s = cert.cfg.leader_scale if i == 0 else 1.0
+        s0 = cert.cfg.leader_scale if i == 0 else 1.0
         with torch.no_grad():
             v = cert.policies()[i].twist(y)[:, :2].double()
-        out.append((feat[:, 0:2], feat[:, 2:4], feat[:, 4:4 + 2 * K].reshape(-1, K, 2), feat[:, 4 + 2 * K:], v, s))
+            s = cert.core.role_scale(feat[:, 0:2], i == 0)
+        s = s if torch.is_tensor(s) else torch.full((feat.shape[0], 1), float(s))
+        out.append((feat[:, 0:2], feat[:, 2:4], feat[:, 4:4 + 2 * K].reshape(-1, K, 2), feat[:, 4 + 2 * K:], v,
+                    (s, s0)))
     return out
 
 
@@ -71,17 +75,19 @@ def test_pair_query_is_the_deployed_policy(system, encoder):
     g = torch.Generator().manual_seed(1)
     x = _random_team(system, 2000, g, 1.5)
     n_checked = 0
-    for i, (p, e, r, mask, v, s) in enumerate(_local(system, cert, x)):
+    for i, (p, e, r, mask, v, (s, s0)) in enumerate(_local(system, cert, x)):
         k = mask.sum(1).long()
         for kk in range(1, cert.K + 1):
             rows = k == kk
             if not rows.any():
                 continue
-            z = torch.cat([p[rows], e[rows], r[rows, :kk].reshape(-1, 2 * kk),
-                           torch.full((int(rows.sum()), 1), s)], 1)
+            z = torch.cat([p[rows], e[rows], r[rows, :kk].reshape(-1, 2 * kk), s[rows]], 1)
             for l in range(kk):
+                q = qs[(kk, l, s0)]
+                # the query's s box holds the robot's scale (the gated leader's: [leader_scale, 1])
+                assert float(s[rows].min()) >= q.boxes[0][0][-1] - 1e-7 and float(s[rows].max()) <= q.boxes[0][1][-1] + 1e-7
                 with torch.no_grad():
-                    got = qs[(kk, l, s)].module(z).double().numpy()[:, 0]
+                    got = q.module(z).double().numpy()[:, 0]
                 rl = r[rows, l].double().numpy()
                 c = pair_condition_reference(v[rows].numpy(), rl, cert.cfg.pair_distance, cert.cfg.a_pair,
                                              pair_drift(cert, kk))

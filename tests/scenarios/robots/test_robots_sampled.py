@@ -20,6 +20,7 @@ from corwa_crown.scenarios.robots.policy import team_policies
 from corwa_crown.scenarios.robots.metrics import simulate
 from corwa_crown.systems.base import Box
 from corwa_crown.scenarios.robots.system import RobotTeamConfig, RobotTeamSystem
+from corwa_crown.scenarios.robots.policy import twist_clamp
 from corwa_crown.scenarios.robots.system import wheels_for_twist
 from corwa_crown.scenarios.robots.continuous import SampledRobotTeam, period_mean_deviation
 from corwa_crown.scenarios.robots.nominal import policies_controller
@@ -42,11 +43,18 @@ def _random_team(system, B, g, spread=1.5):
 
 
 def _policy_twists(system, cfg, B, g, extreme=False):
-    """World twists in the policy's clamp box: |v_x|, |v_y| <= v_box, |omega| <= omega_max."""
+    """World twists in the policy's envelope: the octagon |v_x|, |v_y| <= v_box,
+    |v_x| + |v_y| <= v_sum (twist_clamp of a uniform draw from the box), |omega| <= omega_max;
+    extreme: a random vertex of the octagon and omega = +-omega_max."""
     u = 2 * torch.rand((B, system.q, 3), generator=g, dtype=torch.float64) - 1
     if extreme:
         u = torch.sign(u)
-    return u * torch.tensor([cfg.v_box, cfg.v_box, cfg.omega_max], dtype=torch.float64)
+        a, b = cfg.v_box, cfg.v_sum - cfg.v_box
+        swap = torch.rand((B, system.q, 1), generator=g, dtype=torch.float64) < 0.5
+        mag = torch.where(swap, torch.tensor([b, a], dtype=torch.float64), torch.tensor([a, b], dtype=torch.float64))
+        return torch.cat([u[..., :2] * mag, u[..., 2:] * cfg.omega_max], -1)
+    v = twist_clamp((u[..., :2] * cfg.v_box).reshape(-1, 2), cfg.v_box, cfg.v_sum).reshape(B, system.q, 2)
+    return torch.cat([v, u[..., 2:] * cfg.omega_max], -1)
 
 
 def test_continuous_plant_integrates_accurately_and_reduces_to_euler_without_rotation_or_drift():
@@ -72,7 +80,8 @@ def test_continuous_plant_integrates_accurately_and_reduces_to_euler_without_rot
 def test_eta_bounds_the_period_mean_deviation_on_dense_samples(system, extreme):
     cfg = RobotCertConfig()
     sd = sampled_data_bound(system, cfg)
-    assert sd.kind == "bound" and sd.eta == pytest.approx(0.5 * system.dt * cfg.omega_max * math.sqrt(2) * cfg.v_box)
+    vbar = math.hypot(cfg.v_box, cfg.v_sum - cfg.v_box)   # the octagon's largest ||v|| (a vertex)
+    assert sd.kind == "bound" and sd.eta == pytest.approx(0.5 * system.dt * cfg.omega_max * vbar)
     cont = SampledRobotTeam()
     g = torch.Generator().manual_seed(1 + int(extreme))
     K, k = system.n_slots, system.cfg.interaction_gain
@@ -121,6 +130,14 @@ def test_sampled_plant_model_widens_drift_inputs_and_grows_the_unsafe_set(system
     for lo, hi in us:
         grown |= np.all((pts >= lo) & (pts <= hi), axis=1)
     assert np.all(cert_s.geom.linf_to_unsafe(pts[~grown]) >= sd.step_reach - 1e-9)
+    # inside the boxes, the module's guard drops exactly the points off the grown discs and strips
+    m = qs["barrier_unsafe"].module
+    assert m.grow == pytest.approx(sd.step_reach)
+    with torch.no_grad():
+        h = cert_s.h(torch.tensor(pts, dtype=torch.float32)).double().numpy()[:, 0]
+        out = m(torch.tensor(pts, dtype=torch.float32)).double().numpy()[:, 0]
+    off = out > -h - cert_s.cfg.unsafe_margin + 1e-6     # the guard term decides
+    assert off.sum() > 1000 and np.all(cert_s.geom.distance_to_unsafe(pts[grown & off]) >= sd.step_reach - 1e-4)
     with pytest.raises(ValueError, match="plant_model"):
         RobotCertConfig(plant_model="rk4")
 
