@@ -117,7 +117,8 @@ METRICS = ("mean_speed", "mean_speed_episode", "min_obstacle_distance", "min_int
 
 PROVEN = (
     "Barrier queries (barrier_decrease, barrier_hmax, barrier_unsafe, barrier_safe), when all unsat: every robot "
-    "that starts in S_0 never enters an obstacle's bounding square and never leaves X_in, for any team size and "
+    "that starts in S_0 never enters an obstacle disc (the barrier is on the Euclidean distance) and never "
+    "leaves X_in, for any team size and "
     "any neighbourhood (one policy-agnostic decrease query covers k = 0..M-1 present neighbours: the learned term "
     "is a free input in the twist box, the coupling mu_c sum_j h_j is bounded by k H with H >= h proven by "
     "barrier_hmax), {plant}. Lyapunov queries (lyap_*), when all unsat: "

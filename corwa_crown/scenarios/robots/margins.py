@@ -35,7 +35,6 @@ Units: m, s, rad; eta and M_x in m/s; L_x in 1/s; L_V in (units of V)/m.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Dict, List
 

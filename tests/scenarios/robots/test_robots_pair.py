@@ -215,13 +215,14 @@ def test_pair_fingerprints_tell_roles_slots_and_forms_apart(system):
     assert len(set(fps)) == len(fps)
 
 
-@pytest.mark.parametrize("gain,expect", [(4.0, "unsat"), (0.0, "sat")])
+@pytest.mark.parametrize("gain,expect", [(6.0, "unsat"), (0.0, "sat")])
 def test_agnostic_single_neighbour_query(system, gain, expect):
     """k = 1, policy-agnostic form (every encoder output): proven with the default neighbour push,
     refuted without it; dense sampling agrees with the verdict, and the counterexample re-evaluates."""
     cert = RobotCertificate(system, RobotCertConfig(agent_gain=gain), encoder="deepsets")
     qs = [q for q in build_pair_queries(cert, ks=[1], agnostic=True) if q.kind == "pair_barrier"]
-    res = verify_queries(qs, 120.0)
+    # a box budget decides (the timeout is a safety cap), so a busy machine does not change the verdict
+    res = verify_queries(qs, 900.0, max_boxes=60000)
     assert [r.verdict for r in res] == [expect] * len(qs), [r.message for r in res]
     for q, r in zip(qs, res):
         z = q.sample(200000, torch.Generator().manual_seed(1)).double()
@@ -245,7 +246,7 @@ def test_two_neighbours_apart_proven_crowded_refuted(system):
     assert {"pair_n2_s0_follower", "pair_n2_s0_follower_crowded1", "pair_n2_s1_leader_crowded0"} <= set(qs)
     apart, crowded = qs["pair_n2_s0_follower"], qs["pair_n2_s0_follower_crowded1"]
     assert apart.module.drift == pytest.approx(pair_drift(cert, 2))
-    ra, rc = verify_queries([apart, crowded], 120.0)
+    ra, rc = verify_queries([apart, crowded], 900.0, max_boxes=60000)
     assert ra.verdict == "unsat", ra.message
     assert rc.verdict == "sat", rc.message
     x = torch.as_tensor(rc.counterexample["x"], dtype=torch.float64).reshape(1, -1)

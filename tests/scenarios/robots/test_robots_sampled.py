@@ -253,7 +253,8 @@ def test_leader_reach_queries_prove_and_refute_and_hold_in_simulation(system):
     assert set(qs) == {f"lyap_reach_n{k}" for k in range(system.n_slots + 1)} | {"lyap_reach_level"}
     q = qs[f"lyap_reach_n{system.n_slots}"]
     assert q.module.reduced and q.n_in == 4
-    res = verify_queries([q, qs["lyap_reach_level"]], timeout=60.0, cache={})
+    # a box budget decides (the timeout is a safety cap): the verdict does not depend on load
+    res = verify_queries([q, qs["lyap_reach_level"]], timeout=900.0, cache={}, max_boxes=60000)
     assert [r.verdict for r in res] == ["unsat", "unsat"], [(r.name, r.verdict, r.message) for r in res]
     for qq in (q, qs["lyap_reach_level"]):
         z = qq.sample(50000, torch.Generator().manual_seed(5)).double()
@@ -267,7 +268,7 @@ def test_leader_reach_queries_prove_and_refute_and_hold_in_simulation(system):
     # a rate the policy cannot deliver near {V = b} is refuted, with a counterexample
     fast = RobotCertificate(system, dataclasses.replace(RobotCertConfig(), reach_rate=1.0))
     qf = build_queries(fast, kinds=["lyap_reach"])[0]
-    rf = verify_queries([qf], timeout=60.0, cache={})[0]
+    rf = verify_queries([qf], timeout=900.0, cache={}, max_boxes=60000)[0]
     assert rf.verdict == "sat"
     with torch.no_grad():
         assert float(qf.module(torch.tensor([rf.counterexample["x"]])).min()) <= 0.0
