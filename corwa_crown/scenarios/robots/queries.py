@@ -273,7 +273,7 @@ class LyapunovQuery(_Query):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         c, T, k = self.cfg, self.T, self.k
-        s0 = c.leader_scale if self.leader else 1.0
+        s0 = c.leader_scale if self.leader else 1.0   # the role's scale in Q, where reduced queries live
         if self.reduced:   # push(p) = 0 on p_box: v = clamp(s a), a without encoder / neighbour push
             e, d = z[:, 0:2], z[:, 2:4]
             v0 = None if self.leader else d * 0.0   # follower: d already holds w = d - v_0
@@ -283,7 +283,8 @@ class LyapunovQuery(_Query):
             rs = self.rs(z, 4)
             d = z[:, 4 + 2 * k:6 + 2 * k]
             v0 = None if self.leader else z[:, 6 + 2 * k:8 + 2 * k]
-            v = self.twist(p, e, rs, s0)
+            # the role's scale at p: the gated leader's is leader_scale only inside Q
+            v = self.twist(p, e, rs, self.core.role_scale(p, self.leader))
         e_next = e + T * (v + d) if self.leader else e + T * (v + d - v0)
         return self.condition(self.V(e), self.V(e_next))
 

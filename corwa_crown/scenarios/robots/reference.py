@@ -92,8 +92,11 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
         p, e = z[:, 0:2], z[:, 2:4]
         rs = [z[:, 4 + 2 * j:6 + 2 * j] for j in range(k)]
         d = z[:, 4 + 2 * k:6 + 2 * k]
+        s0 = c.leader_scale
+        if c.leader_gated and c.gate is not None:   # the gated leader: leader_scale in Q, up to 1 outside
+            s0 = c.leader_scale + (1.0 - c.leader_scale) * torch.as_tensor(gate_numpy(c, p.numpy()), dtype=z.dtype)
         en = e + T * (twist(p, e, rs) + d - z[:, 6 + 2 * k:8 + 2 * k]) if q.kind == "lyap_follower" else \
-            e + T * (twist(p, e, rs, c.leader_scale) + d)
+            e + T * (twist(p, e, rs, s0) + d)
         if q.kind == "lyap_reach":
             return torch.maximum(V(e) - V(en) - T * c.reach_rate - T * c.e_V, c.b - V(e))
         out = (1 - T * c.a_V) * V(e) + T * c.delta - T * c.e_V - V(en)

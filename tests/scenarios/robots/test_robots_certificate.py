@@ -359,3 +359,27 @@ def test_fingerprint_ignores_layers_behind_a_zero_output_layer(system):
         c.h.net.body[-1].weight.fill_(1e-3)
     fc = {q.name: query_fingerprint(q) for q in build_queries(c, agnostic_barrier=True) if q.name in names}
     assert fc["barrier_decrease"] != fa["barrier_decrease"] and fc["lyap_follower1_n2"] == fa["lyap_follower1_n2"]
+
+
+def test_unreduced_leader_query_uses_the_gated_scale(system):
+    """A leader Lyapunov query on a p box outside Q is not reduced; its twist must carry the
+    gated leader's scale at p (up to 1 outside Q), as the deployed policy does, not leader_scale."""
+    from corwa_crown.scenarios.robots.queries import LyapunovQuery, RobotQuery, _cat_boxes
+    c = RobotCertConfig()
+    cert = RobotCertificate(system, c, encoder="deepsets", seed=4)
+    P = Box(np.array([14.6, -0.5]), np.array([16.4, 0.5]))       # between the push disc and Q
+    m = LyapunovQuery(cert, 1, True, P)
+    assert not m.reduced
+    ring = ([0.6, -1.0], [1.5, 1.0])
+    q = RobotQuery("lyap_leader_outside", "lyap_leader", 1, m,
+                   [_cat_boxes([(P.lo, P.hi), ([-1.0] * 2, [1.0] * 2), ring, ([-0.1] * 2, [0.1] * 2)])],
+                   ["p_x", "p_y", "e_x", "e_y", "r0_x", "r0_y", "d_x", "d_y"])
+    z = q.sample(2000, torch.Generator().manual_seed(5)).double()
+    with torch.no_grad():
+        a = q.module(z.float()).double()
+        b = direct_formula(q, z)
+    np.testing.assert_allclose(a.numpy(), b.numpy(), atol=2e-5)
+    # and the policy itself: the leader's twist there equals the core's with role_scale(p)
+    with torch.no_grad():
+        s = cert.core.role_scale(z[:, 0:2].float(), True)
+    assert float(s.min()) > c.leader_scale + 0.1 and float(s.max()) <= 1.0
