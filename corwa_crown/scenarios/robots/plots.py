@@ -13,6 +13,7 @@ import torch
 from .margins import sampled_data_bound
 from .continuous import SampledRobotTeam, period_mean_deviation
 from .metrics import plot_robots
+from .policy import twist_clamp
 
 
 def plot_inter_agent(out: Path, rollouts: Dict[str, object], plt) -> Path:
@@ -103,7 +104,7 @@ def ablation_plots(out: Path, system, rollouts: Dict[str, object], cert, files: 
 
 def plot_sampled_deviation(out: Path, system, cfg, n: int = 20000, seed: int = 0) -> dict:
     """Dense check of the sampled-data bound, with a PNG: random joint states (robots within
-    +-1.5 m of each other, any heading) and twists anywhere in the policy's clamp box, one
+    +-1.5 m of each other, any heading) and twists anywhere in the policy's envelope, one
     period of the continuous plant.  Returns the measured maxima next to the bounds."""
     import matplotlib
     matplotlib.use("Agg")
@@ -117,6 +118,9 @@ def plot_sampled_deviation(out: Path, system, cfg, n: int = 20000, seed: int = 0
     x[..., 2] = np.pi * (2 * torch.rand((B, q), generator=g, dtype=torch.float64) - 1)
     tw = (2 * torch.rand((B, q, 3), generator=g, dtype=torch.float64) - 1) * \
         torch.tensor([cfg.v_box, cfg.v_box, cfg.omega_max], dtype=torch.float64)
+    # into the policy's octagonal envelope: twists outside it are ones the policy never commands
+    # (the box's corners exceed the wheel limits, where the plant saturates and eta does not apply)
+    tw = torch.cat([twist_clamp(tw[..., :2].reshape(-1, 2), cfg.v_box, cfg.v_sum).reshape(B, q, 2), tw[..., 2:]], -1)
     quiet = SampledRobotTeam(dataclasses.replace(system.cfg, interaction_gain=0.0))
     rot = period_mean_deviation(quiet, x, tw).norm(dim=-1).flatten().numpy()
     tot = period_mean_deviation(SampledRobotTeam(system.cfg), x, tw).abs().amax(dim=-1).flatten().numpy()

@@ -10,7 +10,7 @@ e^V = T (L_V L_x + L_Vdot) Mbar_x / 2 + L_V eps_hat (and e^h likewise) for a
   statement writes M_x (an inconsistency of the paper); Mbar_x is used.
 * L_x (bound): Lipschitz constant of xbar_i -> f_i + g_i(theta_i) u_i with u_i held
   over the period, from the interaction term's Jacobian (k / eps per neighbour)
-  and the rotation (||(B u)_xy|| <= sqrt(2) v_box).
+  and the rotation (||(B u)_xy|| <= v_bar, the largest speed of the twist envelope).
 * L_V, L_h (bounds): gradient bounds from the networks' weights (spectral norms;
   tanh and ReLU are 1-Lipschitz) on the Lyapunov box E_L and on X.
 * L_Vdot, L_hdot (estimates): largest finite-difference ratio of Vdot, hdot along
@@ -30,7 +30,7 @@ plant by the sound sampled-data bound instead (:mod:`.robots_margins`).
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional
+from typing import Dict
 
 import numpy as np
 import torch
@@ -40,6 +40,7 @@ from ...nets.mlp import MLP
 from ...systems.base import Box
 from .certificate import RobotCertificate
 from .margins import Constant, Theorem3Margins, combine_theorem3
+from .policy import twist_norm_bound
 from .queries import prior_twist
 
 
@@ -105,7 +106,7 @@ def robot_theorem3_margins(cert: RobotCertificate, eps_hat: Constant, n: int = 4
     c, sysm = cert.cfg, cert.system
     T, K = float(sysm.dt), int(cert.K)
     k, eps = float(sysm.cfg.interaction_gain), float(sysm.cfg.interaction_eps)
-    vmax = math.sqrt(2.0) * c.v_box
+    vmax = twist_norm_bound(c.v_box, c.v_sum)   # the largest ||v|| of the policy's twist envelope
     Mx = math.sqrt((vmax + K * k) ** 2 + c.omega_max ** 2)
     Lf = k / eps   # ||d/dr (r / (|r| + eps))|| <= 1 / eps, at r = 0
     Lx = math.sqrt(vmax ** 2 + (K * Lf) ** 2 + K * Lf ** 2)
@@ -127,7 +128,7 @@ def robot_theorem3_margins(cert: RobotCertificate, eps_hat: Constant, n: int = 4
     def hdot(z: torch.Tensor) -> torch.Tensor:
         p, a, d = z[:, :2], z[:, 2:4], z[:, 4:6]
         with torch.no_grad():
-            v = torch.clamp(cert.core.push(p.float()).to(torch.float64) + a, -c.v_box, c.v_box)
+            v = cert.core.clamp(cert.core.push(p.float()).to(torch.float64) + a)   # the policy's envelope
         return _grad_dot(lambda x: cert.h(x.float()).to(torch.float64), p, v + d)
 
     LVd = {r: _fd_ratio(vdot, EW, n, r, seed) for r in radii}
@@ -136,9 +137,9 @@ def robot_theorem3_margins(cert: RobotCertificate, eps_hat: Constant, n: int = 4
     fmt = lambda d: ", ".join(f"{v:.3g} at radius {r:g}" for r, v in sorted(d.items(), reverse=True))  # noqa: E731
     consts: Dict[str, Constant] = {
         "M_x": Constant(math.sqrt(K + 1) * Mx, "bound",
-                        f"Mbar_x = sqrt(K + 1) M_x, M_x = sqrt((sqrt(2) v_box + K k)^2 + omega_max^2) = {Mx:.4g} m/s "
+                        f"Mbar_x = sqrt(K + 1) M_x, M_x = sqrt((v_bar + K k)^2 + omega_max^2) = {Mx:.4g} m/s "
                         "from the policy clamps (the proof of Theorem 3 needs Mbar_x over i and its neighbours)"),
-        "L_x": Constant(Lx, "bound", "sqrt((sqrt(2) v_box)^2 + (K k/eps)^2 + K (k/eps)^2): Jacobian blocks of f_i + "
+        "L_x": Constant(Lx, "bound", "sqrt(v_bar^2 + (K k/eps)^2 + K (k/eps)^2): Jacobian blocks of f_i + "
                                      "R(theta) B u in theta_i, p_i, p_j, u held over the period"),
         "L_V": Constant(LV, "bound", "gradient bound of V on E_L from its weights' spectral norms"),
         "L_h": Constant(Lh, "bound", "1 for the L-inf distance prior plus the h net's weight-norm product"),
