@@ -179,7 +179,7 @@ def _variants(encoders: Sequence[str], noncoop: bool) -> List[dict]:
 
 
 def markdown_table(rows: Dict[str, Dict[str, float]]) -> str:
-    head = ("| controller | mean speed, 30 s episode [m/s] | mean speed, whole run [m/s] | min obstacle dist [m] | "
+    head = ("| controller | mean speed, first 30 s [m/s] | mean speed, whole run [m/s] | min obstacle dist [m] | "
             "min inter-agent dist [m] | formation err [m] | leader reached |")
     lines = [head, "|---|---|---|---|---|---|---|"]
     for name, s in rows.items():
