@@ -60,6 +60,9 @@ system:
 #                     the L-inf square barrier before needed 176,897 and 133,865)
 #   every other query 5 .. 20,207 boxes (lyap_reach_n2 20,207; lyap_follower1_n2 12,413;
 #                     lyap_reach_n1 7,967; barrier_unsafe 1,082; barrier_safe 314)
+#   default `corwa demo robots` with these budgets: 87 / 87 unsat (22 per encoder, 21 noncoop),
+#                     924 s wall at load 1.2 - 4.5 on 2 cores shared with other jobs (barrier_decrease
+#                     187 s and 68 s there)
 # pair_max_boxes (pair queries, off by default) was not measured: null = max_boxes.
 budgets:
   default:
