@@ -112,12 +112,13 @@ def budgets_report(b: RobotBudgets, pair_barrier: bool, cegis: Dict[str, dict], 
                                   "pair": b.pair_timeout_s, "per_variant": b.budget_per_variant_s},
             "wall_clock_caps_hit": hit, "training_cut_by_time_budget": cut}
 
-METRICS = ("mean_speed", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
+METRICS = ("mean_speed", "mean_speed_episode", "min_obstacle_distance", "min_inter_agent_distance", "formation_error",
            "final_formation_error", "leader_final_distance")
 
 PROVEN = (
     "Barrier queries (barrier_decrease, barrier_hmax, barrier_unsafe, barrier_safe), when all unsat: every robot "
-    "that starts in S_0 never enters an obstacle's bounding square and never leaves X_in, for any team size and "
+    "that starts in S_0 never enters an obstacle disc (the barrier is on the Euclidean distance) and never "
+    "leaves X_in, for any team size and "
     "any neighbourhood (one policy-agnostic decrease query covers k = 0..M-1 present neighbours: the learned term "
     "is a free input in the twist box, the coupling mu_c sum_j h_j is bounded by k H with H >= h proven by "
     "barrier_hmax), {plant}. Lyapunov queries (lyap_*), when all unsat: "
@@ -178,11 +179,12 @@ def _variants(encoders: Sequence[str], noncoop: bool) -> List[dict]:
 
 
 def markdown_table(rows: Dict[str, Dict[str, float]]) -> str:
-    head = "| controller | mean speed [m/s] | min obstacle dist [m] | min inter-agent dist [m] | formation err [m] | leader reached |"
-    lines = [head, "|---|---|---|---|---|---|"]
+    head = ("| controller | mean speed, first 30 s [m/s] | mean speed, whole run [m/s] | min obstacle dist [m] | "
+            "min inter-agent dist [m] | formation err [m] | leader reached |")
+    lines = [head, "|---|---|---|---|---|---|---|"]
     for name, s in rows.items():
         f = lambda k: f"{s[k]:.3f} ± {s[k + '_std']:.3f}"  # noqa: E731
-        lines.append(f"| {name} | {f('mean_speed')} | {f('min_obstacle_distance')} | "
+        lines.append(f"| {name} | {f('mean_speed_episode')} | {f('mean_speed')} | {f('min_obstacle_distance')} | "
                      f"{f('min_inter_agent_distance')} | {f('formation_error')} | {s['leader_reached_frac']:.2f} |")
     return "\n".join(lines)
 
