@@ -50,7 +50,8 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
 
 #: probe samples of the command line's falsification.  ACAS Xu (one thread, load 5-7):
 #: 16,384 found all 47 sat instances as 131,072 did (sat total 32.2 s vs 34.0 s) and
-#: took 40.9 s instead of 59.8 s on 30 unsat instances, where sampling is pure cost.
+#: took 40.9 s instead of 59.8 s on 30 unsat instances, where sampling is pure cost;
+#: quiet, 0.1-0.2 s per small unsat instance (README, "Timeouts, budgets and threads").
 CLI_PROBE_SAMPLES = 16384
 
 
