@@ -113,7 +113,8 @@ def compare_batch(quiet: dict, busy: dict) -> dict:
 # -- command part -----------------------------------------------------------------
 def report_verdicts(obj, path: str = "") -> Dict[str, str]:
     """Every dict with a "verdict" key in a report.json, by name (see the module doc),
-    as "verdict (N boxes)" where the dict also has "boxes"."""
+    as "verdict (N boxes)" where the dict also has a box count ("boxes", or "bab_boxes" as
+    band-certify's report names it)."""
     out: Dict[str, str] = {}
     if isinstance(obj, dict):
         if isinstance(obj.get("verdict"), str):
@@ -121,7 +122,8 @@ def report_verdicts(obj, path: str = "") -> Dict[str, str]:
                                        if "agent" in obj and "condition" in obj else path or "root")
             # with the search size where the report has it: identical verdicts that needed
             # different numbers of boxes would still show that the search depends on load
-            v = obj["verdict"] if "boxes" not in obj else f"{obj['verdict']} ({obj['boxes']} boxes)"
+            nb = obj.get("boxes", obj.get("bab_boxes"))
+            v = obj["verdict"] if nb is None else f"{obj['verdict']} ({nb} boxes)"
             out[str(name) if str(name) not in out else f"{name}@{path}"] = v
         for k, v in obj.items():
             if isinstance(v, (dict, list)):

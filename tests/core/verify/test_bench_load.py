@@ -22,6 +22,10 @@ def test_report_verdicts_reads_certify_and_band_forms():
     # with a box count the search size is part of what must repeat
     v = bench_load.report_verdicts({"queries": [{"name": "q", "verdict": "unsat", "boxes": 12}]})
     assert v == {"q": "unsat (12 boxes)"}
+    # band-certify's report calls the count bab_boxes
+    v = bench_load.report_verdicts({"queries": [{"name": "band_lyapunov_1", "verdict": "unsat",
+                                                 "bab_boxes": 23814}]})
+    assert v == {"band_lyapunov_1": "unsat (23814 boxes)"}
 
 
 def _pass(rows):
