@@ -56,6 +56,13 @@ def parse_variant(text: str) -> Tuple[str, Dict]:
             fields[k.strip()] = json.loads(v)
         except json.JSONDecodeError:
             fields[k.strip()] = v.strip()
+    from corwa_crown.verify.bab import BabConfig
+    bad = sorted(set(fields) - set(BabConfig.__dataclass_fields__))
+    if not name.strip():
+        raise SystemExit(f"bench_bounds: --variant {text!r}: give a name before ':'")
+    if bad:
+        raise SystemExit(f"bench_bounds: --variant {text!r}: {bad} are not BabConfig fields "
+                         f"(see corwa_crown/verify/bab.py)")
     return name.strip(), fields
 
 

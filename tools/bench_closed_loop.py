@@ -91,12 +91,20 @@ def main(argv=None) -> int:
     p.add_argument("--run", action="append", default=None, metavar="FORM:METHOD:BRANCHING:BATCH",
                    help=f"a run (repeatable; default: {', '.join(DEFAULT_RUNS)})")
     a = p.parse_args(argv)
+    runs = a.run or DEFAULT_RUNS
+    for run in runs:
+        parts = run.split(":")
+        if len(parts) != 4 or parts[0] not in FILES or not parts[3].isdigit() or int(parts[3]) < 1:
+            p.error(f"--run {run!r}: expected FORM:METHOD:BRANCHING:BATCH with FORM one of "
+                    f"{sorted(FILES)} and BATCH a positive integer")
     d = Path(a.dir)
     ensure_example(d)
+    if not (d / f"{a.query}.vnnlib").is_file():
+        p.error(f"--query {a.query!r}: {d / (a.query + '.vnnlib')} does not exist")
     import torch
 
     rows = []
-    for run in a.run or DEFAULT_RUNS:
+    for run in runs:
         rows.append(run_one(d, a.query, run, a.max_boxes, a.cap))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)  # progress while it runs
     print(json.dumps({"dir": str(d), "query": a.query, "max_boxes": a.max_boxes, "cap_s": a.cap,

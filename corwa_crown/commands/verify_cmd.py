@@ -5,19 +5,9 @@ import argparse
 import sys
 
 from . import register
+from ..verify.executor_options import positive_int
 
 EXIT_ERROR = 2
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an int >= 1 (a clear usage error, exit 2, for 0 or a negative)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def add_verify_options(p: argparse.ArgumentParser) -> None:

@@ -85,7 +85,8 @@ def _worker_setup() -> None:
     from . import api, lirpa_adapter  # noqa: F401
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: an int >= 1 (0, negatives and non-integers are usage errors, exit 2)."""
     try:
         n = int(text)
     except ValueError:
@@ -99,7 +100,7 @@ def option_specs(what: str = "the verifier calls") -> List[Tuple[Tuple[str, ...]
     """(flags, argparse keywords) of --workers, --backend, --address; every default is
     None so that a flag left out keeps the config's value (see settings_from_args)."""
     return [
-        (("--workers",), {"type": _positive_int, "default": None, "metavar": "N",
+        (("--workers",), {"type": positive_int, "default": None, "metavar": "N",
                           "help": f"run {what} in N worker processes (default 1: in this process); with "
                                   f"--backend ray and no --address, the CPUs of a local Ray started for the run"}),
         (("--backend",), {"choices": list(KINDS), "default": None,

@@ -39,4 +39,4 @@ def test_non_positive_counts_are_usage_errors(cmd, opt, capsys):
     with pytest.raises(SystemExit) as e:
         _args(cmd, opt, "0")
     assert e.value.code == 2
-    assert f"argument {opt}: must be >= 1, got 0" in capsys.readouterr().err
+    assert f"argument {opt}: expected an integer >= 1, got 0" in capsys.readouterr().err

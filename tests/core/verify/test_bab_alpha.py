@@ -5,6 +5,9 @@ ReLU and tanh) lies below the minimum over 10^5 samples of the box; a property
 violated in a tiny region is never certified; and a search whose float32 stage
 needs alpha-CROWN confirms those boxes in float64 with alpha-CROWN too.
 """
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -15,25 +18,10 @@ from corwa_crown.verify.bab import BabConfig, CaseSearch
 from corwa_crown.verify.confirm import Confirmer
 from corwa_crown.verify.lirpa_adapter import CrownBounder
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_bab import _mlp  # noqa: E402  (the same seeded 2-hidden-layer nets)
+
 torch.set_num_threads(1)
-
-
-def _mlp(n_in, width, act, seed, n_out=1, dtype=torch.float32):
-    g = torch.Generator().manual_seed(seed)
-    layers, d = [], n_in
-    for _ in range(2):
-        lin = torch.nn.Linear(d, width)
-        with torch.no_grad():
-            lin.weight.copy_(torch.randn(width, d, generator=g) / d ** 0.5)
-            lin.bias.copy_(0.1 * torch.randn(width, generator=g))
-        layers += [lin, act()]
-        d = width
-    out = torch.nn.Linear(d, n_out)
-    with torch.no_grad():
-        out.weight.copy_(torch.randn(n_out, d, generator=g) / d ** 0.5)
-        out.bias.zero_()
-    layers.append(out)
-    return torch.nn.Sequential(*layers).to(dtype)
 
 
 def _sampled_min(net64, C64, lo, hi, n=100_000, seed=5):

@@ -18,6 +18,11 @@ def test_parse_variant_reads_json_values():
     assert bench_bounds.parse_variant("n:alpha_gap=null")[1] == {"alpha_gap": None}
     with pytest.raises(SystemExit):
         bench_bounds.parse_variant("bad:alpha_depth")
+    # a misspelt field is named, not a TypeError from BabConfig later
+    with pytest.raises(SystemExit, match=r"\['alpha_dpeth'\] are not BabConfig fields"):
+        bench_bounds.parse_variant("typo:alpha_dpeth=3")
+    with pytest.raises(SystemExit, match="give a name"):
+        bench_bounds.parse_variant(":alpha_depth=3")
 
 
 def test_platoon_instances_are_the_hardest_by_boxes():

@@ -107,6 +107,12 @@ def main(argv=None) -> int:
     ap.add_argument("--inner", type=float, default=INNER,
                     help=f"excluded box around hover, as a fraction of the verified box (default {INNER})")
     a = ap.parse_args(argv)
+    if a.steps < 1:
+        ap.error(f"--steps must be >= 1, got {a.steps}")
+    if not 0.0 <= a.kappa < 1.0:
+        ap.error(f"--kappa must be in [0, 1), got {a.kappa}")
+    if not 0.0 < a.inner < 1.0:
+        ap.error(f"--inner must be in (0, 1), got {a.inner}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)  # deterministic and fair on a shared 2-core machine
