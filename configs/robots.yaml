@@ -63,12 +63,13 @@ system:
 #   default `corwa demo robots` with these budgets: 87 / 87 unsat (22 per encoder, 21 noncoop),
 #                     924 s wall at load 1.2 - 4.5 on 2 cores shared with other jobs (barrier_decrease
 #                     187 s and 68 s there)
-# pair_max_boxes (pair queries, off by default) was not measured: null = max_boxes.
+#   pair queries (issue 16, learned neighbour push): pair_n1_s0_leader (the slow gated leader's
+#                     corner s = 0.3) is the costly one; see the README's robots section for the counts
 budgets:
   default:
     max_boxes: 60000
     barrier_max_boxes: 400000
-    pair_max_boxes: null
+    pair_max_boxes: 250000
     query_timeout_s: 600.0
     barrier_timeout_s: 1800.0
     budget_per_variant_s: 3600.0

@@ -31,8 +31,8 @@ def _run(a, executor_settings) -> dict:
                         noncoop=not a.no_noncoop, steps=a.steps, rounds=a.rounds, query_timeout=a.timeout,
                         budget_per_variant=a.budget, sim_steps=a.sim_steps, sixteen=not a.no_16,
                         show_progress=not a.no_progress, barrier_timeout=a.barrier_timeout, margins=a.margins,
-                        train_seeds=a.train_seeds, pair_barrier=a.pair_barrier, pair_timeout=a.pair_timeout,
-                        pair_agnostic=a.pair_agnostic, pair_crowd=a.pair_crowd, max_boxes=a.max_boxes,
+                        train_seeds=a.train_seeds, pair_barrier=not a.no_pair_barrier, pair_timeout=a.pair_timeout,
+                        pair_agnostic=not a.pair_through_policy, pair_crowd=a.pair_crowd, max_boxes=a.max_boxes,
                         barrier_max_boxes=a.barrier_max_boxes, pair_max_boxes=a.pair_max_boxes,
                         executor_settings=executor_settings)
 
@@ -62,10 +62,11 @@ def main(argv=None) -> int:
                          "built from estimates)")
     ap.add_argument("--train-seeds", type=int, default=1,
                     help="train (and verify) every learned variant with this many seeds; the tables pool them")
-    ap.add_argument("--pair-barrier", action="store_true",
-                    help="also train and verify the inter-robot DL-VCBF queries through the learned policy (issue 16)")
-    ap.add_argument("--pair-agnostic", action="store_true",
-                    help="with --pair-barrier: their policy-agnostic form (every encoder output; push-free positions)")
+    ap.add_argument("--no-pair-barrier", action="store_true",
+                    help="leave out the inter-robot DL-VCBF queries (issue 16; on by default)")
+    ap.add_argument("--pair-through-policy", action="store_true",
+                    help="pose the pair queries through the whole policy (7-9 inputs) instead of over (r, t) "
+                         "through the learned neighbour push")
     ap.add_argument("--pair-crowd", type=float, default=None,
                     help="split multi-neighbour pair queries at this L-inf distance of the other neighbours [m]")
     ap.add_argument("--pair-timeout", type=float, default=None, help="wall-clock cap of each pair-barrier query [s]")

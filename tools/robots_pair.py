@@ -28,6 +28,10 @@ def main(argv=None) -> int:
     ap.add_argument("--agent-gain", type=float, default=None, help="override the neighbour push gain [1/s]")
     ap.add_argument("--crowd", type=float, default=None,
                     help="pair_crowd [m]: split multi-neighbour queries at this L-inf distance of the other neighbours")
+    ap.add_argument("--crowded", action="store_true",
+                    help="also emit the '_crowded' queries (refuted for every policy under the even split)")
+    ap.add_argument("--designed-push", action="store_true",
+                    help="the designed neighbour push instead of the learned one (agent_learned false)")
     ap.add_argument("--agnostic", action="store_true", help="the policy-agnostic form of the pair queries")
     ap.add_argument("--only", default="", help="comma-separated query names (default: all pair queries)")
     ap.add_argument("--simulate", type=int, default=0,
@@ -48,7 +52,9 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     system = RobotTeamSystem()
-    cc = RobotCertConfig(pair_crowd=a.crowd)
+    cc = RobotCertConfig(pair_crowded_queries=a.crowded, agent_learned=not a.designed_push)
+    if a.crowd is not None:
+        cc = dataclasses.replace(cc, pair_crowd=a.crowd)
     if a.agent_gain is not None:
         cc = dataclasses.replace(cc, agent_gain=a.agent_gain)
     cfg = RobotCegisConfig(encoder=a.encoder, seed=a.seed, cert=cc, pair_barrier=True, pair_agnostic=a.agnostic,

@@ -82,11 +82,14 @@ class RobotCegisConfig:
     agnostic_barrier: bool = True
     train_V: bool = False
     barrier_timeout_s: Optional[float] = None
-    # issue #16: add the inter-robot DL-VCBF queries (scenarios.robots.pair_barrier), trained with
-    # the same hinge loss and verified with the rest; off by default (see that module's docstring
-    # for what they prove and the README note for their cost)
-    pair_barrier: bool = False
-    pair_agnostic: bool = False   # the pair queries' policy-agnostic form (every encoder; push-free p)
+    # issue #16: the inter-robot DL-VCBF queries (scenarios.robots.pair_barrier), trained with the
+    # same hinge loss (margin pair_margin) and verified with the rest; never for a blind policy (it
+    # has no neighbour push to keep them).  pair_agnostic (default): their form over (r, t), every
+    # encoder output t, through the learned neighbour push; False: through the whole policy (7-9
+    # inputs, which the verifier does not finish in the default budgets)
+    pair_barrier: bool = True
+    pair_agnostic: bool = True
+    pair_margin: float = 0.03
     pair_timeout_s: Optional[float] = None
     max_boxes: Optional[int] = None
     barrier_max_boxes: Optional[int] = None
@@ -246,7 +249,7 @@ def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig) -> List[RobotQu
     """The queries a CEGIS run trains and verifies: :func:`build_queries`, plus the pair-barrier
     queries when ``cfg.pair_barrier``."""
     qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
-    if cfg.pair_barrier:
+    if cfg.pair_barrier and not cfg.blind:
         from .pair_barrier import build_pair_queries
         qs = qs + build_pair_queries(cert, agnostic=cfg.pair_agnostic)
     return qs
@@ -290,6 +293,9 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
     # training cannot change them, so they get no hinge term and no PGD)
     trained = [q for q in queries if _depends_on_training(q, cfg)]
     feats, targets, scales = imitation_data(system, cfg)
+
+    def margin_of(q):
+        return cfg.pair_margin if q.kind == "pair_barrier" else cfg.margin
     params = list(cert.core.parameters()) + (list(cert.V.parameters()) if cfg.train_V else [])
     if cfg.train_h:
         params += list(cert.h.net.parameters())
@@ -323,7 +329,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
                 buf = buffer[q.name]
                 if buf.shape[0]:
                     z = torch.cat([z, buf[torch.randint(0, buf.shape[0], (min(64, buf.shape[0]),), generator=g)]])
-                hinge = hinge + torch.relu(cfg.margin - q.module(z)).mean()
+                hinge = hinge + torch.relu(margin_of(q) - q.module(z)).mean()
             loss = cfg.w_imit * imit + cfg.w_query * hinge
             opt.zero_grad()
             loss.backward()
@@ -334,7 +340,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
                 for k, q in enumerate(trained):
                     cex = _attack(q, 8, cfg.seed + step + k)
                     with torch.no_grad():
-                        bad = cex[q.module(cex).min(dim=1).values < cfg.margin]
+                        bad = cex[q.module(cex).min(dim=1).values < margin_of(q)]
                     buffer[q.name] = torch.cat([buffer[q.name], bad])[-512:]
             if progress is not None:
                 progress(rnd, step, loss_v)

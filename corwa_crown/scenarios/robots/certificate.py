@@ -68,6 +68,9 @@ class RobotCertConfig:
     (:class:`AgentPush`) inside the learned term's clamp: away from every present
     neighbour at L-inf distance < agent_band, magnitude gain * min(band - |r|_inf,
     slope |r_x|) per axis (it is zero at r = 0, i.e. for padded slots);
+    agent_learned (default): the push is a learned ReLU net (hidden sizes agent_hidden) clipped to
+    the envelope gain * relu(min(band - |r|_inf, slope |r|_inf)) instead (issue 16: the pair
+    barrier queries then depend on it);
     k_prior [1/s]: formation prior inside the tanh,
     v_box tanh(gate(p) enc - (1 - gate(p)) k_prior e / v_box) (0: none); gate: Q =
     [x_lo, x_hi, y_lo, y_hi] [m], gate(p) = clip(L-inf distance outside Q / gate_ramp, 0, 1):
@@ -110,6 +113,8 @@ class RobotCertConfig:
     agent_band: float = 0.5
     agent_gain: float = 6.0
     agent_slope: float = 10.0
+    agent_learned: bool = True
+    agent_hidden: List[int] = field(default_factory=lambda: [16, 16])
     k_prior: float = 5.0
     gate: Optional[List[float]] = field(default_factory=lambda: [17.0, 23.0, -4.0, 4.0])
     gate_ramp: float = 0.5
@@ -120,8 +125,12 @@ class RobotCertConfig:
     a_pair: float = 18.0
     pair_region: Union[str, List[List[float]], None] = "push_free"
     # pair_crowd [m]: split each multi-neighbour pair query into 'every other present neighbour at
-    # L-inf distance >= pair_crowd' and separate '_crowded' queries for the rest (None: no split)
-    pair_crowd: Optional[float] = None
+    # L-inf distance >= pair_crowd' and separate '_crowded' queries for the rest (None: no split);
+    # pair_crowded_queries: emit those '_crowded' queries (off by default: under the even split
+    # they are refuted for every policy, a robot squeezed between two neighbours on opposite sides,
+    # so the pair certificate assumes no such neighbourhood (A3) and the rollouts measure it)
+    pair_crowd: Optional[float] = 0.5
+    pair_crowded_queries: bool = False
 
     def __post_init__(self) -> None:
         for k in ("v_box", "omega_max", "leader_scale", "e_clamp", "push_gain", "push_band", "wall",

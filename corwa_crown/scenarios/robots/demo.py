@@ -270,16 +270,17 @@ def run_ablation(out_dir, quick: bool = False, n_seeds: int = 5, encoders: Seque
                  query_timeout: Optional[float] = None, budget_per_variant: Optional[float] = None,
                  sim_steps: Optional[int] = None, train_seed: int = 0, sixteen: bool = True,
                  show_progress: bool = True, barrier_timeout: Optional[float] = None,
-                 margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = False,
-                 pair_timeout: Optional[float] = None, pair_agnostic: bool = False,
+                 margins: str = "sampled", train_seeds: int = 1, pair_barrier: bool = True,
+                 pair_timeout: Optional[float] = None, pair_agnostic: bool = True,
                  pair_crowd: Optional[float] = None, budgets: Optional[RobotBudgets] = None,
                  max_boxes: Optional[int] = None, barrier_max_boxes: Optional[int] = None,
                  pair_max_boxes: Optional[int] = None, executor_settings=None) -> dict:
     """Train, verify, simulate (forward-Euler and continuous plant), plot; write
     report.json under out_dir and return it.  margins: see :func:`model_error_section`.
-    pair_barrier: also train and verify the inter-robot DL-VCBF queries
-    (:mod:`corwa_crown.scenarios.robots.pair_barrier`; pair_timeout: their timeout, default the
-    query timeout; pair_agnostic: their policy-agnostic form; pair_crowd: RobotCertConfig.pair_crowd).
+    pair_barrier: also train and verify the inter-robot DL-VCBF queries (default; never for the
+    non-cooperative variant) (:mod:`corwa_crown.scenarios.robots.pair_barrier`; pair_timeout: their
+    timeout, default the query timeout; pair_agnostic: their form over (r, t) through the learned
+    neighbour push (default), else through the whole policy; pair_crowd: RobotCertConfig.pair_crowd).
     train_seeds: each learned variant is trained with seeds train_seed .. train_seed +
     train_seeds - 1 and every one is verified; the tables pool the runs of all of them
     (mean +- std over training seeds x initial states); plots, the verdict table and the

@@ -117,28 +117,34 @@ class PairBarrierQuery(_Query):
 class PairAgnosticQuery(_Query):
     """Policy-agnostic form of :class:`PairBarrierQuery` for p in the push-free boxes:
     z = (r_1..r_k, t[, s]) (N, 2k + 2 [+ 1]) -> (N, 1), the same output with
-    v = twist_clamp(s clamp(t + agent_push(r))) (s the role scale: a constant, or with scale_input
-    the last input, for the gated leader whose scale lies in [leader_scale, 1] outside Q)
+    v = twist_clamp(s clamp(t + agent_push(r))) (s the role scale, a constant; ``clip=False`` drops
+    the octagon: v = s clamp(t + agent_push(r)))
     and t a free input in [-v_box, v_box]^2 standing for v_box tanh(gate enc + (1 - gate) prior),
     which lies there whatever the encoder weights, p and e^ (push(p) = 0 on those boxes, so this
-    is the policy's twist exactly).  A proof holds for every encoder."""
-    policy_free = True
+    is the policy's twist exactly).  A proof holds for every encoder; with the learned neighbour
+    push (``agent_learned``, the default) it holds for the trained push net, which then decides
+    the verdict (the query is not policy-free: it reads core.agent, never core.enc)."""
+    reads_encoder = False
+
+    @property
+    def policy_free(self) -> bool:
+        return not self.core.agent.learned
 
     def __init__(self, cert: RobotCertificate, k: int, slot: int, drift: float, scale: float,
-                 scale_input: bool = False) -> None:
+                 clip: bool = True) -> None:
         super().__init__(cert, k)
         self.slot, self.drift, self.scale = int(slot), float(drift), float(scale)
-        # scale_input: the role scale is the last input (the gated leader's s in [leader_scale, 1])
-        self.scale_input = bool(scale_input)
+        # clip False: v = s a without the octagon (one corner of the gated leader's path, see
+        # build_pair_queries)
+        self.clip = bool(clip)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         c, k = self.cfg, self.k
         rs = self.rs(z, 0)
         t = z[:, 2 * k:2 * k + 2]
-        scale = z[:, 2 * k + 2:2 * k + 3] if self.scale_input else self.scale
         ap = self.core.agent([] if self.blind else rs)
         a = t if ap is None else _clamp(t + ap, -c.v_box, c.v_box)
-        v = self.core.clamp(scale * a)
+        v = self.core.clamp(self.scale * a) if self.clip else self.scale * a
         r = rs[self.slot]
         rx, ry = r[:, 0:1], r[:, 1:2]
         h = rx * rx + ry * ry - float(c.pair_distance) ** 2
@@ -183,7 +189,7 @@ class PairQuery(RobotQuery):
         import hashlib
         m = self.module
         extra = repr((type(m).__name__, getattr(m, "slot", None), getattr(m, "drift", None),
-                      getattr(m, "scale", None), getattr(m, "scale_input", None), GUARD))
+                      getattr(m, "scale", None), getattr(m, "clip", None), GUARD))
         return hashlib.sha256(super().fingerprint_material() + extra.encode()).digest()
 
 
@@ -246,6 +252,24 @@ def pair_p_boxes(cert: RobotCertificate) -> List[Box]:
     return [Box(np.array([b[0], b[2]], float), np.array([b[1], b[3]], float)) for b in reg]
 
 
+def agnostic_forms(role: str, s_lo: float, s_hi: float) -> List[tuple]:
+    """[(name suffix, scale, clip)]: the agnostic queries that cover one role.  A fixed scale s is
+    one query.  The gated leader's scale s ranges over [s_lo, s_hi = 1] (TwistCore.role_scale), and
+    instead of an input s (a product s a, measured 118k boxes against 8k for a fixed scale) it is
+    covered by corners: for fixed (r, a), s -> twist_clamp(s a) runs along the ray s a until the
+    octagon's slanted face (s = s*) and then affinely to twist_clamp(a) (twist_clamp's face map is
+    affine in s for a fixed sign pattern), so the path is [s_lo a, s* a] u [s* a, twist_clamp(a)]
+    with s* a in [s_lo a, a]; the condition c is affine in v for fixed r, so c > 0 at s_lo a (the
+    ``_leader`` query, clipped), at a (``_leader_unclipped``) and at twist_clamp(a) (the followers'
+    query, s = 1) give c > 0 on the whole path.  The followers' query must therefore be in the set
+    whenever a gated leader is (build_pair_queries emits both roles)."""
+    if s_hi == s_lo:
+        return [("", s_lo, True)]
+    if s_hi != 1.0:
+        raise ValueError(f"the gated leader's scale must rise to 1, got {s_hi}")
+    return [("", s_lo, True), ("_unclipped", 1.0, False)]
+
+
 def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None,
                        agnostic: bool = False) -> List[PairQuery]:
     """Per mask pattern (prefix k = 1..K present slots), present slot l and role:
@@ -292,30 +316,26 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
                 apart, near = ring_of(crowd, Rc), ring_of(hole, crowd)
                 others = [j for j in range(k) if j != l]
                 parts = [("", [inner if j == l else apart for j in range(k)])]
-                for m in others:   # slot m near, the others before m apart, after m anything
+                for m in others if c.pair_crowded_queries else []:   # slot m near, before m apart, after m any
                     parts.append((f"_crowded{m}", [inner if j == l else near if j == m else
                                                    apart if j < m else full for j in range(k)]))
             for suffix, slots in parts:
                 for role, sv in roles:
-                    if agnostic and suffix == "" and k > 1 and crowd is not None and crowd >= c.agent_band:
+                    if agnostic:
+                        T = ([-c.v_box] * 2, [c.v_box] * 2)
                         # exact reduction: every other slot at L-inf distance >= crowd >= agent_band
                         # has neighbour push exactly 0, and the agnostic form sees the other slots
                         # only through that push, so the query is slot l's alone (with D_k)
-                        T = ([-c.v_box] * 2, [c.v_box] * 2)
-                        m = PairAgnosticQuery(cert, 1, 0, pair_drift(cert, k), sv, s_hi[role] != sv)
-                        m.origin_slot = l
-                        S = [([sv], [s_hi[role]])] if m.scale_input else []
-                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}", "pair_barrier", k, m,
-                                             [_cat_boxes([rb, T] + S) for rb in inner],
-                                             ["r_x", "r_y", "t_x", "t_y"] + ["s"] * len(S)))
-                        continue
-                    if agnostic:
-                        T = ([-c.v_box] * 2, [c.v_box] * 2)
-                        m = PairAgnosticQuery(cert, k, l, pair_drift(cert, k), sv, s_hi[role] != sv)
-                        S = [([sv], [s_hi[role]])] if m.scale_input else []
-                        boxes = [_cat_boxes(list(rb) + [T] + S) for rb in itertools.product(*slots)]
-                        nm = [f"r{j}_{a}" for j in range(k) for a in "xy"] + ["t_x", "t_y"] + ["s"] * len(S)
-                        out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k, m, boxes, nm))
+                        alone = suffix == "" and k > 1 and crowd is not None and crowd >= c.agent_band
+                        kk, ll = (1, 0) if alone else (k, l)
+                        boxes = [_cat_boxes([rb, T]) for rb in inner] if alone else \
+                            [_cat_boxes(list(rb) + [T]) for rb in itertools.product(*slots)]
+                        nm = ["r_x", "r_y"] if alone else [f"r{j}_{a}" for j in range(k) for a in "xy"]
+                        for tail, scale, clip in agnostic_forms(role, sv, s_hi[role]):
+                            m = PairAgnosticQuery(cert, kk, ll, pair_drift(cert, k), scale, clip)
+                            m.origin_slot = l
+                            out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}{tail}", "pair_barrier", k, m,
+                                                 boxes, nm + ["t_x", "t_y"]))
                         continue
                     boxes = [_cat_boxes([pb, Ec] + list(rb) + [([s_lo[role]], [s_hi[role]])]) for pb in P
                              for rb in itertools.product(*slots)]

@@ -155,17 +155,38 @@ class UnsafeDistancePrior(nn.Module):
 
 
 class AgentPush(nn.Module):
-    """Piecewise-linear repulsion (N, 2) [m/s] from the neighbours at relative positions
-    r_j = p_j - p_i: per neighbour and axis a,
+    """Repulsion (N, 2) [m/s] from the neighbours at relative positions r_j = p_j - p_i, summed
+    over the slots.  Both forms are zero once |r_j|_inf >= band and at r_j = 0 (so a padded
+    slot, whose r is 0, contributes nothing).
+
+    Designed (``learned=False``): per neighbour and axis a,
 
         -gain * (relu(min(P_j, slope r_ja)) - relu(min(P_j, -slope r_ja))),  P_j = band - |r_j|_inf,
 
-    i.e. away from the neighbour along each axis, zero once |r_j|_inf >= band, and zero
-    at r_j = 0 (so a padded slot, whose r is 0, contributes nothing)."""
+    i.e. away from the neighbour along each axis.
 
-    def __init__(self, gain: float, band: float, slope: float) -> None:
+    Learned (``learned=True``, issue 16): per neighbour, a small ReLU net phi (shared by the
+    slots, input r_j / band) inside a designed envelope,
+
+        gain m_j tanh(phi(r_j / band)),   m_j = relu(min(P_j, slope |r_j|_inf)),
+
+    so the direction and size of the push are learned and only its support and its largest
+    size are designed.  Why tanh and not a clip to the envelope: a clip has zero gradient where
+    it is active, and a randomly initialised net that pushes towards the neighbour at full size
+    never learns out of it (measured: 300 CEGIS steps left the pair queries' worst sample at
+    -0.362 to four digits); the product m_j tanh(.) is bilinear in two bounded terms, which
+    CROWN relaxes.  The net starts random (its seed is the certificate's); with phi = 0 the
+    push is 0 and the pair barrier queries are refuted (the learned part decides them)."""
+
+    def __init__(self, gain: float, band: float, slope: float, learned: bool = False,
+                 hidden: Sequence[int] = (16, 16)) -> None:
         super().__init__()
         self.gain, self.band, self.slope = float(gain), float(band), float(slope)
+        self.learned = bool(learned) and self.gain > 0.0 and self.band > 0.0
+        if self.learned:
+            from ...nets.mlp import MLP
+            self.net = MLP(2, 2, hidden=tuple(hidden), act="relu", centre=np.zeros(2),
+                           scale=np.full(2, self.band))
 
     def forward(self, rs: Sequence[torch.Tensor]) -> Optional[torch.Tensor]:
         if not rs or self.gain == 0.0 or self.band == 0.0:
@@ -173,12 +194,16 @@ class AgentPush(nn.Module):
         tot = None
         for r in rs:
             rx, ry = r[:, 0:1], r[:, 1:2]
-            pyr = self.band - _max(_absd(rx, 0.0), _absd(ry, 0.0))
-            px = torch.relu(_min(pyr, self.slope * rx)) - torch.relu(_min(pyr, (-self.slope) * rx))
-            py = torch.relu(_min(pyr, self.slope * ry)) - torch.relu(_min(pyr, (-self.slope) * ry))
-            t = torch.cat([px, py], dim=1)
+            linf = _max(_absd(rx, 0.0), _absd(ry, 0.0))
+            pyr = self.band - linf
+            if self.learned:
+                t = torch.relu(_min(pyr, self.slope * linf)) * self.gain * torch.tanh(self.net(r))
+            else:
+                px = torch.relu(_min(pyr, self.slope * rx)) - torch.relu(_min(pyr, (-self.slope) * rx))
+                py = torch.relu(_min(pyr, self.slope * ry)) - torch.relu(_min(pyr, (-self.slope) * ry))
+                t = torch.cat([px, py], dim=1) * (-self.gain)
             tot = t if tot is None else tot + t
-        return tot * (-self.gain)
+        return tot
 
 
 class RegionGate(nn.Module):
@@ -221,7 +246,7 @@ class TwistCore(nn.Module):
         self.push = SafetyPush(geom, cfg.push_gain, cfg.push_band, cfg.h_margin)
         self.v_sum = None if cfg.v_sum is None else float(cfg.v_sum)
         self.leader_scale, self.leader_gated = float(cfg.leader_scale), bool(cfg.leader_gated)
-        self.agent = AgentPush(cfg.agent_gain, cfg.agent_band, cfg.agent_slope)
+        self.agent = AgentPush(cfg.agent_gain, cfg.agent_band, cfg.agent_slope, cfg.agent_learned, cfg.agent_hidden)
         self.k_prior = float(cfg.k_prior)
         self.gate = RegionGate(cfg.gate, cfg.gate_ramp) if cfg.gate is not None else None
 

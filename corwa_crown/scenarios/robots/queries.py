@@ -198,6 +198,9 @@ class _Query(nn.Module):
     #: True when the output does not depend on the learned policy weights (only on h,
     #: the fixed push and the constants), so a verdict can be shared between encoders
     policy_free = False
+    #: False for modules that never evaluate core.enc / core.agent (their weights then stay out
+    #: of the fingerprint, so e.g. every encoder variant shares one verdict)
+    reads_encoder = True
 
     def rs(self, z: torch.Tensor, a: int) -> List[torch.Tensor]:
         return [z[:, a + 2 * j:a + 2 * j + 2] for j in range(self.k)]
@@ -408,7 +411,10 @@ class RobotQuery:
 
         m = self.module
         reduced = bool(getattr(m, "reduced", False))
-        skip_enc = bool(getattr(m, "policy_free", False) or reduced)
+        skip_enc = bool(getattr(m, "policy_free", False) or reduced or not getattr(m, "reads_encoder", True))
+        # the learned neighbour push: read only by modules that run the twist with use_agent, and
+        # by the pair modules (which are not policy_free while the push is learned)
+        skip_agent = bool(getattr(m, "policy_free", False) or reduced or not getattr(m, "use_agent", True))
         skip_h = reduced or self.kind in ("lyap_level", "lyap_goal", "lyap_reach_level")
         hsh = hashlib.sha256()
         flags = {k: getattr(m, k, None) for k in ("agnostic", "leader", "reduced", "use_enc", "use_agent", "blind",
@@ -421,7 +427,8 @@ class RobotQuery:
                          repr(m.core.push.geom.X), repr(m.core.push.geom.X_in))).encode())
         dead = dead_prefixes(m)
         for name, t in sorted(m.state_dict().items()):
-            if (skip_enc and name.startswith("core.enc.")) or (skip_h and name.startswith("h.")):
+            if (skip_enc and name.startswith("core.enc.")) or (skip_h and name.startswith("h.")) or \
+                    (skip_agent and name.startswith("core.agent.")):
                 continue
             if any(name.startswith(d) for d in dead):
                 continue

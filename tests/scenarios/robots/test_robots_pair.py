@@ -146,7 +146,7 @@ def test_pair_far_is_proven_and_dense_sampling_agrees(system):
 
 def test_pair_queries_depend_on_the_encoder(system):
     cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets")
-    cfg = RobotCegisConfig(pair_barrier=True)
+    cfg = RobotCegisConfig(pair_barrier=True, pair_agnostic=False)
     qs = robot_queries(cert, cfg)
     dep = [q.name for q in qs if depends_on_training(q, cfg)]
     assert {q.name for q in qs if q.kind == "pair_barrier"} <= set(dep)
@@ -183,7 +183,7 @@ def test_corrupted_encoder_is_refuted_with_a_confirmed_counterexample(system, tm
     the freshly initialised encoder finds no violation (the default push, 4, is strong enough to
     hold the k = 1 condition for every encoder output in this region: there it does not decide)."""
     # free space, gate = 1, no obstacle push
-    cfg = RobotCertConfig(pair_region=[[1.0, 4.0, -3.0, 3.0]], agent_gain=2.0)
+    cfg = RobotCertConfig(pair_region=[[1.0, 4.0, -3.0, 3.0]], agent_gain=2.0, agent_learned=False)
     fresh = RobotCertificate(system, cfg, encoder=encoder, seed=5)
     q0 = [q for q in build_pair_queries(fresh, ks=[1]) if q.kind == "pair_barrier"][0]
     with torch.no_grad():
@@ -217,9 +217,9 @@ def test_pair_fingerprints_tell_roles_slots_and_forms_apart(system):
 
 @pytest.mark.parametrize("gain,expect", [(6.0, "unsat"), (0.0, "sat")])
 def test_agnostic_single_neighbour_query(system, gain, expect):
-    """k = 1, policy-agnostic form (every encoder output): proven with the default neighbour push,
-    refuted without it; dense sampling agrees with the verdict, and the counterexample re-evaluates."""
-    cert = RobotCertificate(system, RobotCertConfig(agent_gain=gain), encoder="deepsets")
+    """k = 1, policy-agnostic form (every encoder output), designed neighbour push: proven with the
+    designed push at gain 6, refuted without it; dense sampling agrees with the verdict, and the counterexample re-evaluates."""
+    cert = RobotCertificate(system, RobotCertConfig(agent_gain=gain, agent_learned=False), encoder="deepsets")
     qs = [q for q in build_pair_queries(cert, ks=[1], agnostic=True) if q.kind == "pair_barrier"]
     # a box budget decides (the timeout is a safety cap), so a busy machine does not change the verdict
     res = verify_queries(qs, 900.0, max_boxes=60000)
@@ -241,7 +241,8 @@ def test_two_neighbours_apart_proven_crowded_refuted(system):
     the slot-0 query (exactly reduced to slot 0 alone, drift D_2) is proven; the crowded remainder
     (both neighbours within 0.5: a robot squeezed between two) is refuted for every policy, with a
     counterexample that re-evaluates in float64."""
-    cert = RobotCertificate(system, RobotCertConfig(pair_crowd=0.5), encoder="deepsets")
+    cert = RobotCertificate(system, RobotCertConfig(pair_crowd=0.5, pair_crowded_queries=True, agent_learned=False),
+                            encoder="deepsets")
     qs = {q.name: q for q in build_pair_queries(cert, ks=[2], agnostic=True)}
     assert {"pair_n2_s0_follower", "pair_n2_s0_follower_crowded1", "pair_n2_s1_leader_crowded0"} <= set(qs)
     apart, crowded = qs["pair_n2_s0_follower"], qs["pair_n2_s0_follower_crowded1"]
