@@ -39,9 +39,18 @@ def run_demo_cli(args) -> int:
         print(f"plant: {me['plant_model']} (eta {sd['eta']:.2e} m/s, a bound); Theorem 3 margins for comparison: "
               f"T e^V {me['per_step_budget']['T_e_V']:.3g}, T e^h {me['per_step_budget']['T_e_h']:.3g} "
               f"({t3['note']})")
+    for name, pb in report.get("pair_barrier", {}).items():
+        a, z = pb["assumptions"], pb.get("zeroed_push")
+        print(f"pair barrier, {name}: Upsilon_pair {'ok' if pb['coupling']['ok'] else 'FAILED'}; measured on "
+              f"{a['runs']} continuous-plant runs (not proven): min pair distance {a['min_pair_distance']:.3f} m, "
+              f"A1 robot-steps outside the push-free boxes {a['A1_robot_steps_outside_pair_region']}/"
+              f"{a['robot_steps']}, A2 violations {a['A2_violations']}, A3 crowded robot-steps "
+              f"{a['crowded_robot_steps']}"
+              + (f"; push net zeroed: {z['n_sat']}/{z['n_queries']} pair queries refuted" if z else ""))
     verdicts = _verdicts(report.get("verification", {}))
     n_ok = sum(v == "unsat" for v in verdicts)
-    coupling_ok = all(c.get("ok", False) for c in report.get("coupling", {}).values())
+    coupling_ok = all(c.get("ok", False) for c in report.get("coupling", {}).values()) and \
+        all(pb["coupling"]["ok"] for pb in report.get("pair_barrier", {}).values())
     certified = bool(verdicts) and n_ok == len(verdicts) and coupling_ok
     print(f"robots: {n_ok}/{len(verdicts)} queries unsat; Lambda / Upsilon checks "
           f"{'ok' if coupling_ok else 'FAILED'}; {'certified' if certified else 'NOT certified'}; "

@@ -131,9 +131,16 @@ PROVEN = (
     "Inside Q the policy is the fixed formation prior (the learned encoder term is gated off there and the "
     "neighbour push is off at that separation), so the Lyapunov verdicts do not depend on the encoder; the "
     "queries are posed over (e, d) / (e, d - v0) only, which is exact on their boxes. NOT proven: the leader reaching "
-    "{V <= reach_level} through the obstacle field, the followers' convergence outside their boxes P_i, "
-    "inter-robot collision avoidance (the neighbour push keeps robots apart in simulation "
-    "only). A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
+    "{V <= reach_level} through the obstacle field, the followers' convergence outside their boxes P_i. "
+    "Pair queries (pair_*, inter-robot DL-VCBF h_ij = |p_j - p_i|^2 - d^2 over the potential-communication "
+    "pairs, Upsilon_pair = -a_pair I), when all unsat: every pair that starts at distance >= d keeps it at every "
+    "sample step ({plant_pair}), for every mask pattern (prefix k = 1..M-1 present slots) and every "
+    "switching sequence, through the learned neighbour push (the queries read its weights; the encoder term is a "
+    "free input in the twist box), under three assumptions that are measured on the rollouts "
+    "(pair_barrier.assumptions), not proven: A1 every robot in the push-free boxes, A2 every pair closer than "
+    "d + 2 step_reach in both robots' slots, A3 no robot with two other robots at L-inf distance < pair_crowd "
+    "(the crowded neighbourhoods, refuted for every policy under the even split of the pair condition). "
+    "A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
     "(same function and boxes, by fingerprint) verified earlier in the same run.")
 
 PLANTS = {
@@ -149,7 +156,51 @@ PLANTS = {
 
 def what_is_proven(margins: str) -> str:
     """The statement an all-unsat set makes, for plant reading ``margins``."""
-    return PROVEN.replace("{plant}", PLANTS[margins])
+    pair = ("the continuous-time plant at the samples, distance >= d - 2 step_reach between them"
+            if margins == "sampled" else "the forward-Euler model")
+    return PROVEN.replace("{plant}", PLANTS[margins]).replace("{plant_pair}", pair)
+
+
+def save_certificate(path: Path, cert: RobotCertificate, cfg: RobotCegisConfig) -> None:
+    """The trained nets and what rebuilds them (:func:`load_certificate`)."""
+    torch.save({"state_dict": cert.state_dict(), "cert_config": dataclasses.asdict(cert.cfg),
+                "encoder": cfg.encoder, "hidden": list(cfg.hidden), "seed": cfg.seed, "blind": cfg.blind,
+                "h_net_scale": cfg.h_net_scale}, path)
+
+
+def load_certificate(path: Path, system: RobotTeamSystem) -> RobotCertificate:
+    """A certificate saved by :func:`save_certificate`, for ``system`` (same K and obstacles; the
+    team size may differ, as for the 16-robot reuse)."""
+    d = torch.load(path, map_location="cpu", weights_only=False)
+    cert = RobotCertificate(system, RobotCertConfig(**d["cert_config"]), encoder=d["encoder"],
+                            hidden=tuple(d["hidden"]), seed=d["seed"], blind=d["blind"], h_net_scale=d["h_net_scale"])
+    cert.load_state_dict(d["state_dict"])
+    return cert
+
+
+def pair_section(system: RobotTeamSystem, cert: RobotCertificate, cfg: RobotCegisConfig, rollout: RobotRollout,
+                 cache: dict, max_boxes: int = 20000) -> dict:
+    """The pair barrier's side conditions for one trained variant: Upsilon_pair (pair_coupling_report),
+    the assumptions A1-A3 measured on ``rollout`` (pair_assumption_stats), and the learned push's
+    ablation: every pair query re-verified with the push net zeroed (box budget ``max_boxes``), whose
+    refutations show that the trained weights carry the proofs."""
+    import copy
+
+    from .pair_barrier import pair_assumption_stats, pair_coupling_report
+    zero = copy.deepcopy(cert)
+    last = zero.core.agent.net.body[-1] if zero.core.agent.learned else None
+    out = {"coupling": pair_coupling_report(cert), "assumptions": pair_assumption_stats(system, rollout.states, cert)}
+    if last is None:
+        out["zeroed_push"] = None
+        return out
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+    qs = [q for q in robot_queries(zero, cfg) if q.kind == "pair_barrier"]
+    res = verify_queries(qs, cfg.query_timeout_s, cfg.probe_samples, cache=cache, max_boxes=max_boxes)
+    out["zeroed_push"] = {"n_queries": len(res), "n_sat": sum(r.verdict == "sat" for r in res),
+                          "max_boxes": max_boxes, "verdicts": {r.name: r.verdict for r in res}}
+    return out
 
 
 def sixteen_robot_config(base: RobotTeamConfig) -> RobotTeamConfig:
@@ -258,6 +309,10 @@ def certify_team(system: RobotTeamSystem, trained: RobotCertificate, cfg: RobotC
     n_unsat = sum(r.verdict == "unsat" for r in res)
     safe0 = initial_positions_safe(system, cert)
     cpl = coupling_report(system, cert.cfg)
+    if any(q.kind == "pair_barrier" for q in qs):   # Upsilon_pair over this team's potential pairs
+        from .pair_barrier import pair_coupling_report
+        cpl = dict(cpl, pair=pair_coupling_report(cert))
+        cpl["ok"] = bool(cpl["ok"] and cpl["pair"]["ok"])
     return {"n_robots": system.q, "n_queries": len(res), "n_unsat": n_unsat,
             "n_reused": sum("reused" in r.message for r in res), "initial_positions_safe": bool(safe0),
             "coupling_ok": cpl["ok"], "coupling": cpl,
@@ -336,6 +391,7 @@ def _run_ablation(out_dir, quick, n_seeds, encoders, noncoop, steps, rounds, que
     rollouts = {}
     certs: Dict[str, RobotCertificate] = {}
     cfgs: Dict[str, RobotCegisConfig] = {}
+    pairs: Dict[str, dict] = {}   # the pair barrier's coupling, measured assumptions, zeroed-push ablation
     variants = _variants(encoders, noncoop)
     cache: dict = {}   # verdicts of identical queries (same function, same boxes) are shared between variants
     bar = progress_bar(variants, desc="robots ablation", disable=not show_progress)
@@ -354,6 +410,7 @@ def _run_ablation(out_dir, quick, n_seeds, encoders, noncoop, steps, rounds, que
             res = run_robots_cegis(system, cfg_s, cache=cache, executor=executor)
             if ts == 0:   # the first training seed's certificate: verdict table, plots, 16 robots
                 cfgs[v["name"]], cegis[v["name"]], certs[v["name"]] = cfg_s, res.to_dict(), res.cert
+                save_certificate(out / f"certificate_{v['name']}.pt", res.cert, cfg_s)
                 cegis[v["name"]]["other_train_seeds"] = []
             else:
                 cegis[v["name"]]["other_train_seeds"].append(res.to_dict())
@@ -363,6 +420,8 @@ def _run_ablation(out_dir, quick, n_seeds, encoders, noncoop, steps, rounds, que
                                                                                  v["blind"])),
                                    x0=x0, n_steps=T_sim))
         r, rc = _pool(runs), _pool(runs_c)
+        if cfg.pair_barrier and not v["blind"]:
+            pairs[v["name"]] = pair_section(system, certs[v["name"]], cfgs[v["name"]], rc, cache)
         rollouts[v["name"]] = r
         rows[v["name"]] = _summ(robot_metrics(system, r))
         rows_cont[v["name"]] = _summ(robot_metrics(cont, rc))
@@ -402,6 +461,7 @@ def _run_ablation(out_dir, quick, n_seeds, encoders, noncoop, steps, rounds, que
         "coupling": {name: coupling_report(system, c.cfg) for name, c in certs.items()},
         "table": rows, "table_continuous_plant": rows_cont, "table_16_robots": big, "verification": cegis,
         "verification_16_robots": cert16,
+        "pair_barrier": pairs,
         "budgets": budgets_report(budgets, bool(pair_barrier), cegis, cert16),
         "what_is_proven": what_is_proven(margins),
         "files": files, "seconds": time.monotonic() - t0,

@@ -56,17 +56,14 @@ queries left unproven) no robot has two other robots at L-inf distance < pair_cr
 *measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
 plant) the distance is >= d - 2 step_reach.
 
-**Status** (measured on issue-16, 2 shared cores under load; tools/robots_pair.py):
-agnostic form with the default neighbour push and pair_crowd = 0.5: pair_far, pair_n1_s0_{leader,
-follower}, pair_n2_s{0,1}_{leader,follower} unsat (1-47 s each, 85 s for all), every
-``_crowded`` query sat (a robot squeezed between two neighbours on opposite sides: under the even
-split no twist satisfies both halves, for any policy); without the neighbour push (agent_gain 0)
-pair_n1 is sat.  Through the policy: sampled minima > 0 for k = 1 and for k = 2 apart, but the
-verifier times out (7 / 9 inputs with the bilinear r.v through the encoder: one p box of 0.5 m with
-the full e^ range certified 50 % of the r ring in 60 s), so no verdict there depends on the trained
-encoder yet.  Inside the obstacle / wall push bands (p outside the push-free boxes) the split fails
-(a robot pushed towards a neighbour by the obstacle push: sampled counterexamples with
-pair_region 'X'), which is why A1 is needed.
+**Status.**  By default (``RobotCegisConfig.pair_agnostic``) the queries take the agnostic form
+over (r, t) through the *learned* neighbour push (``agent_learned``: a ReLU net inside a designed
+envelope, :class:`~corwa_crown.scenarios.robots.policy.AgentPush`), so the trained push net decides
+them: zeroed or freshly initialised it gets them refuted.  The gated leader is covered by three
+corner queries (:func:`agnostic_forms`).  The '_crowded' queries are refuted for every policy under
+the even split and are not emitted by default (A3).  The form through the whole policy (7-9 inputs
+with the bilinear r.v through the encoder) is kept as an option; the verifier does not finish it in
+the default budgets.  docs/theory.md 5.14 has the argument, the README the measured box counts.
 """
 from __future__ import annotations
 

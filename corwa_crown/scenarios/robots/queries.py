@@ -142,9 +142,9 @@ diag(-a_h) plus mu_c on every present neighbour, with 0 <= T a_h, T a_V <= 1):
    **Not proven**: that the robots reach
    their boxes and stay there (observed in simulation only; for the leader, reaching
    the reach region through the obstacle field), anything about
-   inter-robot collisions (the neighbour push keeps them apart in simulation; the
-   opt-in pair queries of :mod:`corwa_crown.scenarios.robots.pair_barrier`, issue #16,
-   say what is proven there and what is not), and anything while a
+   inter-robot collisions beyond what the pair queries of
+   :mod:`corwa_crown.scenarios.robots.pair_barrier` (issue #16, on by default, through the learned
+   neighbour push) prove under their measured assumptions A1-A3, and anything while a
    robot is outside its box.
 A single sat / timeout / unknown query means the corresponding statement is not
 proven; barrier and Lyapunov statements are independent of each other.

@@ -10,6 +10,7 @@ module computes exactly what the proof claims.  Nothing here is used for a verdi
 """
 from __future__ import annotations
 
+import copy
 from typing import Optional, Sequence
 
 import numpy as np
@@ -20,13 +21,22 @@ from .certificate import RobotCertConfig, RobotGeometry
 from .queries import LyapunovQuery, RobotQuery, _Query
 
 
-def agent_push_numpy(cfg: RobotCertConfig, rs: Sequence[np.ndarray]) -> np.ndarray:
-    """AgentPush with numpy min/abs/sign (reference for the tests): rs [(N, 2)] -> (N, 2)."""
+def agent_push_numpy(cfg: RobotCertConfig, rs: Sequence[np.ndarray], net=None) -> np.ndarray:
+    """AgentPush with numpy min/abs/sign (reference for the tests): rs [(N, 2)] -> (N, 2).
+    net: the learned push's phi (a torch module, evaluated in float64) when cfg.agent_learned."""
     N = rs[0].shape[0] if rs else 0
     out = np.zeros((N, 2))
     for r in rs:
-        pyr = cfg.agent_band - np.abs(r).max(axis=1, keepdims=True)
-        out -= cfg.agent_gain * np.sign(r) * np.maximum(np.minimum(pyr, cfg.agent_slope * np.abs(r)), 0.0)
+        linf = np.abs(r).max(axis=1, keepdims=True)
+        pyr = cfg.agent_band - linf
+        if cfg.agent_learned:
+            if net is None:
+                raise ValueError("agent_learned: pass the push net")
+            with torch.no_grad():
+                phi = copy.deepcopy(net).double()(torch.as_tensor(r, dtype=torch.float64)).numpy()
+            out += cfg.agent_gain * np.maximum(np.minimum(pyr, cfg.agent_slope * linf), 0.0) * np.tanh(phi)
+        else:
+            out -= cfg.agent_gain * np.sign(r) * np.maximum(np.minimum(pyr, cfg.agent_slope * np.abs(r)), 0.0)
     return out
 
 
@@ -68,7 +78,8 @@ def direct_formula(q: RobotQuery, z: torch.Tensor) -> torch.Tensor:
         prior = -c.k_prior * e / c.v_box
         pre = gt * en + (1.0 - gt) * prior if c.gate is not None else en + prior
         slots = [] if m.blind else [r.numpy() for r in rs]
-        ap = torch.as_tensor(agent_push_numpy(c, slots), dtype=z.dtype) if slots else 0.0
+        net = getattr(m.core.agent, "net", None)
+        ap = torch.as_tensor(agent_push_numpy(c, slots, net), dtype=z.dtype) if slots else 0.0
         a = torch.clamp(c.v_box * torch.tanh(pre) + ap, -c.v_box, c.v_box)
         return twist_clamp_numpy(push + scale * a, c.v_box, c.v_sum)
 

@@ -92,7 +92,7 @@ def test_reduced_lyapunov_queries_equal_the_full_twist(system):
 def test_agent_push_separates_and_vanishes(system):
     from corwa_crown.scenarios.robots.reference import agent_push_numpy
     from corwa_crown.scenarios.robots.policy import AgentPush
-    c = RobotCertConfig()
+    c = RobotCertConfig(agent_learned=False)   # the designed push (the learned one: test_robots_learned_push)
     ap = AgentPush(c.agent_gain, c.agent_band, c.agent_slope)
     rng = np.random.default_rng(0)
     r = rng.uniform(-1.0, 1.0, size=(5000, 2))
@@ -298,7 +298,8 @@ def test_cegis_smoke_result_fields(system):
     cfg = RobotCegisConfig(encoder="mlp", steps=5, rounds=1, query_timeout_s=0.5, time_budget_s=20.0,
                            imitation_runs=1, imitation_stride=50, pgd_every=0)
     res = run_robots_cegis(system, cfg)
-    assert len(res.queries) == len(build_queries(res.cert, agnostic_barrier=cfg.agnostic_barrier))
+    from corwa_crown.scenarios.robots.cegis import robot_queries
+    assert len(res.queries) == len(robot_queries(res.cert, cfg))
     for q in res.queries:
         assert q.verdict in ("unsat", "sat", "timeout", "unknown", "error")
         assert 0.0 <= q.certified_fraction <= 1.0 and q.seconds >= 0.0
@@ -316,13 +317,14 @@ def test_sixteen_robot_team_queries_are_the_four_robot_queries(system):
     certify_team takes every verdict from the cache."""
     from corwa_crown.scenarios.robots.demo import certify_team, sixteen_robot_config
     from corwa_crown.scenarios.robots.cegis import QueryResult, query_fingerprint
+    from corwa_crown.scenarios.robots.cegis import robot_queries
     c4 = RobotCertificate(system, RobotCertConfig(), seed=2)
     s16 = RobotTeamSystem(sixteen_robot_config(system.cfg))
-    q4 = build_queries(c4, agnostic_barrier=True)
+    cfg = RobotCegisConfig(seed=2)
+    q4 = robot_queries(c4, cfg)   # the pair queries included
     # a stand-in cache: these verdicts are not computed here; only the plumbing is tested
     cache = {query_fingerprint(q): (QueryResult(q.name, q.kind, "unsat" if i % 2 else "timeout", 1.0, 1.0, tags={"k": q.k}), 1e9)
              for i, q in enumerate(q4)}
-    cfg = RobotCegisConfig(seed=2)
     out = certify_team(s16, c4, cfg, cache)
     assert out["n_robots"] == 16 and out["n_queries"] > len(q4)
     assert out["n_reused"] == out["n_queries"] and out["initial_positions_safe"]
@@ -334,7 +336,8 @@ def test_sixteen_robot_team_queries_are_the_four_robot_queries(system):
     c16 = RobotCertificate(s16, RobotCertConfig(), seed=2)
     c16.load_state_dict(c4.state_dict())
     fp4 = {query_fingerprint(q): q.name for q in q4}
-    for q, r in zip(build_queries(c16, agnostic_barrier=True), out["queries"]):
+    assert any(n.startswith("pair_") for n in names)
+    for q, r in zip(robot_queries(c16, cfg), out["queries"]):
         assert (r["verdict"] == "unsat") == (fp4[query_fingerprint(q)] in unsat4)
 
 

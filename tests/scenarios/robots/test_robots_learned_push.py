@@ -174,3 +174,22 @@ def test_fingerprints_see_the_push_net_where_it_is_read(system):
     assert all(fp1[n] == fp0[n] for n in fixed)
     # a blind (non-cooperative) policy has no neighbour push: no pair queries at all
     assert not [q for q in robot_queries(cert, RobotCegisConfig(blind=True)) if q.kind.startswith("pair")]
+
+
+def test_demo_pair_section_reports_coupling_assumptions_and_zeroed_ablation(system):
+    """The demo's pair section on a short rollout: Upsilon_pair ok, the assumption counts come from
+    the rollout, and with the push net zeroed every pair query is refuted (the trained push is what a
+    proof rests on; the certificate passed in is left untouched)."""
+    from corwa_crown.scenarios.robots.demo import pair_section
+    from corwa_crown.scenarios.robots.metrics import simulate
+    from corwa_crown.scenarios.robots.nominal import policies_controller
+    cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets", seed=0)
+    before = {k: v.clone() for k, v in cert.state_dict().items()}
+    ro = simulate(system, policies_controller(system, cert.policies()), x0=system.initial_states(
+        2, torch.Generator().manual_seed(0)), n_steps=20)
+    out = pair_section(system, cert, RobotCegisConfig(query_timeout_s=600.0), ro, cache={}, max_boxes=2000)
+    assert out["coupling"]["ok"]
+    assert out["assumptions"]["runs"] == 2 and out["assumptions"]["robot_steps"] == 2 * 21 * system.q
+    z = out["zeroed_push"]
+    assert z["n_queries"] == len(z["verdicts"]) > 0 and z["n_sat"] == z["n_queries"], z
+    assert all(torch.equal(before[k], v) for k, v in cert.state_dict().items())

@@ -207,9 +207,10 @@ def test_corrupted_encoder_is_refuted_with_a_confirmed_counterexample(system, tm
 
 def test_pair_fingerprints_tell_roles_slots_and_forms_apart(system):
     """Two pair queries that differ only in a module constant (role scale, slot, drift) must never
-    share a cached verdict."""
+    share a cached verdict.  (pair_crowd None: with the default split the k = 2 'apart' queries of
+    slots 0 and 1 are the same function, slot l alone, and share a fingerprint on purpose.)"""
     from corwa_crown.certificate.query import query_fingerprint
-    cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets")
+    cert = RobotCertificate(system, RobotCertConfig(pair_crowd=None), encoder="deepsets")
     qs = build_pair_queries(cert) + [q for q in build_pair_queries(cert, agnostic=True) if q.kind != "pair_far"]
     fps = [query_fingerprint(q) for q in qs]
     assert len(set(fps)) == len(fps)
