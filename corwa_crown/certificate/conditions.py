@@ -103,6 +103,11 @@ class CertificateConfig:
     # modal goal query: "inclusion" (the parallelogram {|y| <= c_hat} inside the goal box)
     # or "reach" (inside the goal box or some V component above its level; certificate/goal_reach.py)
     goal_form: str = "inclusion"
+    # barrier query with the successor's concave kink split into two outputs (their minimum
+    # is the barrier output exactly; BarrierInvariance.enable_split): needs a barrier prior
+    # with a ``kink_form`` (the platoon's HeadwayPrior).  Off: the one-output graph that the
+    # shipped benchmark was exported with.
+    barrier_split: bool = False
 
     def __post_init__(self) -> None:
         if self.beta < 1.0:
@@ -379,7 +384,40 @@ class LyapunovDecrease(ConditionModule):
 
 
 class BarrierInvariance(ConditionModule):
+    """One output h_i(y_i+) - (1 + T mu_ii) h_i(y_i) - T sum_j mu_ij h_j(y_j) - T e^h; with
+    split_kink (:meth:`enable_split`) two outputs whose minimum is exactly that one."""
+
     n_out = 1
+    split_kink = False
+
+    def enable_split(self) -> None:
+        """Write h_i(y_i+) = net(y+) + base(y+) - c relu(t(y+)) (c >= 0: the barrier prior's
+        ``kink_form``) and -c relu(t) as min(0, -c t): the output becomes the two outputs
+        rest + net(y+) + base(y+) and the same minus c t(y+), whose minimum is the one output
+        (min(p, q) > 0 iff p > 0 and q > 0: the claim is unchanged).  Why: the successor's
+        kink t(y+) = 0 (the platoon: v+ = v_pred+) cuts every box obliquely, and CROWN's
+        chord over it, added to the relaxation of the current state's kink t(y) = 0 a
+        step away, was what branch-and-bound paid for (docs/training.md)."""
+        h = self.h[str(self.i)]
+        prior = getattr(h, "prior", None)
+        if prior is None or not callable(getattr(prior, "kink_form", None)) or not hasattr(h, "net"):
+            raise ValueError(f"agent {self.i + 1}: certificate.barrier_split needs a barrier prior with "
+                             f"kink_form (h = net + prior), got {type(prior).__name__}")
+        if not float(prior.kink_coeff()) >= 0.0:
+            raise ValueError(f"agent {self.i + 1}: barrier_split needs a kink coefficient >= 0, "
+                             f"got {prior.kink_coeff()}")
+        self.split_kink = True
+        self.n_out = 2
+        # the two rows share the current state's convex kink relu(t(y)): each prefers the
+        # other lower slope of it, which one CROWN pass cannot give (verify.bab BabConfig.flip_slopes)
+        self.bab_hints = {"flip_slopes": True}
+
+    def _split_successor(self, y_next: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+        """(N, 2): h_i(y+) - rest written as min(p, p - c t(y+)) (see enable_split)."""
+        h = self.h[str(self.i)]
+        base, t = h.prior.kink_form(y_next)
+        p = h.net(y_next) + base - rest
+        return torch.cat([p, p - t * float(h.prior.kink_coeff())], dim=1)
 
     def evaluate(self, z: torch.Tensor) -> torch.Tensor:
         i, T, co, C = self.i, self.dt, self.coeffs, self._coef()
@@ -401,6 +439,13 @@ class BarrierInvariance(ConditionModule):
                 levels += self.comp_levels(j, self.Vv(j, nst[k], aux))
         w_next = sysm.observe(i, nxt)
         hi_now = self.h[str(i)](torch.cat([x, w], dim=1))
+        if self.split_kink:
+            rest = hi_now * (1.0 + T * co.scalar(C["Upsilon"][i][i]))
+            if coupling is not None:
+                rest = rest + coupling
+            out = self._split_successor(torch.cat([x_next, w_next], dim=1), rest + T * self.margins.e_h)
+            levels = self.comp_levels(i, self.Vv(i, x, w)) + levels
+            return self.apply_guard(out, levels, C)
         out = self.h[str(i)](torch.cat([x_next, w_next], dim=1)) - hi_now * (1.0 + T * co.scalar(C["Upsilon"][i][i]))
         if coupling is not None:
             out = out - coupling
@@ -639,6 +684,8 @@ def build_conditions(system: InterconnectedSystem, nets: CertificateNets,
                     mod = GoalReach(system, nets, i, lay, coeffs, m, False)
                 else:
                     mod = GoalInclusion(system, nets, i, lay, coeffs, m, False)
+            if kind == "barrier" and cfg.barrier_split:
+                mod.enable_split()
             cond = Condition(f"{kind}_{i + 1}", kind, i, mod, lay.pairs(), lay.names)
             if cfg.coordinates == "modal" and (kind in MODAL_KINDS or kind == "goal"):
                 lv = coeffs.get()["c" if kind == "goal" else "b"]

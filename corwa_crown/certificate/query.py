@@ -180,6 +180,20 @@ def error_result(q, fp: str, message: str) -> QueryResult:
                        fingerprint=fp, message=message, tags=dict(getattr(q, "tags", {}) or {}))
 
 
+def query_config(q, config=None):
+    """The VerifyConfig to verify ``q`` with: ``config`` (None: the default VerifyConfig) with
+    the search settings its module asks for (``module.bab_hints``, a dict of BabConfig
+    fields, e.g. the split barrier query's ``flip_slopes``; a setting of how to bound, never
+    of what is claimed) replacing those of ``config.bab``.  No hints: ``config`` itself."""
+    hints = getattr(getattr(q, "module", None), "bab_hints", None)
+    if not hints:
+        return config
+    from ..verify.api import VerifyConfig
+
+    base = config if config is not None else VerifyConfig()
+    return dataclasses.replace(base, bab=dataclasses.replace(base.bab, **dict(hints)))
+
+
 def verify_query(q, timeout: float, config=None, fingerprint: Optional[str] = None) -> Tuple[QueryResult, Any]:
     """Run the verifier on one query: (record, the verifier's VerifyResult or None).
     An adapter failure becomes an 'error' record, never a verdict."""
@@ -187,7 +201,7 @@ def verify_query(q, timeout: float, config=None, fingerprint: Optional[str] = No
 
     fp = fingerprint if fingerprint is not None else query_fingerprint(q)
     try:
-        r = verify(q.module, query_spec(q), timeout=timeout, config=config)
+        r = verify(q.module, query_spec(q), timeout=timeout, config=query_config(q, config))
     except Exception as exc:  # noqa: BLE001 - reported, never turned into a verdict
         return error_result(q, fp, f"{type(exc).__name__}: {exc}"), None
     return _result_from(q, r, fp), r
@@ -230,7 +244,7 @@ def fan_out(executor, queries: Sequence, timeout_now: Callable[[int], Optional[f
             except Exception as exc:  # noqa: BLE001 - as verify_query: an error record, never a verdict
                 yield (None, f"cannot build the spec: {type(exc).__name__}: {exc}", 0.0, None)
                 continue
-            yield (q.module, spec, float(t), config_of(k))
+            yield (q.module, spec, float(t), query_config(q, config_of(k)))
 
     for k, outcome in executor.imap_unordered(_verify_job, jobs()):
         q = queries[k]

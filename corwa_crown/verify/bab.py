@@ -107,6 +107,13 @@ class BabConfig:
     alpha_depth: Optional[int] = None  # alpha-CROWN on open boxes this deep (None: never; see above)
     alpha_iters: int = 5               # Adam steps per alpha-CROWN bound (each box costs 1 + this)
     alpha_gap: Optional[float] = None  # only boxes whose bound is >= -alpha_gap (None: any)
+    # second CROWN pass on every box the first leaves open, with each ReLU's lower slope the
+    # other one of {0, 1} than the adaptive choice (lirpa_adapter "crown-flip"); rowwise max
+    # of both (each is sound).  Pays where two output rows share a convex kink and each row
+    # needs the slope the other gives up (the split barrier query, certificate.conditions
+    # BarrierInvariance.enable_split, asks for it).  Each such bound costs one box of the
+    # budget and of ``boxes``; float64 re-checks use it too (not charged, like alpha's).
+    flip_slopes: bool = False
 
     def __post_init__(self) -> None:
         if self.max_boxes is not None and int(self.max_boxes) < 1:
@@ -162,6 +169,7 @@ class CaseSearch:
         self.boxes = 0
         self.alpha_boxes = 0
         self.alpha_certified = 0
+        self.flip_boxes = 0
         # alpha-CROWN only tightens ReLU/Tanh/Sigmoid-like nodes; without them it would
         # only spend budget on a second CROWN pass
         self.alpha_on = (cfg.alpha_depth is not None and cfg.method != "ibp"
@@ -275,6 +283,34 @@ class CaseSearch:
         row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
         used[idx] = True
         return (row_lb, self.rows.reduce(row_lb), A), used
+
+    def _flip_pass(self, lo, hi, bounds, bounder, dtype, margin, pay: bool):
+        """Bound the open boxes again with the flipped ReLU lower slopes (BabConfig.flip_slopes)
+        and keep the rowwise max.  bounds: (row_lb (N, m), val (N,), A or None); the plane A
+        stays the first pass's (the split choice reads it).  pay: charge the budget."""
+        row_lb, val, A = bounds
+        if not self.cfg.flip_slopes or self.cfg.method == "ibp" or val.shape[0] == 0:
+            return bounds
+        idx = (val <= margin).nonzero().flatten()
+        if pay:
+            room = self._budget_left()
+            if room < float(idx.numel()):
+                # the budget pays for only some: those closest to certification
+                keep = int(max(0.0, room))
+                order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
+                idx = idx[order].sort().values
+        if idx.numel() == 0:
+            return bounds
+        r2, _, _ = self._bound(bounder, lo[idx], hi[idx], dtype, False, method="crown-flip")
+        k = int(idx.numel())
+        self.flip_boxes += k
+        self.boxes += k
+        if pay:
+            self.search_boxes += k
+        row_lb = row_lb.clone()
+        # both are sound lower bounds of the same rows, so their max is one too
+        row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
+        return (row_lb, self.rows.reduce(row_lb), A)
 
     def _rank_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
         """(N, n) preference for splitting each dimension of each box (higher first)."""
@@ -421,6 +457,7 @@ class CaseSearch:
             # only the case box comes here (its count was charged by the caller)
             bounds = self._bound(bounder, lo, hi, dtype, self.need_A)
             self.boxes += lo.shape[0]
+            bounds = self._flip_pass(lo, hi, bounds, bounder, dtype, margin, pay=True)
             bounds, alpha_used = self._alpha_pass(lo, hi, depth, bounds, bounder, dtype, margin, pay=True)
         row_lb, val, A = bounds
         cert = val > margin
@@ -499,7 +536,8 @@ class CaseSearch:
         cvol = torch.cat([0.5 * vol, 0.5 * vol])
         cdepth = torch.cat([depth + 1, depth + 1])
         margin = 0.0 if dtype == torch.float32 else cfg.float64_margin
-        bounds, used = self._alpha_pass(clo, chi, cdepth, (row_lb, val, A), bounder, dtype, margin, pay=True)
+        bounds = self._flip_pass(clo, chi, (row_lb, val, A), bounder, dtype, margin, pay=True)
+        bounds, used = self._alpha_pass(clo, chi, cdepth, bounds, bounder, dtype, margin, pay=True)
         return self._classify(clo, chi, cvol, cdepth, bounder, dtype, frontier, sink,
                               bounds=bounds, alpha_used=used)
 
@@ -514,6 +552,8 @@ class CaseSearch:
         self._pending.clear()
         bounds = self._bound(self.b64, lo, hi, torch.float64, self.need_A)
         self.boxes += lo.shape[0]
+        # float32 may have needed the flipped slopes for these (not charged, as below)
+        bounds = self._flip_pass(lo, hi, bounds, self.b64, torch.float64, self.cfg.float64_margin, pay=False)
         used = torch.zeros_like(by_alpha)
         if bool(by_alpha.any()):
             # float32 needed alpha-CROWN for these: plain CROWN in float64 would almost

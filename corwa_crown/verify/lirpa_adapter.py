@@ -35,6 +35,7 @@ Custom bounds for ONNX Clip / Min / Max are registered per BoundedModule (custom
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import inspect
 import os
@@ -463,9 +464,10 @@ def default_bound_opts() -> dict:
 apply_patches()  # at import, before anything below touches auto_LiRPA
 
 from auto_LiRPA import BoundedModule, BoundedTensor  # noqa: E402
+from auto_LiRPA.operators.activation import BoundRelu  # noqa: E402
 from auto_LiRPA.perturbations import PerturbationLpNorm  # noqa: E402
 
-METHODS = ("ibp", "crown", "crown+ibp", "alpha-crown")
+METHODS = ("ibp", "crown", "crown+ibp", "alpha-crown", "crown-flip")
 
 
 class AlphaUnavailable(RuntimeError):
@@ -588,6 +590,22 @@ class CrownBounder:
         finally:
             opt["iteration"] = saved
 
+    @contextlib.contextmanager
+    def _flipped_relu_slopes(self):
+        """Every ReLU node's CROWN lower slope for the duration: the other one of {0, 1} than
+        auto_LiRPA's adaptive choice (0.3's "reversed-adaptive": 1 where u < -l).  Any slope
+        in [0, 1] is a sound lower relaxation of relu, so the bound stays sound; it is
+        tighter for a row whose binding side of a kink is the one adaptive gives up."""
+        nodes = [n for n in self.lirpa.modules() if isinstance(n, BoundRelu)]
+        saved = [n.relu_options for n in nodes]
+        for n in nodes:
+            n.relu_options = "reversed-adaptive"
+        try:
+            yield
+        finally:
+            for n, o in zip(nodes, saved):
+                n.relu_options = o
+
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
@@ -603,8 +621,9 @@ class CrownBounder:
         """Sound lower bounds of C @ f(x) over the boxes [lo, hi] (see BoundResult).
 
         lo, hi: (N, n_in), finite, lo <= hi; C: (N, m, n_out), (m, n_out) or None (identity,
-        m = n_out).  method: "ibp", "crown", "crown+ibp" (elementwise max of both) or
-        "alpha-crown" (``alpha_iters`` Adam steps, default 20; falls back to CROWN when the
+        m = n_out).  method: "ibp", "crown", "crown+ibp" (elementwise max of both),
+        "crown-flip" (CROWN with every ReLU's lower slope the other one of {0, 1} than the
+        adaptive choice: sound, tighter for some rows, looser for others) or "alpha-crown" (``alpha_iters`` Adam steps, default 20; falls back to CROWN when the
         graph has nothing alpha can optimise).  Every alpha-CROWN iterate is a sound bound
         (any slope in the relaxation's range gives one), and auto_LiRPA keeps each box's
         best, so the result is never below the CROWN bound it starts from (up to rounding).
@@ -659,7 +678,10 @@ class CrownBounder:
         if need_A:
             kwargs.update(return_A=True,
                           needed_A_dict={self._output_name: [self._input_name]})
-        if lirpa_method == "CROWN":
+        if lirpa_method == "CROWN" and method == "crown-flip":
+            with torch.no_grad(), self._flipped_relu_slopes():
+                ret = self.lirpa.compute_bounds(**kwargs)
+        elif lirpa_method == "CROWN":
             with torch.no_grad():
                 ret = self.lirpa.compute_bounds(**kwargs)
         else:  # alpha-CROWN optimises with autograd

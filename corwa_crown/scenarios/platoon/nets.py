@@ -38,6 +38,18 @@ class HeadwayPrior(nn.Module):
         closing = torch.relu(v - vp)
         return (s - (self.s_min + self.margin) - self.tau * closing) * (1.0 / self.unit)
 
+    def kink_coeff(self) -> float:
+        """c >= 0 of :meth:`kink_form`."""
+        return self.tau / self.unit
+
+    def kink_form(self, y: torch.Tensor) -> tuple:
+        """(base, t), each (N, 1), with forward(y) = base - kink_coeff() * relu(t) (the same
+        function up to float rounding): base = (s - s_min - margin) / unit, t = v - v_pred.
+        Lets a barrier condition split the concave kink -c relu(t) into min(0, -c t)
+        (certificate.conditions.BarrierInvariance.enable_split)."""
+        s, v, vp = y[:, 0:1], y[:, 1:2], y[:, 2:3]
+        return (s - (self.s_min + self.margin)) * (1.0 / self.unit), v - vp
+
 
 
 def build_platoon_nets(system, cfg: Optional[NetsConfig] = None) -> CertificateNets:
