@@ -397,7 +397,10 @@ class BarrierInvariance(ConditionModule):
         (min(p, q) > 0 iff p > 0 and q > 0: the claim is unchanged).  Why: the successor's
         kink t(y+) = 0 (the platoon: v+ = v_pred+) cuts every box obliquely, and CROWN's
         chord over it, added to the relaxation of the current state's kink t(y) = 0 a
-        step away, was what branch-and-bound paid for (docs/training.md)."""
+        step away, was what branch-and-bound paid for.  Measured on the designed
+        certificate of configs/train_platoon.yaml (boxes, load-independent): barrier_1 / 2 / 3
+        59 / 383 / 2306 boxes in one output, 743 for barrier_3 split alone, 24 / 98 / 180
+        split with the flipped slopes its bab_hints ask for."""
         h = self.h[str(self.i)]
         prior = getattr(h, "prior", None)
         if prior is None or not callable(getattr(prior, "kink_form", None)) or not hasattr(h, "net"):
