@@ -10,7 +10,9 @@ the scenario plug-ins).  Optional attributes: ``agent`` (0-based), ``tags`` (a d
 of scenario facts carried into the result), ``fingerprint_exclude`` (state-dict
 prefixes the module never evaluates on its boxes) and ``fingerprint_material()``
 (bytes naming every number the module computes with, for a query that knows better
-than its state dict).
+than its state dict), and on the module ``bab_hints`` (a dict of BabConfig fields the
+query is best searched with, e.g. ``flip_slopes``; how to bound, never what is claimed:
+:func:`query_config`).
 
 This module holds the spec of a query, its fingerprint (equal fingerprints: the same
 function on the same boxes, so one verdict serves both), the result record, and the
