@@ -69,7 +69,7 @@ budgets:
   default:
     max_boxes: 60000
     barrier_max_boxes: 400000
-    pair_max_boxes: 250000
+    pair_max_boxes: 400000
     query_timeout_s: 600.0
     barrier_timeout_s: 1800.0
     budget_per_variant_s: 3600.0

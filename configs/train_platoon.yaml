@@ -74,6 +74,10 @@ certificate:
   init_factor: 1.01
   coordinates: modal
   guard: true         # used by the queries that stay in state coordinates
+  # barrier query with the successor's headway kink split into two outputs (min = the one-output
+  # query, the same claim) plus a second CROWN pass with the other ReLU slopes: barrier_1 / 2 / 3
+  # need 24 / 98 / 180 boxes instead of 59 / 383 / 2306 (issue 17)
+  barrier_split: true
   margins:
     e_V: 0.0
     e_h: 0.0

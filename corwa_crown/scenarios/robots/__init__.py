@@ -7,7 +7,8 @@ from ..registry import Option, Scenario, executor_options
 SCENARIO = Scenario(
     name="robots",
     summary="omnidirectional robot team: MLP / DeepSets / GNN ablation, every query verified on the "
-            "continuous-time plant; report.json says exactly what is proven",
+            "continuous-time plant; report.json says exactly what is proven (the verification runs on "
+            "min(2, CPUs) worker processes unless --workers says otherwise)",
     system="corwa_crown.scenarios.robots.system:robots_factory",
     demo="corwa_crown.scenarios.robots.cli:run_demo_cli",
     demo_options=(

@@ -224,11 +224,16 @@ def verify_queries(queries: Sequence[RobotQuery], timeout: float, probe_samples:
         return by_kind(q, max_boxes, barrier_max_boxes, pair_max_boxes)
 
     def config_for(q):
-        # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN
-        key = ("crown" if q.kind in lyap + ("pair_barrier", "pair_far") else "crown+ibp", budget_for(q))
+        # IBP helps the min / max of the h prior; the Lyapunov queries' quadratics only need CROWN.
+        # The pair queries' search frontier stays small for long (4 boxes to start), and a bound call
+        # costs about the same for 50 boxes as for 2000 (auto_LiRPA's per-node overhead), so they split
+        # up to 4 extra levels per call (measured, pair_n1_s0_follower: 5,009 boxes 51 s -> 20,891
+        # boxes 14 s; pair_n1_s0_leader 52,735 / 75 s -> 103,756 / 32 s, one core at load 6)
+        pair = q.kind in ("pair_barrier", "pair_far")
+        key = ("crown" if q.kind in lyap or pair else "crown+ibp", budget_for(q), 4 if pair else 0)
         if key not in vcfgs:
             vcfgs[key] = VerifyConfig(bab=BabConfig(method=key[0], batch_size=2048, attack_every=8,
-                                                    attack_samples=2048, max_boxes=key[1]),
+                                                    attack_samples=2048, max_boxes=key[1], max_multi_split=key[2]),
                                       probe_samples=int(probe_samples))
         return vcfgs[key]
 

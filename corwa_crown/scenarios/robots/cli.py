@@ -19,12 +19,17 @@ def run_demo_cli(args) -> int:
     import sys
 
     from ...verify.executor import ExecutorError
-    from ...verify.executor_options import SettingsError, settings_from_args
+    import os
+
+    from ...verify.executor_options import ExecutorSettings, SettingsError, settings_from_args
     from .demo import run_robots_demo
     try:
+        # default: the query verification on two worker processes where there are two CPUs (the
+        # verdicts do not depend on it: every query has a box budget); --workers 1 runs in-process
+        base = ExecutorSettings(workers=max(1, min(2, os.cpu_count() or 1)))
         report = run_robots_demo(Path(args.out), quick=bool(getattr(args, "quick", False)),
                                  margins=getattr(args, "margins", None) or "sampled",
-                                 executor_settings=settings_from_args(args))
+                                 executor_settings=settings_from_args(args, base))
     except (SettingsError, ExecutorError) as e:   # bad flags; Ray missing (the message says how to install it)
         print(f"corwa demo robots: error: {e}", file=sys.stderr)
         return 2

@@ -109,7 +109,7 @@ def test_zeroed_copy_is_the_prior():
             eps = z.V[i].eps * z.V[i].norm(x).abs().sum(dim=1, keepdim=True)
             assert torch.allclose(rest, eps.expand_as(rest), atol=1e-7)
     # the original is untouched
-    assert float(nets.pi[0].net.body[-1].weight.abs().max()) > 0
+    assert float(nets.pi[0].net.body[-1].weight.detach().abs().max()) > 0
 
 
 def test_round_zero_refutes_goal_3_with_onnxruntime(tmp_path):
