@@ -112,8 +112,15 @@ def policies_controller(system: RobotTeamSystem, policies: Sequence[torch.nn.Mod
     if len(policies) != system.q:
         raise ValueError(f"need {system.q} policies, got {len(policies)}")
 
+    core = getattr(policies[0], "core", None)
+    shared = core is not None and all(getattr(p, "core", None) is core and getattr(p, "system", None) is system
+                                      for p in policies) and [p.i for p in policies] == list(range(system.q))
+
     def ctrl(x: torch.Tensor) -> torch.Tensor:
         ws = system.observations(x)
+        if shared:   # one core call for the whole team (policy.team_wheels: the same function)
+            from .policy import team_wheels
+            return team_wheels(policies, x, ws)
         us = []
         for i, pol in enumerate(policies):
             y = torch.cat([x[:, i], ws[i]], dim=1)

@@ -322,6 +322,29 @@ class RobotPolicy(nn.Module):
         return wheels_for_twist(self.system, y[:, :3], self.twist(y))
 
 
+def team_wheels(policies: Sequence["RobotPolicy"], x: torch.Tensor, ws: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Wheel speeds (B, q, 3) of a team of RobotPolicy instances sharing one core, at joint states
+    x (B, q, 3) with observations ws: the same function as calling each policy, with one core call
+    for all robots (the per-robot calls were most of a 16-robot rollout's time: 61 s for 5 x 2400
+    steps)."""
+    pol0 = policies[0]
+    core, B, q = pol0.core, x.shape[0], len(policies)
+    dt = next(core.parameters()).dtype
+    feats, scales, ys = [], [], []
+    for i, pol in enumerate(policies):
+        y = torch.cat([x[:, i], ws[i]], dim=1)
+        f = pol.features(y).to(dt)
+        s = core.role_scale(f[:, 0:2], pol.i == 0)
+        feats.append(f)
+        scales.append(s if torch.is_tensor(s) else torch.full((B, 1), float(s), dtype=dt))
+        ys.append(y)
+    v = core(torch.cat(feats), torch.cat(scales)).to(x.dtype).reshape(q, B, 2).transpose(0, 1)
+    cfg = pol0.cfg
+    th = torch.atan2(torch.sin(x[..., 2]), torch.cos(x[..., 2]))
+    om = -cfg.omega_max * torch.tanh(cfg.k_heading * th / cfg.omega_max)
+    return wheels_for_twist(pol0.system, x[..., :3], torch.cat([v, om.unsqueeze(-1)], dim=-1))
+
+
 def reference_position(system: RobotTeamSystem, i: int, w: torch.Tensor) -> torch.Tensor:
     """Formation reference (N, 2): the target for the leader, leader + offset for followers."""
     if i == 0:
