@@ -15,7 +15,9 @@ Jobs:
   load-dependent by definition.
 * commands (optional, repeatable): a shell command and the report.json it writes;
   every dict in that JSON with a "verdict" key is one verdict, named by its "name"
-  (else agent/condition, else its position).  Whether those verdicts are
+  (else agent/condition, else its position; a name met again, as in the robot report's
+  per-encoder lists, as name@PATH), with its box count ("boxes" or "bab_boxes") where the
+  report gives one.  Whether those verdicts are
   load-independent depends on the budgets the command's pipeline uses.
 
 The "quiet" pass runs on the machine as found (other jobs may be running: the load
@@ -111,29 +113,49 @@ def compare_batch(quiet: dict, busy: dict) -> dict:
 
 
 # -- command part -----------------------------------------------------------------
-def report_verdicts(obj, path: str = "") -> Dict[str, str]:
-    """Every dict with a "verdict" key in a report.json, by name (see the module doc),
-    as "verdict (N boxes)" where the dict also has a box count ("boxes", or "bab_boxes" as
-    band-certify's report names it)."""
-    out: Dict[str, str] = {}
-    if isinstance(obj, dict):
-        if isinstance(obj.get("verdict"), str):
-            name = obj.get("name") or (f"agent{obj['agent']}/{obj['condition']}"
-                                       if "agent" in obj and "condition" in obj else path or "root")
-            # with the search size where the report has it: identical verdicts that needed
-            # different numbers of boxes would still show that the search depends on load
-            nb = obj.get("boxes", obj.get("bab_boxes"))
-            v = obj["verdict"] if nb is None else f"{obj['verdict']} ({nb} boxes)"
-            out[str(name) if str(name) not in out else f"{name}@{path}"] = v
-        for k, v in obj.items():
-            if isinstance(v, (dict, list)):
-                out.update({k2: v2 for k2, v2 in report_verdicts(v, f"{path}/{k}").items()
-                            if k2 not in out})
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            for k2, v2 in report_verdicts(v, f"{path}[{i}]").items():
-                out.setdefault(k2, v2)
+def report_entries(obj) -> Dict[str, dict]:
+    """Every dict with a "verdict" key in a report.json, by name (see the module doc), as
+    {"verdict": str, "boxes": int or None}; the box count is "boxes", or "bab_boxes" as
+    band-certify's report names it.  A name met again (the robot report lists the same
+    query names once per encoder variant and once more for the 16-robot team) is kept as
+    ``name@PATH``, PATH the list or dict that holds it (``@PATH[i]`` if it repeats there too):
+    every verdict of the report is compared, none is dropped for sharing a name."""
+    out: Dict[str, dict] = {}
+
+    def key_for(name: str, parent: str, path: str) -> str:
+        for k in (name, f"{name}@{parent}", f"{name}@{path}"):
+            if k not in out:
+                return k
+        i = 2
+        while f"{name}@{path}#{i}" in out:
+            i += 1
+        return f"{name}@{path}#{i}"
+
+    def walk(o, parent: str, path: str) -> None:
+        if isinstance(o, dict):
+            if isinstance(o.get("verdict"), str):
+                name = o.get("name") or (f"agent{o['agent']}/{o['condition']}"
+                                         if "agent" in o and "condition" in o else path or "root")
+                nb = o.get("boxes", o.get("bab_boxes"))
+                out[key_for(str(name), parent, path)] = {"verdict": o["verdict"],
+                                                         "boxes": None if nb is None else int(nb)}
+            for k, v in o.items():
+                if isinstance(v, (dict, list)):
+                    walk(v, f"{path}/{k}", f"{path}/{k}")
+        elif isinstance(o, list):
+            for i, v in enumerate(o):
+                walk(v, path, f"{path}[{i}]")
+
+    walk(obj, "", "")
     return out
+
+
+def report_verdicts(obj) -> Dict[str, str]:
+    """:func:`report_entries` as strings: "verdict", or "verdict (N boxes)" where the dict
+    has a box count (identical verdicts that needed different numbers of boxes would still
+    show that the search depends on load)."""
+    return {k: e["verdict"] if e["boxes"] is None else f"{e['verdict']} ({e['boxes']} boxes)"
+            for k, e in report_entries(obj).items()}
 
 
 def run_command_pass(cmd: str, report: str, limit_s: float) -> dict:

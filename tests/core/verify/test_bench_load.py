@@ -49,3 +49,32 @@ def test_compare_command_needs_verdicts_on_both_sides():
     assert bench_load.compare_command(q, dict(q))["identical"]
     assert not bench_load.compare_command(q, dict(q, verdicts={"a": "timeout"}))["identical"]
     assert not bench_load.compare_command(dict(q, verdicts={}), dict(q, verdicts={}))["identical"]
+
+
+def test_report_verdicts_keeps_every_variant_of_a_robot_report():
+    # the robot report repeats the query names per encoder and for the 16-robot team;
+    # before, only the first of each name was compared (58 of 318 in a quick run)
+    def variant(boxes):
+        return {"queries": [{"name": "barrier_decrease", "verdict": "unsat", "boxes": boxes},
+                            {"name": "lyap_leader_n0", "verdict": "unknown", "boxes": 7}]}
+    rep = {"verification": {"mlp": variant(10), "gnn": variant(11)},
+           "verification_16_robots": {"mlp": variant(12)}}
+    e = bench_load.report_entries(rep)
+    assert len(e) == 6
+    assert e["barrier_decrease"] == {"verdict": "unsat", "boxes": 10}
+    assert e["barrier_decrease@/verification/gnn/queries"] == {"verdict": "unsat", "boxes": 11}
+    assert e["barrier_decrease@/verification_16_robots/mlp/queries"]["boxes"] == 12
+    v = bench_load.report_verdicts(rep)
+    assert v["barrier_decrease@/verification/gnn/queries"] == "unsat (11 boxes)"
+    # a box count that changes in one variant only is a difference
+    q = {"rc": 0, "wall_s": 1, "verdicts": v, "loadavg_before": [], "loadavg_after": [], "output_tail": ""}
+    rep["verification"]["gnn"]["queries"][0]["boxes"] = 13
+    b = dict(q, verdicts=bench_load.report_verdicts(rep))
+    cmp = bench_load.compare_command(q, b)
+    assert not cmp["identical"]
+    assert [d["query"] for d in cmp["differing"]] == ["barrier_decrease@/verification/gnn/queries"]
+    # the same name twice in one list is kept too
+    e = bench_load.report_entries({"q": [{"name": "a", "verdict": "unsat"}, {"name": "a", "verdict": "sat"},
+                                         {"name": "a", "verdict": "unknown", "boxes": 3}]})
+    assert e == {"a": {"verdict": "unsat", "boxes": None}, "a@/q": {"verdict": "sat", "boxes": None},
+                 "a@/q[2]": {"verdict": "unknown", "boxes": 3}}
