@@ -4,7 +4,11 @@ per core, started and killed by this script), and print JSON: the verdicts side 
 side, whether they are identical, and the times.
 
     python tools/bench_load.py [--benchmark DIR] [--max-boxes 20000] [--limit K]
-        [--command NAME='corwa demo --out /tmp/d' --report NAME=/tmp/d/report.json] ...
+        [--command NAME='rm -rf /tmp/d && corwa demo --out /tmp/d' --report NAME=/tmp/d/report.json] ...
+
+(``corwa demo`` and ``corwa certify`` resume from the checkpoints in their --out folder:
+a command that does not start from an empty folder lets the busy pass reuse the quiet
+pass's training, so clear it first, as above.)
 
 Jobs:
 * batch: every instance of a VNN-COMP benchmark folder (default: the shipped
