@@ -19,8 +19,8 @@ def _write(path: Path, obj) -> str:
 
 
 def test_collect_reads_demo_band_robot_benchmark_and_bench_load_forms(tmp_path):
-    demo = _write(tmp_path / "demo" / "report.json",
-                  {"queries": [{"name": "lyapunov_1", "verdict": "unsat", "boxes": 40}]})
+    _write(tmp_path / "demo" / "report.json",
+           {"queries": [{"name": "lyapunov_1", "verdict": "unsat", "boxes": 40}]})
     band = _write(tmp_path / "band" / "report.json",
                   {"queries": [{"name": "band_lyapunov_1", "verdict": "unsat", "bab_boxes": 23814, "n_boxes": 6}]})
     robots = _write(tmp_path / "robots.json",
