@@ -105,10 +105,15 @@ train:
   attack_restarts: 16
   attack_steps: 30
   verify_first: true  # the designed certificate is verified before any training
-  verify_timeout: 60.0
-  final_timeout: 60.0
-  final_budget: 120.0
-  time_budget: 200.0
+  # The verdicts are decided by box budgets (per query), the same on a quiet or a busy machine
+  # (the largest proof, barrier_3 with barrier_split, needs 180 boxes); the timeouts and time
+  # budgets are wall-clock safety caps, generous on purpose and reported when hit.
+  verify_max_boxes: 50000
+  final_max_boxes: 50000
+  verify_timeout: 600.0
+  final_timeout: 600.0
+  final_budget: 1200.0
+  time_budget: 1800.0
   cooperative: true
   train_policy: false
   freeze_certified: true

@@ -73,6 +73,11 @@ nets:
   headway_margin: 0.5
   headway_unit: 10.0
 certificate:
+  # the barrier query with the successor's headway kink split into two outputs (min = the
+  # one-output query: the same claim) plus a second CROWN pass with the other ReLU slopes
+  # (issue 17): barrier_1 / 2 / 3 need 78 / 314 / 944 boxes instead of 323 / 2,363 / 8,544,
+  # every other query and the trained nets unchanged
+  barrier_split: true
   beta: 6.0
   levels: fixed       # b: the "init" rule on the prior (1.03 x max V on X_I, Lambda b + delta <= 0), then constant
   init_factor: 1.03   # room for the learned phi on X_I (init_level proves V < b)
