@@ -53,18 +53,19 @@ system:
 # corwa_crown.scenarios.robots.demo.RobotBudgetsConfig.  The box budgets (bounded boxes per
 # query) decide the verdicts, the same on a quiet or a busy machine; the *_s values are
 # wall-clock safety caps only, generous on purpose, listed in report.json "budgets" when
-# they stop anything.  Sized from measured box counts of this query set (the queries do
-# not depend on the trained encoder: every variant verifies the same functions):
-#   barrier_decrease  122,114 boxes (mu_c > 0), 92,493 (noncoop, mu_c = 0): unsat, 433 s and 282 s
-#                     at load 5-8 on 2 cores (round obstacles, octagonal twist envelope, issue 16;
-#                     the L-inf square barrier before needed 176,897 and 133,865)
-#   every other query 5 .. 20,207 boxes (lyap_reach_n2 20,207; lyap_follower1_n2 12,413;
+# they stop anything.  Sized from measured box counts of this query set (all but the pair
+# queries do not depend on the trained encoder: every variant verifies the same functions):
+#   barrier_decrease  122,114 boxes (mu_c > 0), 92,493 (noncoop, mu_c = 0)
+#   every other non-pair query 5 .. 20,207 boxes (lyap_reach_n2 20,207; lyap_follower1_n2 12,413;
 #                     lyap_reach_n1 7,967; barrier_unsafe 1,082; barrier_safe 314)
-#   default `corwa demo robots` with these budgets: 87 / 87 unsat (22 per encoder, 21 noncoop),
-#                     924 s wall at load 1.2 - 4.5 on 2 cores shared with other jobs (barrier_decrease
-#                     187 s and 68 s there)
-#   pair queries (issue 16, learned neighbour push): pair_n1_s0_leader (the slow gated leader's
-#                     corner s = 0.3) is the costly one; see the README's robots section for the counts
+#   pair queries (issue 16, through the learned neighbour push, up to 4 extra splits per call):
+#                     pair_n2_s0_leader 186k - 201k, pair_n1_s0_leader 71k - 81k, the rest <= 38k
+#                     (mlp / deepsets / gnn, seed 0); over 3 training seeds every pair query stayed
+#                     under 400k
+#   default `corwa demo robots` with these budgets: 117 / 117 unsat (32 per encoder, 21 noncoop),
+#                     7 min 39 s wall on 2 cores, two worker processes, quiet machine; the same
+#                     verdicts and box counts at load 1-3 (15 min 9 s with an older, slower
+#                     team controller)
 budgets:
   default:
     max_boxes: 60000
