@@ -55,7 +55,7 @@ def test_condition_losses_zero_iff_conditions_hold_with_margin():
         z = c.sample(256, g)
         with torch.no_grad():
             y = c(z)
-        loss = float(condition_loss(c, z, cfg))
+        loss = float(condition_loss(c, z, cfg).detach())
         holds_with_margin = bool(torch.all(y >= cfg.margin(c.kind)))
         assert (loss == 0.0) == holds_with_margin, c.name
     # replace one module by constants: zero above the margin, positive below
