@@ -36,12 +36,14 @@ between its two robots).  :func:`pair_coupling_report` checks 0 <= T a_pair <= 1
 potential edge is mutual (a one-way edge cannot be split: it is reported, and such a pair
 is not covered).
 
-**Forms.**  Through the policy (default): inputs (p, e^, r_1..r_k, s), v the deployed twist with
-the learned encoder (the gated leader, whose scale rises from leader_scale in Q to 1 outside it,
-takes s in [leader_scale, 1]).  Agnostic (``agnostic=True``, p in the push-free boxes): inputs
-(r_1..r_k, t[, s]),
-t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder
-(a proof does not depend on training).  ``pair_far``: the outer ring |r|_inf >= rho_far, where the
+**Forms.**  Through the whole policy (``agnostic=False``): inputs (p, e^, r_1..r_k, s), v the
+deployed twist with the learned encoder (the gated leader, whose scale rises from leader_scale in
+Q to 1 outside it, takes s in [leader_scale, 1]).  Agnostic (``agnostic=True``, the default of
+RobotCegisConfig; p in the push-free boxes): inputs (r_1..r_k, t),
+t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder;
+the neighbour push is evaluated, so with the learned push (``agent_learned``) the proof rests on
+its trained weights, and the gated leader is covered by corner queries (:func:`agnostic_forms`).
+``pair_far``: the outer ring |r|_inf >= rho_far, where the
 condition holds for every twist.  ``pair_crowd`` (k >= 2): the other present slots are split into
 "apart" (|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to
 slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
