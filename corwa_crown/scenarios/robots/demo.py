@@ -187,15 +187,12 @@ def pair_section(system: RobotTeamSystem, cert: RobotCertificate, cfg: RobotCegi
     import copy
 
     from .pair_barrier import pair_assumption_stats, pair_coupling_report
-    zero = copy.deepcopy(cert)
-    last = zero.core.agent.net.body[-1] if zero.core.agent.learned else None
     out = {"coupling": pair_coupling_report(cert), "assumptions": pair_assumption_stats(system, rollout.states, cert)}
-    if last is None:
+    if not cert.core.agent.learned:
         out["zeroed_push"] = None
         return out
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
+    zero = copy.deepcopy(cert)
+    zero.core.agent.zero_()
     qs = [q for q in robot_queries(zero, cfg) if q.kind == "pair_barrier"]
     res = verify_queries(qs, cfg.query_timeout_s, cfg.probe_samples, cache=cache, max_boxes=max_boxes)
     out["zeroed_push"] = {"n_queries": len(res), "n_sat": sum(r.verdict == "sat" for r in res),

@@ -254,7 +254,7 @@ def pair_p_boxes(cert: RobotCertificate) -> List[Box]:
 def agnostic_forms(role: str, s_lo: float, s_hi: float) -> List[tuple]:
     """[(name suffix, scale, clip)]: the agnostic queries that cover one role.  A fixed scale s is
     one query.  The gated leader's scale s ranges over [s_lo, s_hi = 1] (TwistCore.role_scale), and
-    instead of an input s (a product s a, measured 118k boxes against 8k for a fixed scale) it is
+    instead of an input s (a product s a; measured after 1500 training steps: 118,413 boxes with s as an input, against 61,467 + 7,190 for the two corner queries after a comparable run; not the same nets, so only indicative) it is
     covered by corners: for fixed (r, a), s -> twist_clamp(s a) runs along the ray s a until the
     octagon's slanted face (s = s*) and then affinely to twist_clamp(a) (twist_clamp's face map is
     affine in s for a fixed sign pattern), so the path is [s_lo a, s* a] u [s* a, twist_clamp(a)]

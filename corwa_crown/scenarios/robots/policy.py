@@ -188,6 +188,17 @@ class AgentPush(nn.Module):
             self.net = MLP(2, 2, hidden=tuple(hidden), act="relu", centre=np.zeros(2),
                            scale=np.full(2, self.band))
 
+    def zero_(self) -> "AgentPush":
+        """Zero the learned net's last layer in place (push 0 everywhere): the ablation that shows
+        the trained weights carry the pair proofs."""
+        if not self.learned:
+            raise ValueError("the designed push has no learned part to zero")
+        last = self.net.body[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.zero_()
+        return self
+
     def forward(self, rs: Sequence[torch.Tensor]) -> Optional[torch.Tensor]:
         if not rs or self.gain == 0.0 or self.band == 0.0:
             return None

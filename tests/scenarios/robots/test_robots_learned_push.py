@@ -32,10 +32,7 @@ def _n1(cert):
 
 
 def _zero_push(cert):
-    last = cert.core.agent.net.body[-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
+    cert.core.agent.zero_()
     return cert
 
 
