@@ -73,7 +73,8 @@ def main(argv=None) -> int:
            "min_inter_agent_distance": float(inter.min()),
            "mean_speed_episode": float(np.mean(np.concatenate(speeds))),
            "assumptions": {k: sum(st[k] for st in stats) for k in
-                           ("A1_robot_steps_outside_pair_region", "A2_violations", "crowded_robot_steps",
+                           ("A1_robot_steps_outside_pair_region", "A1_pushed_robot_steps", "A1_violations",
+                            "A2_violations", "crowded_robot_steps",
                             "robot_steps", "pair_steps_below_d")},
            "note": "sampled runs, not a proof", "seconds": time.monotonic() - t0}
     txt = json.dumps(rep, indent=1)

@@ -137,7 +137,7 @@ PROVEN = (
     "sample step ({plant_pair}), for every mask pattern (prefix k = 1..M-1 present slots) and every "
     "switching sequence, through the learned neighbour push (the queries read its weights; the encoder term is a "
     "free input in the twist box), under three assumptions that are measured on the rollouts "
-    "(pair_barrier.assumptions), not proven: A1 every robot in the push-free boxes, A2 every pair closer than "
+    "(pair_barrier.assumptions), not proven: A1 no robot whose obstacle or wall push acts has another robot at L-inf distance < rho_far (the inner ring; the outer ring is proven for every twist), A2 every pair closer than "
     "d + 2 step_reach in both robots' slots, A3 no robot with two other robots at L-inf distance < pair_crowd "
     "(the crowded neighbourhoods, refuted for every policy under the even split of the pair condition). "
     "A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "

@@ -50,9 +50,12 @@ slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separa
 
 **What an all-unsat set of pair queries proves** (forward-Euler plant, or the continuous plant at
 the samples when plant_model is 'sampled'): if every pair starts with |r| >= d, then every pair
-keeps |r| >= d at every sample step, provided that (A1) every robot stays inside the p boxes
-(default: the push-free boxes, *not* implied by anything proven: the obstacle barrier only keeps it
-in X_in); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
+keeps |r| >= d at every sample step, provided that (A1) no robot whose obstacle / wall push acts
+has another robot at L-inf distance < rho_far (the agnostic form's queries are the policy's twist
+wherever push(p) = 0, and ``pair_far`` holds for every twist; the full-policy form needs the robot
+inside its p boxes, by default the push-free boxes; *not* implied by anything proven: the obstacle
+barrier only keeps a robot in X_in, and inside a push band the even split fails when the push
+drives the robot towards its neighbour); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
 farther apart cannot reach distance < d in one step); (A3, only with pair_crowd and the crowded
 queries left unproven) no robot has two other robots at L-inf distance < pair_crowd.  A1-A3 are
 *measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
@@ -378,7 +381,8 @@ def pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate, ch
     out = dict(parts[0])
     out["runs"] = sum(p["runs"] for p in parts)
     out["min_pair_distance"] = min(p["min_pair_distance"] for p in parts)
-    for k in ("pair_steps_below_d", "A2_violations", "A1_robot_steps_outside_pair_region", "robot_steps"):
+    for k in ("pair_steps_below_d", "A2_violations", "A1_robot_steps_outside_pair_region",
+              "A1_pushed_robot_steps", "A1_violations", "robot_steps"):
         out[k] = sum(p[k] for p in parts)
     out["crowded_robot_steps"] = None if parts[0]["crowded_robot_steps"] is None else \
         sum(p["crowded_robot_steps"] for p in parts)
@@ -390,7 +394,12 @@ def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -
     min centre distance; the number of (run, step, robot) with two or more other robots at L-inf
     distance < pair_crowd (the crowded neighbourhoods the split leaves unproven; None: not split);
     (A2) violations: a pair closer than d + 2 step_reach that is not in both robots' slots; (A1):
-    robot-steps with p outside the push-free boxes."""
+    robot-steps with p outside the push-free boxes (the coarse count: the boxes the full-policy form
+    takes p in); A1_pushed_robot_steps: robot-steps where the obstacle / wall push is not zero;
+    A1_violations: of those, the ones with another robot at L-inf distance < rho_far (the inner
+    ring).  The last is what the default (agnostic) form needs: its queries take v =
+    twist_clamp(s a), the policy's twist wherever push(p) = 0, whatever p is, and the outer ring
+    (``pair_far``) holds for every twist in the envelope, the push included."""
     x = torch.as_tensor(states, dtype=torch.float64)
     B, T1, q, _ = x.shape
     flat = x.reshape(B * T1, q, 3)
@@ -415,7 +424,12 @@ def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -
     for b in boxes:
         lo, hi = torch.as_tensor(b.lo), torch.as_tensor(b.hi)
         inside |= ((p >= lo) & (p <= hi)).all(-1)
+    with torch.no_grad():
+        w = cert.core.push(p.reshape(-1, 2)).reshape(p.shape)
+    pushed = (w != 0).any(-1)                                    # (N, q)
+    near_inner = (linf < pair_far(cert)).any(-1)                 # another robot in the inner ring
     return {"runs": B, "steps": T1 - 1, "min_pair_distance": float(dist.min()),
+            "A1_pushed_robot_steps": int(pushed.sum()), "A1_violations": int((pushed & near_inner).sum()),
             "pair_steps_below_d": int((dist < cert.cfg.pair_distance).triu(1).sum()),
             "crowded_robot_steps": crowded, "A2_violations": a2,
             "A1_robot_steps_outside_pair_region": int((~inside).sum()), "robot_steps": int(B * T1 * q)}
