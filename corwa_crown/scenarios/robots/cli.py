@@ -48,7 +48,7 @@ def run_demo_cli(args) -> int:
         a, z = pb["assumptions"], pb.get("zeroed_push")
         print(f"pair barrier, {name}: Upsilon_pair {'ok' if pb['coupling']['ok'] else 'FAILED'}; measured on "
               f"{a['runs']} continuous-plant runs (not proven): min pair distance {a['min_pair_distance']:.3f} m, "
-              f"A1 violations (pushed robot with a neighbour in the inner ring) {a.get('A1_violations', '-')}/"
+              f"A1 violations (pushed robot with a neighbour closer than rho_free) {a.get('A1_violations', '-')}/"
               f"{a['robot_steps']} robot-steps ({a.get('A1_pushed_robot_steps', '-')} pushed), A2 violations {a['A2_violations']}, A3 crowded robot-steps "
               f"{a['crowded_robot_steps']}"
               + (f"; push net zeroed: {z['n_sat']}/{z['n_queries']} pair queries refuted" if z else ""))

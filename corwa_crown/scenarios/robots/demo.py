@@ -137,8 +137,8 @@ PROVEN = (
     "sample step ({plant_pair}), for every mask pattern (prefix k = 1..M-1 present slots) and every "
     "switching sequence, through the learned neighbour push (the queries read its weights; the encoder term is a "
     "free input in the twist box), under three assumptions that are measured on the rollouts "
-    "(pair_barrier.assumptions), not proven: A1 no robot whose obstacle or wall push acts has another robot at L-inf distance < rho_far (the inner ring; the outer ring is proven for every twist), A2 every pair closer than "
-    "d + 2 step_reach in both robots' slots, A3 no robot with two other robots at L-inf distance < pair_crowd "
+    "(pair_barrier.assumptions), not proven: A1 no robot whose obstacle or wall push acts has another robot closer than rho_free (pair_far proves every pair beyond it for every twist), A2 every pair closer than "
+    "d + 2 step_reach in both robots' slots, A3 no robot with a neighbour closer than rho_free and another robot at L-inf distance < pair_crowd "
     "(the crowded neighbourhoods, refuted for every policy under the even split of the pair condition). "
     "A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
     "(same function and boxes, by fingerprint) verified earlier in the same run.")

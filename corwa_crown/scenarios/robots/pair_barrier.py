@@ -43,21 +43,22 @@ RobotCegisConfig; p in the push-free boxes): inputs (r_1..r_k, t),
 t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder;
 the neighbour push is evaluated, so with the learned push (``agent_learned``) the proof rests on
 its trained weights, and the gated leader is covered by corner queries (:func:`agnostic_forms`).
-``pair_far``: the outer ring |r|_inf >= rho_far, where the
-condition holds for every twist.  ``pair_crowd`` (k >= 2): the other present slots are split into
+``pair_far``: every |r| >= rho_free (:func:`pair_free_radius`, 0.42 m by default), where the
+condition holds for every twist in the envelope (its minimum is at one of the envelope's vertices).  ``pair_crowd`` (k >= 2): the other present slots are split into
 "apart" (|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to
 slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
 
 **What an all-unsat set of pair queries proves** (forward-Euler plant, or the continuous plant at
 the samples when plant_model is 'sampled'): if every pair starts with |r| >= d, then every pair
 keeps |r| >= d at every sample step, provided that (A1) no robot whose obstacle / wall push acts
-has another robot at L-inf distance < rho_far (the agnostic form's queries are the policy's twist
-wherever push(p) = 0, and ``pair_far`` holds for every twist; the full-policy form needs the robot
+has another robot at distance < rho_free (the agnostic form's queries are the policy's twist
+wherever push(p) = 0, and ``pair_far`` holds for every twist beyond rho_free; the full-policy form needs the robot
 inside its p boxes, by default the push-free boxes; *not* implied by anything proven: the obstacle
 barrier only keeps a robot in X_in, and inside a push band the even split fails when the push
 drives the robot towards its neighbour); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
 farther apart cannot reach distance < d in one step); (A3, only with pair_crowd and the crowded
-queries left unproven) no robot has two other robots at L-inf distance < pair_crowd.  A1-A3 are
+queries left unproven) no robot has a neighbour closer than rho_free and another robot at L-inf
+distance < pair_crowd.  A1-A3 are
 *measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
 plant) the distance is >= d - 2 step_reach.
 
@@ -80,7 +81,7 @@ import torch
 
 from .certificate import RobotCertificate
 from .margins import sampled_data_bound
-from .policy import _absd, _clamp, _max, twist_norm_bound
+from .policy import _absd, _clamp, _max, _min, twist_norm_bound
 from .queries import RobotQuery, _Query, _cat_boxes
 from ...systems.base import Box
 
@@ -156,20 +157,34 @@ class PairAgnosticQuery(_Query):
 
 
 class PairFarQuery(_Query):
-    """z = (r, v) (N, 4) -> (N, 1): -2 r.v - 2 D_K |r|_1 + (a_pair / 2)(|r|^2 - d^2), for r in the
-    outer ring and every twist v in [-v_box, v_box]^2 (policy-free)."""
+    """z = r (N, 2) -> (N, 1): the local condition for *every* twist the policy can give, where the
+    pair is far enough apart (policy-free):
+
+        max( min_k [-2 r.v_k] - 2 D_K |r|_1 + (a_pair / 2)(|r|^2 - d^2),  GUARD (rho_free^2 - |r|^2) ),
+
+    v_k the vertices of the twist envelope (:func:`twist_envelope_vertices`; the condition is affine
+    in v, so its minimum over the envelope is at a vertex).  Positive on the boxes iff the condition
+    holds for every twist wherever |r| >= rho_free (:func:`pair_free_radius`); inside that circle
+    the guard is positive.  Every twist of the policy lies in the envelope (twist_clamp), the
+    obstacle push included, so this part of the proof needs nothing of the policy."""
     policy_free = True
 
-    def __init__(self, cert: RobotCertificate, drift: float) -> None:
+    def __init__(self, cert: RobotCertificate, drift: float, radius: float) -> None:
         super().__init__(cert, 0)
-        self.drift = float(drift)
+        self.drift, self.radius = float(drift), float(radius)
+        self.vertices = [tuple(map(float, v)) for v in twist_envelope_vertices(cert)]
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         c = self.cfg
-        rx, ry, vx, vy = z[:, 0:1], z[:, 1:2], z[:, 2:3], z[:, 3:4]
+        rx, ry = z[:, 0:1], z[:, 1:2]
+        rv = None
+        for vx, vy in self.vertices:
+            t = rx * (-2.0 * vx) + ry * (-2.0 * vy)
+            rv = t if rv is None else _min(rv, t)
         h = rx * rx + ry * ry - float(c.pair_distance) ** 2
         l1 = _absd(rx, 0.0) + _absd(ry, 0.0)
-        return (-2.0) * (rx * vx + ry * vy) - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+        cond = rv - (2.0 * self.drift) * l1 + (0.5 * c.a_pair) * h
+        return _max(cond, (-GUARD) * (rx * rx + ry * ry - self.radius ** 2))
 
 
 @dataclass
@@ -199,7 +214,8 @@ def pair_far(cert: RobotCertificate) -> float:
     """rho_far [m]: the smallest L-inf radius (on a 1 mm grid, up to R_c) from which the local
     condition holds for *every* twist |v|_inf <= v_box: with |r|_1 <= 2 rho and |r|_2 >= rho,
     c >= -4 rho (v_box + D_K) + (a_pair / 2)(rho^2 - d^2), increasing in rho beyond its root.
-    That outer part is then proven policy-free (``pair_far``), the inner ring through the policy."""
+    The through-the-policy queries take slot l's r in the inner ring |r|_inf < rho_far; ``pair_far``
+    covers |r| >= rho_free (<= rho_far) for every twist of the (tighter) octagon envelope."""
     c = cert.cfg
     Rc = float(cert.system.cfg.sensing_radius)
     D = pair_drift(cert, cert.K)
@@ -208,6 +224,31 @@ def pair_far(cert: RobotCertificate) -> float:
         if lo > 0.0 and 0.5 * c.a_pair * 2 * rho > 4.0 * (c.v_box + D):
             return float(np.ceil(rho * 100.0) / 100.0)
     return Rc
+
+
+def twist_envelope_vertices(cert: RobotCertificate) -> np.ndarray:
+    """(m, 2) [m/s] vertices of the policy's twist envelope (:func:`twist_clamp`): the octagon
+    |v_x|, |v_y| <= v_box, |v_x| + |v_y| <= v_sum (8 vertices), or the box (4) without v_sum."""
+    vb, vs = float(cert.cfg.v_box), cert.cfg.v_sum
+    if vs is None or float(vs) >= 2.0 * vb:
+        return np.array([[vb, vb], [-vb, vb], [-vb, -vb], [vb, -vb]])
+    w = float(vs) - vb
+    return np.array([[vb, w], [w, vb], [-w, vb], [-vb, w], [-vb, -w], [-w, -vb], [w, -vb], [vb, -w]])
+
+
+def pair_free_radius(cert: RobotCertificate, margin: float = 0.01) -> float:
+    """rho_free [m]: a Euclidean radius beyond which the local condition holds for every twist in
+    the envelope (:func:`twist_envelope_vertices`): the largest root over directions u of
+    -2 rho max_k u.v_k - 2 D_K rho |u|_1 + (a_pair / 2)(rho^2 - d^2) (a quadratic in rho, computed
+    on 0.1 degree of direction), plus ``margin``, rounded up to 1 cm.  The ``pair_far`` query proves
+    it; this only picks the radius."""
+    c = cert.cfg
+    D, A, d = pair_drift(cert, cert.K), 0.5 * float(c.a_pair), float(c.pair_distance)
+    ang = np.linspace(0.0, 2.0 * np.pi, 3601)
+    u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    b = 2.0 * (u @ twist_envelope_vertices(cert).T).max(axis=1) + 2.0 * D * np.abs(u).sum(axis=1)
+    root = (b + np.sqrt(b * b + 4.0 * A * A * d * d)) / (2.0 * A)
+    return float(np.ceil((root.max() + margin) * 100.0 - 1e-9) / 100.0)
 
 
 def pair_ring(cert: RobotCertificate, inner: bool = True) -> List[Box]:
@@ -343,11 +384,15 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
                              for rb in itertools.product(*slots)]
                     out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
                                          PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
-    outer = pair_ring(cert, False)
-    if outer:
-        V = ([-c.v_box] * 2, [c.v_box] * 2)
-        out.append(PairQuery("pair_far", "pair_far", None, PairFarQuery(cert, pair_drift(cert, K)),
-                             [_cat_boxes([(b.lo, b.hi), V]) for b in outer], ["r_x", "r_y", "v_x", "v_y"]))
+    # every twist, |r| >= rho_free: the whole sensing square minus the hole (the guard covers the
+    # disc |r| < rho_free; rho_free <= rho_far, so the inner ring's queries cover the rest)
+    rho = pair_free_radius(cert)
+    if not rho <= pair_far(cert):
+        raise ValueError(f"pair_free_radius {rho} exceeds rho_far {pair_far(cert)}: the pair queries "
+                         "would leave a gap")
+    out.append(PairQuery("pair_far", "pair_far", None, PairFarQuery(cert, pair_drift(cert, K), rho),
+                         [(b.lo, b.hi) for b in Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(
+                             Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)], ["r_x", "r_y"]))
     return out
 
 
@@ -396,10 +441,12 @@ def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -
     (A2) violations: a pair closer than d + 2 step_reach that is not in both robots' slots; (A1):
     robot-steps with p outside the push-free boxes (the coarse count: the boxes the full-policy form
     takes p in); A1_pushed_robot_steps: robot-steps where the obstacle / wall push is not zero;
-    A1_violations: of those, the ones with another robot at L-inf distance < rho_far (the inner
-    ring).  The last is what the default (agnostic) form needs: its queries take v =
-    twist_clamp(s a), the policy's twist wherever push(p) = 0, whatever p is, and the outer ring
-    (``pair_far``) holds for every twist in the envelope, the push included."""
+    A1_violations: of those, the ones with another robot at distance < rho_free
+    (:func:`pair_free_radius`).  The last is what the default (agnostic) form needs: its queries take
+    v = twist_clamp(s a), the policy's twist wherever push(p) = 0, whatever p is, and ``pair_far``
+    holds for every twist in the envelope, the push included, wherever |r| >= rho_free.  Crowded
+    robot-steps likewise: a robot with a neighbour at distance < rho_free and another robot at
+    L-inf distance < pair_crowd (or < rho_free)."""
     x = torch.as_tensor(states, dtype=torch.float64)
     B, T1, q, _ = x.shape
     flat = x.reshape(B * T1, q, 3)
@@ -418,7 +465,11 @@ def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -
     mutual = seen & seen.transpose(1, 2)
     a2 = int((near & ~mutual).triu(1).sum())
     crowd = cert.cfg.pair_crowd
-    crowded = None if crowd is None else int(((linf < crowd).sum(-1) >= 2).sum())
+    # the pair proof goes through the policy only for a neighbour at |r| < rho_free (pair_far covers
+    # the rest for every twist)
+    close = dist < pair_free_radius(cert)                        # (N, q, q)
+    # crowded: a close neighbour and another robot within pair_crowd (L-inf) beside it
+    crowded = None if crowd is None else int((close.any(-1) & ((linf < crowd) | close).sum(-1).ge(2)).sum())
     boxes = pair_p_boxes(cert)
     inside = torch.zeros(p.shape[:2], dtype=torch.bool)
     for b in boxes:
@@ -427,7 +478,7 @@ def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -
     with torch.no_grad():
         w = cert.core.push(p.reshape(-1, 2)).reshape(p.shape)
     pushed = (w != 0).any(-1)                                    # (N, q)
-    near_inner = (linf < pair_far(cert)).any(-1)                 # another robot in the inner ring
+    near_inner = close.any(-1)                                   # a neighbour the policy must handle
     return {"runs": B, "steps": T1 - 1, "min_pair_distance": float(dist.min()),
             "A1_pushed_robot_steps": int(pushed.sum()), "A1_violations": int((pushed & near_inner).sum()),
             "pair_steps_below_d": int((dist < cert.cfg.pair_distance).triu(1).sum()),

@@ -6,6 +6,7 @@ torch and in onnxruntime."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -134,14 +135,39 @@ def test_local_conditions_assemble_into_the_pair_decrease(system):
 
 
 def test_pair_far_is_proven_and_dense_sampling_agrees(system):
+    """pair_far: the condition for every twist in the envelope wherever |r| >= rho_free.  Proven;
+    float64 samples of (r, twist) (twists from twist_clamp of raw values well outside the box, as the
+    obstacle push gives them) agree with the plain-numpy condition; a radius 5 cm smaller is refuted
+    with a counterexample that violates the condition at an envelope vertex."""
+    from corwa_crown.scenarios.robots.pair_barrier import (PairFarQuery, pair_free_radius,
+                                                           twist_envelope_vertices)
+    from corwa_crown.scenarios.robots.policy import twist_clamp
     cert = RobotCertificate(system, RobotCertConfig(), encoder="deepsets")
+    c = cert.cfg
     q = [q for q in build_pair_queries(cert) if q.kind == "pair_far"][0]
-    assert 0.3 < pair_far(cert) < float(system.cfg.sensing_radius)
-    z = q.sample(200000, torch.Generator().manual_seed(0)).double()
+    rho = pair_free_radius(cert)
+    assert c.pair_distance < rho <= pair_far(cert) < float(system.cfg.sensing_radius)
+    g = torch.Generator().manual_seed(0)
+    z = q.sample(200000, g).double()
     with torch.no_grad():
         assert float(q.module(z).min()) > 0.0
-    r = verify_queries([q], 60.0)[0]
-    assert r.verdict == "unsat", r.message
+    # ground truth: every twist the policy can give, at |r| >= rho
+    r = z[(z * z).sum(1) >= rho ** 2].numpy()
+    raw = (torch.rand(r.shape[0], 2, generator=g, dtype=torch.float64) * 2 - 1) * 6.0
+    v = twist_clamp(raw, c.v_box, c.v_sum).numpy()
+    assert np.all(pair_condition_reference(v, r, c.pair_distance, c.a_pair, pair_drift(cert, cert.K)) > 0)
+    res = verify_queries([q], 60.0)[0]
+    assert res.verdict == "unsat", res.message
+    # too small a radius: refuted, and the counterexample violates the condition at some vertex
+    small = PairFarQuery(cert, pair_drift(cert, cert.K), rho - 0.05)
+    q2 = dataclasses.replace(q, module=small)
+    res = verify_queries([q2], 60.0)[0]
+    assert res.verdict == "sat", res.message
+    x = np.asarray(res.counterexample["x"], dtype=np.float64).reshape(1, 2)
+    vs = twist_envelope_vertices(cert)
+    cond = pair_condition_reference(vs, np.repeat(x, len(vs), 0), c.pair_distance, c.a_pair,
+                                    pair_drift(cert, cert.K))
+    assert cond.min() <= 0 and float(np.sum(x * x)) >= (rho - 0.05) ** 2
 
 
 def test_pair_queries_depend_on_the_encoder(system):

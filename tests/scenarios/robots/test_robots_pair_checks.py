@@ -1,6 +1,6 @@
 """What the pair certificate's measured assumption A1 counts, and tools/robots_dense.py's sampler
 (issue 16): A1 is violated only by a robot whose obstacle / wall push acts *and* that has another
-robot in the inner ring (L-inf < rho_far); the dense sampler stays in the query boxes, puts a
+robot closer than rho_free (beyond it pair_far holds for every twist); the dense sampler stays in the query boxes, puts a
 quarter of its points on faces, and finds the violations of a query the verifier refutes."""
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
-from corwa_crown.scenarios.robots.pair_barrier import build_pair_queries, pair_assumption_stats, pair_far
+from corwa_crown.scenarios.robots.pair_barrier import build_pair_queries, pair_assumption_stats, pair_free_radius
 from corwa_crown.scenarios.robots.system import RobotTeamSystem
 
 torch.set_num_threads(1)
@@ -37,26 +37,42 @@ def _states(positions):
 def test_a1_counts_pushed_robots_with_a_neighbour_in_the_inner_ring(cert):
     system = cert.system
     (cx, cy, R) = cert.core.push.geom.discs[0]
-    rho = pair_far(cert)
+    rho = pair_free_radius(cert)
     rim = [cx - R - 0.3, cy]      # inside the push band of the first disc (push_band 0.6)
     free = [1.0, -3.0]            # far from every disc and wall: no push
     assert bool((cert.core.push(torch.tensor([rim], dtype=torch.float64)) != 0).any())
     assert not bool((cert.core.push(torch.tensor([free], dtype=torch.float64)) != 0).any())
     far_away = [[18.0, 3.0], [18.0, -3.0]]
-    # a pushed robot with a neighbour at L-inf 0.4 < rho_far counts; its push-free neighbour does
+    # a pushed robot with a neighbour at 0.4 m < rho_free counts; its push-free neighbour does
     # not (that robot's half of the pair condition is what the queries prove)
     near = [rim[0] - 0.4, rim[1]]
     assert 0.4 < rho and bool((cert.core.push(torch.tensor([near], dtype=torch.float64)) == 0).all())
     a = pair_assumption_stats(system, _states([rim, near] + far_away), cert)
     assert a["A1_pushed_robot_steps"] == 1 and a["A1_violations"] == 1
-    # the same pushed robot with its neighbour beyond rho_far: the outer ring holds for any twist
-    a = pair_assumption_stats(system, _states([rim, [rim[0] - rho - 0.05, rim[1]]] + far_away), cert)
+    # the same pushed robot with its neighbour beyond rho_free: pair_far holds for any twist
+    a = pair_assumption_stats(system, _states([rim, [rim[0] - rho - 0.01, rim[1]]] + far_away), cert)
     assert a["A1_pushed_robot_steps"] == 1 and a["A1_violations"] == 0
-    # neighbours near each other but no push: nothing to count
+    # neighbours near each other but no push: nothing to count, and not crowded
     a = pair_assumption_stats(system, _states([free, [free[0] + 0.4, free[1]]] + far_away), cert)
-    assert a["A1_pushed_robot_steps"] == 0 and a["A1_violations"] == 0
+    assert a["A1_pushed_robot_steps"] == 0 and a["A1_violations"] == 0 and a["crowded_robot_steps"] == 0
     # the coarse count (outside the push-free boxes) is never below the exact one
     assert a["A1_robot_steps_outside_pair_region"] >= a["A1_pushed_robot_steps"]
+
+
+def test_crowded_needs_a_close_neighbour_and_another_beside_it(cert):
+    """A3 counts a robot whose pair proof goes through the policy (a neighbour closer than rho_free)
+    while another robot is within pair_crowd (L-inf): there the slot-alone reduction fails."""
+    system = cert.system
+    crowd, rho = cert.cfg.pair_crowd, pair_free_radius(cert)
+    c = [1.0, -3.0]
+    far_away = [[18.0, 3.0]]
+    # robot 0 with one neighbour at 0.4 m and one at L-inf 0.45 (< crowd) on the other side
+    a = pair_assumption_stats(system, _states([c, [c[0] + 0.4, c[1]], [c[0] - 0.45, c[1]]] + far_away), cert)
+    assert 0.45 < crowd and a["crowded_robot_steps"] == 1
+    # both neighbours beyond rho_free (0.43 m and 0.45 m, inside pair_crowd): pair_far covers both pairs
+    a = pair_assumption_stats(system, _states([c, [c[0] + rho + 0.01, c[1]], [c[0] - 0.45, c[1]]] + far_away),
+                              cert)
+    assert a["crowded_robot_steps"] == 0
 
 
 def test_dense_sampler_stays_in_the_boxes_and_hits_faces(cert):
