@@ -315,3 +315,49 @@ def test_sixteen_robot_pair_queries_are_the_four_robot_ones(system):
         assert q16 and all(query_fingerprint(q) in fp4 for q in q16)
     rep = pair_coupling_report(c16)
     assert rep["pairs"] == 120 and rep["ok"]
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "deepsets", "gnn"])
+def test_agnostic_query_covers_the_learned_encoder(system, encoder):
+    """Why the agnostic pair queries prove the statement *through* the learned encoder: at every
+    observed neighbourhood of a push-free follower, the encoder's term t = v_box tanh(gate enc + (1 -
+    gate) prior) lies in the agnostic query's t box, and the agnostic module at (r_1..r_k, t) equals
+    the pair condition with the deployed twist (encoder, neighbour push and clamps of the real
+    pipeline).  So each point of the query through the encoder (inputs p, e^, slots, masks) maps to
+    a point of the agnostic query with the same output, and an agnostic proof covers it.  Weights
+    scaled x5 so the encoder term is far from the prior."""
+    from corwa_crown.scenarios.robots.pair_barrier import PairAgnosticQuery
+    from corwa_crown.scenarios.robots.queries import _slot_feat
+    cert = RobotCertificate(system, RobotCertConfig(), encoder=encoder, seed=4)
+    with torch.no_grad():
+        for prm in cert.core.enc.parameters():
+            prm.mul_(5.0)
+    c = cert.cfg
+    x = _random_team(system, 3000, torch.Generator().manual_seed(2), 1.5)
+    n_checked = 0
+    for i, (p, e, r, mask, v, (s, s0)) in enumerate(_local(system, cert, x)):
+        if i == 0:
+            continue    # the gated leader: its scale is covered by the corner queries (test_robots_learned_push)
+        with torch.no_grad():
+            free = (cert.core.push(p) == 0).all(1)
+        k = mask.sum(1).long()
+        for kk in range(1, cert.K + 1):
+            rows = free & (k == kk)
+            if not rows.any():
+                continue
+            rs = [r[rows, j] for j in range(kk)]
+            with torch.no_grad():
+                feat = _slot_feat(p[rows], e[rows], rs, cert.K)
+                t = cert.core.learned(feat, use_enc=True, use_agent=False)
+            assert float(t.abs().max()) <= c.v_box + 1e-6
+            z = torch.cat(rs + [t], 1).double()
+            for l in range(kk):
+                m = copy.deepcopy(PairAgnosticQuery(cert, kk, l, pair_drift(cert, kk), 1.0)).double()
+                with torch.no_grad():
+                    got = m(z).numpy()[:, 0]
+                rl = r[rows, l].double().numpy()
+                cond = pair_condition_reference(v[rows].numpy(), rl, c.pair_distance, c.a_pair, pair_drift(cert, kk))
+                want = np.maximum(cond, -GUARD * (np.sum(rl * rl, 1) - c.pair_distance ** 2))
+                np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4, err_msg=f"robot {i} k {kk} slot {l}")
+                n_checked += len(got)
+    assert n_checked > 3000
