@@ -137,9 +137,12 @@ PROVEN = (
     "sample step ({plant_pair}), for every mask pattern (prefix k = 1..M-1 present slots) and every "
     "switching sequence, through the learned neighbour push (the queries read its weights; the encoder term is a "
     "free input in the twist box), under three assumptions that are measured on the rollouts "
-    "(pair_barrier.assumptions), not proven: A1 no robot whose obstacle or wall push acts has another robot closer than rho_free (pair_far proves every pair beyond it for every twist), A2 every pair closer than "
-    "d + 2 step_reach in both robots' slots, A3 no robot with a neighbour closer than rho_free and another robot at L-inf distance < pair_crowd "
-    "(the crowded neighbourhoods, refuted for every policy under the even split of the pair condition). "
+    "(pair_barrier.assumptions), not proven: A1 no robot whose obstacle or wall push acts has another robot "
+    "closer than rho_free (pair_far proves every pair beyond it for every twist), A2 every pair closer than "
+    "d + 2 step_reach in both robots' slots (implied by A3 with the default constants: "
+    "coupling.A2_implied_by_A3), A3 no robot with a neighbour closer than rho_free and another robot at L-inf "
+    "distance < pair_crowd (the pushed and the crowded cases are refuted for every policy under the even split "
+    "of the pair condition). "
     "A sat/timeout/unknown query proves nothing. Verdicts marked 'reused' come from an identical query "
     "(same function and boxes, by fingerprint) verified earlier in the same run.")
 

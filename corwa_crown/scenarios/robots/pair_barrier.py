@@ -56,7 +56,8 @@ wherever push(p) = 0, and ``pair_far`` holds for every twist beyond rho_free; th
 inside its p boxes, by default the push-free boxes; *not* implied by anything proven: the obstacle
 barrier only keeps a robot in X_in, and inside a push band the even split fails when the push
 drives the robot towards its neighbour); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
-farther apart cannot reach distance < d in one step); (A3, only with pair_crowd and the crowded
+farther apart cannot reach distance < d in one step; it follows from A3 when d + 2 step_reach <=
+rho_free <= pair_crowd, as with the defaults, see :func:`pair_coupling_report`); (A3, only with pair_crowd and the crowded
 queries left unproven) no robot has a neighbour closer than rho_free and another robot at L-inf
 distance < pair_crowd.  A1-A3 are
 *measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
@@ -408,9 +409,13 @@ def pair_coupling_report(cert: RobotCertificate) -> dict:
     sd = sampled_data_bound(sysm, c) if c.plant_model == "sampled" else None
     reach = sd.step_reach if sd is not None else sysm.dt * (twist_norm_bound(c.v_box, c.v_sum) +
                                                              cert.K * sysm.cfg.interaction_gain)
+    slot_d, rho = c.pair_distance + 2 * reach, pair_free_radius(cert)
+    # A2 from A3: a pair closer than slot_d missing from robot i's nearest-first slots means every
+    # slot holds a robot at most that close, so i has two robots closer than rho_free (<= pair_crowd)
+    a2_from_a3 = bool(c.pair_crowd is not None and slot_d <= rho <= c.pair_crowd)
     return {"pairs": len(pairs), "one_way_edges": one_way, "T_a_pair": Ta, "Upsilon_pair_diag": -c.a_pair,
             "pair_distance": c.pair_distance, "between_samples_distance": c.pair_distance - 2 * reach,
-            "slot_assumption_distance": c.pair_distance + 2 * reach,
+            "slot_assumption_distance": slot_d, "pair_free_radius": rho, "A2_implied_by_A3": a2_from_a3,
             "ok": bool(0.0 <= Ta <= 1.0 and not one_way and c.pair_distance > 2 * reach)}
 
 

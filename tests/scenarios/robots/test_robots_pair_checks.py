@@ -107,3 +107,24 @@ def test_dense_check_finds_violations_where_the_push_is_zeroed(cert):
     assert set(r["argmin"]) == set(qs[follower].input_names)
     far = robots_dense.check_query(qs["pair_far"], 20000, seed=0)
     assert far["violations"] == 0 and far["min_output"] > 0.0
+
+
+def test_a2_follows_from_a3(cert):
+    """A pair closer than d + 2 step_reach that is missing from a robot's nearest-first slots leaves
+    that robot with two robots closer than rho_free, i.e. crowded: with the default constants the
+    report says A2 follows from A3, and on dense random clusters every state with an A2 violation
+    has a crowded robot (and A2 violations do occur there, so the check is not empty)."""
+    from corwa_crown.scenarios.robots.pair_barrier import pair_coupling_report
+    rep = pair_coupling_report(cert)
+    assert rep["A2_implied_by_A3"] and rep["slot_assumption_distance"] <= rep["pair_free_radius"]
+    system = cert.system
+    g = torch.Generator().manual_seed(0)
+    centre = torch.tensor([1.0, -3.0])
+    n_a2 = 0
+    for _ in range(400):
+        p = centre + (torch.rand(system.q, 2, generator=g) * 2 - 1) * 0.3
+        a = pair_assumption_stats(system, _states(p.numpy()), cert)
+        if a["A2_violations"]:
+            n_a2 += 1
+            assert a["crowded_robot_steps"] > 0
+    assert n_a2 > 0
