@@ -43,7 +43,7 @@ RobotCegisConfig; p in the push-free boxes): inputs (r_1..r_k, t),
 t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which covers every encoder;
 the neighbour push is evaluated, so with the learned push (``agent_learned``) the proof rests on
 its trained weights, and the gated leader is covered by corner queries (:func:`agnostic_forms`).
-``pair_far``: every |r| >= rho_free (:func:`pair_free_radius`, 0.42 m by default), where the
+``pair_far``: every |r| >= rho_free (:func:`pair_free_radius`, 0.41 m by default), where the
 condition holds for every twist in the envelope (its minimum is at one of the envelope's vertices).  ``pair_crowd`` (k >= 2): the other present slots are split into
 "apart" (|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to
 slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
@@ -237,19 +237,20 @@ def twist_envelope_vertices(cert: RobotCertificate) -> np.ndarray:
     return np.array([[vb, w], [w, vb], [-w, vb], [-vb, w], [-vb, -w], [-w, -vb], [w, -vb], [vb, -w]])
 
 
-def pair_free_radius(cert: RobotCertificate, margin: float = 0.01) -> float:
+def pair_free_radius(cert: RobotCertificate, margin: float = 0.002) -> float:
     """rho_free [m]: a Euclidean radius beyond which the local condition holds for every twist in
     the envelope (:func:`twist_envelope_vertices`): the largest root over directions u of
     -2 rho max_k u.v_k - 2 D_K rho |u|_1 + (a_pair / 2)(rho^2 - d^2) (a quadratic in rho, computed
-    on 0.1 degree of direction), plus ``margin``, rounded up to 1 cm.  The ``pair_far`` query proves
-    it; this only picks the radius."""
+    on 0.1 degree of direction), plus ``margin``, rounded up to 1 mm (0.41 m with the defaults: the
+    root is 0.4076 m; the margin keeps the query's minimum on the circle at about 0.01).  The
+    ``pair_far`` query proves it (35,501 boxes with the defaults); this only picks the radius."""
     c = cert.cfg
     D, A, d = pair_drift(cert, cert.K), 0.5 * float(c.a_pair), float(c.pair_distance)
     ang = np.linspace(0.0, 2.0 * np.pi, 3601)
     u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     b = 2.0 * (u @ twist_envelope_vertices(cert).T).max(axis=1) + 2.0 * D * np.abs(u).sum(axis=1)
     root = (b + np.sqrt(b * b + 4.0 * A * A * d * d)) / (2.0 * A)
-    return float(np.ceil((root.max() + margin) * 100.0 - 1e-9) / 100.0)
+    return float(np.ceil((root.max() + margin) * 1000.0 - 1e-9) / 1000.0)
 
 
 def pair_ring(cert: RobotCertificate, inner: bool = True) -> List[Box]:
