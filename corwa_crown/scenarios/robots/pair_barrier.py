@@ -44,23 +44,25 @@ t = v_box tanh(gate enc + (1 - gate) prior) free in [-v_box, v_box]^2, which cov
 the neighbour push is evaluated, so with the learned push (``agent_learned``) the proof rests on
 its trained weights, and the gated leader is covered by corner queries (:func:`agnostic_forms`).
 ``pair_far``: every |r| >= rho_free (:func:`pair_free_radius`, 0.41 m by default), where the
-condition holds for every twist in the envelope (its minimum is at one of the envelope's vertices).  ``pair_crowd`` (k >= 2): the other present slots are split into
-"apart" (|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to
-slot l alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
+condition holds for every twist in the envelope (its minimum is at one of the envelope's
+vertices).  ``pair_crowd`` (k >= 2): the other present slots are split into "apart"
+(|r|_inf >= pair_crowd; with pair_crowd >= agent_band the agnostic query reduces exactly to slot l
+alone with D_k) and ``_crowded{m}`` queries for the rest, reported separately.
 
 **What an all-unsat set of pair queries proves** (forward-Euler plant, or the continuous plant at
 the samples when plant_model is 'sampled'): if every pair starts with |r| >= d, then every pair
-keeps |r| >= d at every sample step, provided that (A1) no robot whose obstacle / wall push acts
-has another robot at distance < rho_free (the agnostic form's queries are the policy's twist
-wherever push(p) = 0, and ``pair_far`` holds for every twist beyond rho_free; the full-policy form needs the robot
-inside its p boxes, by default the push-free boxes; *not* implied by anything proven: the obstacle
-barrier only keeps a robot in X_in, and inside a push band the even split fails when the push
-drives the robot towards its neighbour); (A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair
-farther apart cannot reach distance < d in one step; it follows from A3 when d + 2 step_reach <=
-rho_free <= pair_crowd, as with the defaults, see :func:`pair_coupling_report`); (A3, only with pair_crowd and the crowded
-queries left unproven) no robot has a neighbour closer than rho_free and another robot at L-inf
-distance < pair_crowd.  A1-A3 are
-*measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
+keeps |r| >= d at every sample step, provided that
+(A1) no robot whose obstacle / wall push acts has another robot at distance < rho_free (the
+agnostic queries are the policy's twist wherever push(p) = 0, and ``pair_far`` holds for every
+twist beyond rho_free; the full-policy form needs the robot inside its p boxes, by default the
+push-free boxes).  Nothing proven implies it: the obstacle barrier only keeps a robot in X_in, and
+inside a push band the even split fails when the push drives the robot towards its neighbour.
+(A2) every pair at distance < d + 2 step_reach is in both robots' Top-(M-1) slots (a pair farther
+apart cannot reach distance < d in one step).  It follows from A3 when
+d + 2 step_reach <= rho_free <= pair_crowd, as with the defaults (:func:`pair_coupling_report`).
+(A3, only with pair_crowd and the crowded queries left unproven) no robot has a neighbour closer
+than rho_free and another robot at L-inf distance < pair_crowd.
+A1-A3 are *measured* on rollouts by :func:`pair_assumption_stats`, not proven.  Between samples (sampled
 plant) the distance is >= d - 2 step_reach.
 
 **Status.**  By default (``RobotCegisConfig.pair_agnostic``) the queries take the agnostic form
@@ -253,19 +255,15 @@ def pair_free_radius(cert: RobotCertificate, margin: float = 0.002) -> float:
     return float(np.ceil((root.max() + margin) * 1000.0 - 1e-9) / 1000.0)
 
 
-def pair_ring(cert: RobotCertificate, inner: bool = True) -> List[Box]:
-    """Boxes of one present slot's r.  inner: [-rho_far, rho_far]^2 minus the open square of
-    half-width d / sqrt(2) (inside the disc |r| < d, where the guard holds anyway); else the
-    outer ring [-R_c, R_c]^2 minus the open square of half-width rho_far."""
+def pair_ring(cert: RobotCertificate) -> List[Box]:
+    """Boxes of slot l's r in the through-the-policy queries: [-rho_far, rho_far]^2 minus the open
+    square of half-width d / sqrt(2) (inside the disc |r| < d, where the guard holds anyway).  It
+    holds the disc |r| < rho_free, the only part ``pair_far`` leaves to the policy."""
     Rc = float(cert.system.cfg.sensing_radius)
-    far = min(pair_far(cert), Rc)
-    if inner:
-        hole, outer = float(cert.cfg.pair_distance) / np.sqrt(2.0) * 0.999, far
-    else:
-        hole, outer = far, Rc
-    ob = Box(np.full(2, -outer), np.full(2, outer))
+    hole, outer = float(cert.cfg.pair_distance) / np.sqrt(2.0) * 0.999, min(pair_far(cert), Rc)
     if hole >= outer:
         return []
+    ob = Box(np.full(2, -outer), np.full(2, outer))
     return [b for b in ob.minus_interior(Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)]
 
 
@@ -333,7 +331,7 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
     # boxes reach outside Q, so its query takes s in [leader_scale, 1] (an input; sound, looser)
     s_lo = {role: sv for role, sv in roles}
     s_hi = {role: (1.0 if role == "leader" and c.leader_gated and c.gate is not None else sv) for role, sv in roles}
-    inner = [(b.lo, b.hi) for b in pair_ring(cert, True)]
+    inner = [(b.lo, b.hi) for b in pair_ring(cert)]
     # the other present slots: anywhere in the sensing square outside the hole |r|_inf < d / sqrt(2)
     # (under the induction every pair has |r| >= d, so those states are unreachable)
     hole = float(c.pair_distance) / np.sqrt(2.0) * 0.999
@@ -387,14 +385,14 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
                     out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
                                          PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
     # every twist, |r| >= rho_free: the whole sensing square minus the hole (the guard covers the
-    # disc |r| < rho_free; rho_free <= rho_far, so the inner ring's queries cover the rest)
+    # disc |r| < rho_free, which the inner ring |r|_inf < rho_far holds: rho_free <= rho_far)
     rho = pair_free_radius(cert)
     if not rho <= pair_far(cert):
         raise ValueError(f"pair_free_radius {rho} exceeds rho_far {pair_far(cert)}: the pair queries "
                          "would leave a gap")
+    square = Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(Box(np.full(2, -hole), np.full(2, hole)))
     out.append(PairQuery("pair_far", "pair_far", None, PairFarQuery(cert, pair_drift(cert, K), rho),
-                         [(b.lo, b.hi) for b in Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(
-                             Box(np.full(2, -hole), np.full(2, hole))) if np.all(b.width > 0)], ["r_x", "r_y"]))
+                         [(b.lo, b.hi) for b in square if np.all(b.width > 0)], ["r_x", "r_y"]))
     return out
 
 
@@ -442,17 +440,16 @@ def pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate, ch
 
 def _pair_assumption_stats(system, states: np.ndarray, cert: RobotCertificate) -> dict:
     """What the pair certificate assumes, measured on a rollout states (B, T+1, q, 3) [m, rad]:
-    min centre distance; the number of (run, step, robot) with two or more other robots at L-inf
-    distance < pair_crowd (the crowded neighbourhoods the split leaves unproven; None: not split);
-    (A2) violations: a pair closer than d + 2 step_reach that is not in both robots' slots; (A1):
+    min centre distance; crowded_robot_steps: the (run, step, robot) with a neighbour closer than
+    rho_free and another robot at L-inf distance < pair_crowd (the neighbourhoods the split leaves
+    unproven, A3; None: not split); (A2) violations: a pair closer than d + 2 step_reach that is
+    not in both robots' slots; (A1):
     robot-steps with p outside the push-free boxes (the coarse count: the boxes the full-policy form
     takes p in); A1_pushed_robot_steps: robot-steps where the obstacle / wall push is not zero;
     A1_violations: of those, the ones with another robot at distance < rho_free
     (:func:`pair_free_radius`).  The last is what the default (agnostic) form needs: its queries take
     v = twist_clamp(s a), the policy's twist wherever push(p) = 0, whatever p is, and ``pair_far``
-    holds for every twist in the envelope, the push included, wherever |r| >= rho_free.  Crowded
-    robot-steps likewise: a robot with a neighbour at distance < rho_free and another robot at
-    L-inf distance < pair_crowd (or < rho_free)."""
+    holds for every twist in the envelope, the push included, wherever |r| >= rho_free."""
     x = torch.as_tensor(states, dtype=torch.float64)
     B, T1, q, _ = x.shape
     flat = x.reshape(B * T1, q, 3)

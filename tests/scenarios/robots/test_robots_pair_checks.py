@@ -1,7 +1,9 @@
-"""What the pair certificate's measured assumption A1 counts, and tools/robots_dense.py's sampler
+"""What the pair certificate's measured assumptions count, and tools/robots_dense.py's sampler
 (issue 16): A1 is violated only by a robot whose obstacle / wall push acts *and* that has another
-robot closer than rho_free (beyond it pair_far holds for every twist); the dense sampler stays in the query boxes, puts a
-quarter of its points on faces, and finds the violations of a query the verifier refutes."""
+robot closer than rho_free (beyond it pair_far holds for every twist); A3 needs such a close
+neighbour and another robot within pair_crowd; A2 follows from A3.  The dense sampler stays in the
+query boxes, puts a quarter of its points on faces, and finds the violations of a query the
+verifier refutes."""
 from __future__ import annotations
 
 import importlib.util
@@ -12,7 +14,8 @@ import pytest
 import torch
 
 from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
-from corwa_crown.scenarios.robots.pair_barrier import build_pair_queries, pair_assumption_stats, pair_free_radius
+from corwa_crown.scenarios.robots.pair_barrier import (build_pair_queries, pair_assumption_stats,
+                                                       pair_free_radius)
 from corwa_crown.scenarios.robots.system import RobotTeamSystem
 
 torch.set_num_threads(1)
