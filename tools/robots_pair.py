@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     from corwa_crown.scenarios.robots.cegis import (RobotCegisConfig, depends_on_training, robot_queries,
                                                     run_robots_cegis, verify_queries)
     from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
-    from corwa_crown.scenarios.robots.pair_barrier import pair_coupling_report, pair_far, pair_free_radius
+    from corwa_crown.scenarios.robots.pair_barrier import pair_coupling_report, pair_free_radius
     from corwa_crown.scenarios.robots.system import RobotTeamSystem
 
     torch.set_num_threads(1)
@@ -97,7 +97,7 @@ def main(argv=None) -> int:
         sim["mean_speed"] = float(np.mean(met.mean_speed))
     rep = {"encoder": a.encoder, "seed": a.seed, "agent_gain": cc.agent_gain, "train": train,
            "n_queries_with_pair": len(qs), "depend_on_training": dep, "n_depend_on_training": len(dep),
-           "inner_ring_radius_linf": pair_far(cert), "pair_free_radius": pair_free_radius(cert), "coupling": pair_coupling_report(cert),
+           "pair_free_radius": pair_free_radius(cert), "coupling": pair_coupling_report(cert),
            "queries": rows, "simulation": sim, "seconds": time.monotonic() - t0}
     txt = json.dumps(rep, indent=1, default=float)
     print(txt)

@@ -90,6 +90,11 @@ class RobotCegisConfig:
     pair_barrier: bool = True
     pair_agnostic: bool = True
     pair_margin: float = 0.03
+    # L-inf radius [m] of slot l's r in the pair queries' *training* samples and PGD (the hinge loss);
+    # they are verified on |r|_inf < rho_free, the square around the only disc pair_far leaves to the
+    # policy.  0.52 is the square they were trained and verified on before pair_far took the octagon
+    # (None: train on the verified boxes); training on it keeps the trained nets as they were
+    pair_train_radius: Optional[float] = 0.52
     pair_timeout_s: Optional[float] = None
     max_boxes: Optional[int] = None
     barrier_max_boxes: Optional[int] = None
@@ -250,13 +255,15 @@ def budget_kwargs(cfg: RobotCegisConfig) -> dict:
             "pair_max_boxes": cfg.pair_max_boxes}
 
 
-def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig) -> List[RobotQuery]:
-    """The queries a CEGIS run trains and verifies: :func:`build_queries`, plus the pair-barrier
-    queries when ``cfg.pair_barrier``."""
+def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig, training: bool = False) -> List[RobotQuery]:
+    """The queries a CEGIS run verifies: :func:`build_queries`, plus the pair-barrier queries when
+    ``cfg.pair_barrier``.  training: the same queries with the pair queries' boxes widened to
+    ``cfg.pair_train_radius`` (what the hinge loss samples; same names, same modules)."""
     qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
     if cfg.pair_barrier and not cfg.blind:
         from .pair_barrier import build_pair_queries
-        qs = qs + build_pair_queries(cert, agnostic=cfg.pair_agnostic)
+        radius = cfg.pair_train_radius if training else None
+        qs = qs + build_pair_queries(cert, agnostic=cfg.pair_agnostic, inner_radius=radius)
     return qs
 
 
@@ -296,7 +303,7 @@ def run_robots_cegis(system: RobotTeamSystem, cfg: Optional[RobotCegisConfig] = 
     queries = robot_queries(cert, cfg)
     # queries whose output depends on a trained parameter (the others are fixed functions:
     # training cannot change them, so they get no hinge term and no PGD)
-    trained = [q for q in queries if _depends_on_training(q, cfg)]
+    trained = [q for q in robot_queries(cert, cfg, training=True) if _depends_on_training(q, cfg)]
     feats, targets, scales = imitation_data(system, cfg)
 
     def margin_of(q):

@@ -213,22 +213,6 @@ class PairQuery(RobotQuery):
         return hashlib.sha256(super().fingerprint_material() + extra.encode()).digest()
 
 
-def pair_far(cert: RobotCertificate) -> float:
-    """rho_far [m]: the smallest L-inf radius (on a 1 mm grid, up to R_c) from which the local
-    condition holds for *every* twist |v|_inf <= v_box: with |r|_1 <= 2 rho and |r|_2 >= rho,
-    c >= -4 rho (v_box + D_K) + (a_pair / 2)(rho^2 - d^2), increasing in rho beyond its root.
-    The through-the-policy queries take slot l's r in the inner ring |r|_inf < rho_far; ``pair_far``
-    covers |r| >= rho_free (<= rho_far) for every twist of the (tighter) octagon envelope."""
-    c = cert.cfg
-    Rc = float(cert.system.cfg.sensing_radius)
-    D = pair_drift(cert, cert.K)
-    for rho in np.arange(c.pair_distance, Rc + 1e-9, 1e-3):
-        lo = -4.0 * rho * (c.v_box + D) + 0.5 * c.a_pair * (rho * rho - c.pair_distance ** 2)
-        if lo > 0.0 and 0.5 * c.a_pair * 2 * rho > 4.0 * (c.v_box + D):
-            return float(np.ceil(rho * 100.0) / 100.0)
-    return Rc
-
-
 def twist_envelope_vertices(cert: RobotCertificate) -> np.ndarray:
     """(m, 2) [m/s] vertices of the policy's twist envelope (:func:`twist_clamp`): the octagon
     |v_x|, |v_y| <= v_box, |v_x| + |v_y| <= v_sum (8 vertices), or the box (4) without v_sum."""
@@ -255,12 +239,16 @@ def pair_free_radius(cert: RobotCertificate, margin: float = 0.002) -> float:
     return float(np.ceil((root.max() + margin) * 1000.0 - 1e-9) / 1000.0)
 
 
-def pair_ring(cert: RobotCertificate) -> List[Box]:
-    """Boxes of slot l's r in the through-the-policy queries: [-rho_far, rho_far]^2 minus the open
-    square of half-width d / sqrt(2) (inside the disc |r| < d, where the guard holds anyway).  It
-    holds the disc |r| < rho_free, the only part ``pair_far`` leaves to the policy."""
-    Rc = float(cert.system.cfg.sensing_radius)
-    hole, outer = float(cert.cfg.pair_distance) / np.sqrt(2.0) * 0.999, min(pair_far(cert), Rc)
+def pair_ring(cert: RobotCertificate, radius: Optional[float] = None) -> List[Box]:
+    """Boxes of slot l's r in the through-the-policy queries: [-radius, radius]^2 minus the open
+    square of half-width d / sqrt(2) (inside the disc |r| < d, where the guard holds anyway).
+    radius None: rho_free (:func:`pair_free_radius`), so the square holds the disc |r| < rho_free,
+    the only part ``pair_far`` leaves to the policy; a larger radius (training samples) holds it too."""
+    hole = float(cert.cfg.pair_distance) / np.sqrt(2.0) * 0.999
+    rho = pair_free_radius(cert)
+    outer = rho if radius is None else float(radius)
+    if outer < rho:
+        raise ValueError(f"pair_ring: radius {outer} below rho_free {rho} leaves pairs unproven")
     if hole >= outer:
         return []
     ob = Box(np.full(2, -outer), np.full(2, outer))
@@ -314,11 +302,12 @@ def agnostic_forms(role: str, s_lo: float, s_hi: float) -> List[tuple]:
 
 
 def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = None,
-                       agnostic: bool = False) -> List[PairQuery]:
+                       agnostic: bool = False, inner_radius: Optional[float] = None) -> List[PairQuery]:
     """Per mask pattern (prefix k = 1..K present slots), present slot l and role:
     ``pair_n{k}_s{l}_{leader|follower}``
-    through the policy, slot l's r on the inner ring, the other present slots on the sensing
-    square minus the hole |r|_inf < d / sqrt(2); and one policy-free ``pair_far`` on the outer ring (any k: D_K >= D_k)."""
+    through the policy, slot l's r in the square of :func:`pair_ring` (``inner_radius``, default
+    rho_free; CEGIS trains on a larger one), the other present slots on the sensing
+    square minus the hole |r|_inf < d / sqrt(2); and one policy-free ``pair_far`` for |r| >= rho_free (any k: D_K >= D_k)."""
     import itertools
 
     c, K = cert.cfg, cert.K
@@ -331,7 +320,7 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
     # boxes reach outside Q, so its query takes s in [leader_scale, 1] (an input; sound, looser)
     s_lo = {role: sv for role, sv in roles}
     s_hi = {role: (1.0 if role == "leader" and c.leader_gated and c.gate is not None else sv) for role, sv in roles}
-    inner = [(b.lo, b.hi) for b in pair_ring(cert)]
+    inner = [(b.lo, b.hi) for b in pair_ring(cert, inner_radius)]
     # the other present slots: anywhere in the sensing square outside the hole |r|_inf < d / sqrt(2)
     # (under the induction every pair has |r| >= d, so those states are unreachable)
     hole = float(c.pair_distance) / np.sqrt(2.0) * 0.999
@@ -385,11 +374,8 @@ def build_pair_queries(cert: RobotCertificate, ks: Optional[Sequence[int]] = Non
                     out.append(PairQuery(f"pair_n{k}_s{l}_{role}{suffix}", "pair_barrier", k,
                                          PairBarrierQuery(cert, k, l, pair_drift(cert, k)), boxes, names))
     # every twist, |r| >= rho_free: the whole sensing square minus the hole (the guard covers the
-    # disc |r| < rho_free, which the inner ring |r|_inf < rho_far holds: rho_free <= rho_far)
+    # disc |r| < rho_free, which the inner square holds)
     rho = pair_free_radius(cert)
-    if not rho <= pair_far(cert):
-        raise ValueError(f"pair_free_radius {rho} exceeds rho_far {pair_far(cert)}: the pair queries "
-                         "would leave a gap")
     square = Box(np.full(2, -Rc), np.full(2, Rc)).minus_interior(Box(np.full(2, -hole), np.full(2, hole)))
     out.append(PairQuery("pair_far", "pair_far", None, PairFarQuery(cert, pair_drift(cert, K), rho),
                          [(b.lo, b.hi) for b in square if np.all(b.width > 0)], ["r_x", "r_y"]))

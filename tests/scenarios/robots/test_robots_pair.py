@@ -15,7 +15,7 @@ import torch
 from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
 from corwa_crown.scenarios.robots.cegis import RobotCegisConfig, depends_on_training, robot_queries, verify_queries
 from corwa_crown.scenarios.robots.pair_barrier import (GUARD, build_pair_queries, pair_condition_reference,
-                                                       pair_coupling_report, pair_drift, pair_far)
+                                                       pair_coupling_report, pair_drift)
 from corwa_crown.scenarios.robots.policy import robot_features
 from corwa_crown.scenarios.robots.system import RobotTeamSystem
 
@@ -146,7 +146,13 @@ def test_pair_far_is_proven_and_dense_sampling_agrees(system):
     c = cert.cfg
     q = [q for q in build_pair_queries(cert) if q.kind == "pair_far"][0]
     rho = pair_free_radius(cert)
-    assert c.pair_distance < rho <= pair_far(cert) < float(system.cfg.sensing_radius)
+    assert c.pair_distance < rho < float(system.cfg.sensing_radius)
+    # the through-the-policy queries' r boxes hold the disc |r| < rho_free that pair_far leaves out,
+    # and a training square smaller than that is refused
+    from corwa_crown.scenarios.robots.pair_barrier import pair_ring
+    assert max(float(np.abs(b.hi).max()) for b in pair_ring(cert)) >= rho
+    with pytest.raises(ValueError, match="leaves pairs unproven"):
+        pair_ring(cert, rho - 0.01)
     g = torch.Generator().manual_seed(0)
     z = q.sample(200000, g).double()
     with torch.no_grad():
