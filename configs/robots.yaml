@@ -58,14 +58,16 @@ system:
 #   barrier_decrease  122,114 boxes (mu_c > 0), 92,493 (noncoop, mu_c = 0)
 #   every other non-pair query 5 .. 20,207 boxes (lyap_reach_n2 20,207; lyap_follower1_n2 12,413;
 #                     lyap_reach_n1 7,967; barrier_unsafe 1,082; barrier_safe 314)
-#   pair queries (issue 16, through the learned neighbour push, up to 4 extra splits per call):
-#                     pair_n2_s0_leader 186k - 201k, pair_n1_s0_leader 71k - 81k, the rest <= 38k
-#                     (mlp / deepsets / gnn, seed 0); over 3 training seeds every pair query stayed
-#                     under 400k
+#   pair queries (issue 16, through the learned neighbour push, up to 4 extra splits per call,
+#                     slot l's r in |r|_inf < rho_free = 0.41 m): pair_n2_s0_leader 67k - 91k,
+#                     pair_n1_s0_leader 41k - 50k, the rest <= 24k (mlp / deepsets / gnn, seed 0);
+#                     pair_far (policy-free, every twist) 35,501.  On the older 0.52 m square:
+#                     186k - 201k and 71k - 81k, and over 3 training seeds every pair query
+#                     stayed under 400k
 #   default `corwa demo robots` with these budgets: 117 / 117 unsat (32 per encoder, 21 noncoop),
-#                     7 min 39 s wall on 2 cores, two worker processes, quiet machine; the same
-#                     verdicts and box counts at load 1-3 (15 min 9 s with an older, slower
-#                     team controller)
+#                     7 - 8.5 min wall on 2 cores, two worker processes, quiet machine (load
+#                     about 1); the same verdicts and box counts at load 1-3 (measured on the
+#                     0.52 m square)
 budgets:
   default:
     max_boxes: 60000
