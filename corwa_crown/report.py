@@ -42,6 +42,17 @@ def jsonable(v):
 
 
 
+def print_json(report: dict, out: Optional[Union[str, Path]] = None) -> str:
+    """Print ``report`` as indented JSON (encoded as :func:`jsonable`) and, with ``out``, write the
+    same text there (parent folders created).  For the tools that print their results."""
+    txt = json.dumps(jsonable(report), indent=1)
+    print(txt)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(txt)
+    return txt
+
+
 def write_report(out: Union[str, Path], report: dict, summary_md: Optional[str] = None) -> Path:
     """Write ``out``/report.json (and ``out``/summary.md if given); returns the JSON path."""
     out = Path(out)

@@ -17,7 +17,6 @@ would contradict one of them.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -90,20 +89,23 @@ def main(argv=None) -> int:
 
     from corwa_crown.scenarios.robots.cegis import RobotCegisConfig, robot_queries
     from corwa_crown.scenarios.robots.demo import load_certificate
+    from corwa_crown.report import print_json
     from corwa_crown.scenarios.robots.system import RobotTeamSystem
     torch.set_num_threads(1)
     kinds = {k.strip() for k in a.kinds.split(",") if k.strip()}
     system = RobotTeamSystem()
     t0 = time.monotonic()
+    seen_kinds = set()
     rep = {"run": str(run), "samples_per_query": a.samples, "seed": a.seed, "dtype": "float64",
            "note": "sampling, not a proof", "variants": {}}
     for f in files:
         variant = f.stem[len("certificate_"):]
         cert = load_certificate(f, system)
-        cfg = RobotCegisConfig(encoder=torch.load(f, map_location="cpu", weights_only=False)["encoder"],
-                               blind=cert.blind, cert=cert.cfg)
+        cfg = RobotCegisConfig(encoder=cert.core.encoder_name, blind=cert.blind, cert=cert.cfg)
+        queries = robot_queries(cert, cfg)
+        seen_kinds |= {q.kind for q in queries}
         rows = []
-        for qi, q in enumerate(robot_queries(cert, cfg)):
+        for qi, q in enumerate(queries):
             if kinds and q.kind not in kinds:
                 continue
             rows.append(check_query(q, a.samples, a.seed + qi))
@@ -114,11 +116,11 @@ def main(argv=None) -> int:
                                     "rows": rows}
     rep["violations"] = sum(v["violations"] for v in rep["variants"].values())
     rep["seconds"] = round(time.monotonic() - t0, 1)
-    txt = json.dumps(rep, indent=1)
-    print(txt)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(txt)
+    print_json(rep, a.out)
+    if kinds - seen_kinds:
+        print(f"robots_dense: --kinds {sorted(kinds - seen_kinds)}: no such query kind "
+              f"(the runs have {sorted(seen_kinds)})", file=sys.stderr)
+        return 2
     return 1 if rep["violations"] else 0
 
 

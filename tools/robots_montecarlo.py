@@ -11,7 +11,6 @@ This is sampling, not a proof: it says what these runs did."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
+    from corwa_crown.report import print_json
     from corwa_crown.scenarios.robots.continuous import SampledRobotTeam
     from corwa_crown.scenarios.robots.demo import load_certificate, sixteen_robot_config
     from corwa_crown.scenarios.robots.metrics import robot_metrics, simulate
@@ -77,11 +77,7 @@ def main(argv=None) -> int:
                             "A2_violations", "crowded_robot_steps",
                             "robot_steps", "pair_steps_below_d")},
            "note": "sampled runs, not a proof", "seconds": time.monotonic() - t0}
-    txt = json.dumps(rep, indent=1)
-    print(txt)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(txt)
+    print_json(rep, a.out)
     return 0
 
 

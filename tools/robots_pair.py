@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ def main(argv=None) -> int:
     import torch
 
     from corwa_crown.certificate.query import query_fingerprint
+    from corwa_crown.report import print_json
     from corwa_crown.scenarios.robots.cegis import (RobotCegisConfig, depends_on_training, robot_queries,
                                                     run_robots_cegis, verify_queries)
     from corwa_crown.scenarios.robots.certificate import RobotCertConfig, RobotCertificate
@@ -99,11 +99,7 @@ def main(argv=None) -> int:
            "n_queries_with_pair": len(qs), "depend_on_training": dep, "n_depend_on_training": len(dep),
            "pair_free_radius": pair_free_radius(cert), "coupling": pair_coupling_report(cert),
            "queries": rows, "simulation": sim, "seconds": time.monotonic() - t0}
-    txt = json.dumps(rep, indent=1, default=float)
-    print(txt)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(txt)
+    print_json(rep, a.out)
     return 0
 
 

@@ -261,8 +261,11 @@ def robot_queries(cert: RobotCertificate, cfg: RobotCegisConfig, training: bool 
     ``cfg.pair_train_radius`` (what the hinge loss samples; same names, same modules)."""
     qs = build_queries(cert, agnostic_barrier=cfg.agnostic_barrier)
     if cfg.pair_barrier and not cfg.blind:
-        from .pair_barrier import build_pair_queries
+        from .pair_barrier import build_pair_queries, pair_free_radius
         radius = cfg.pair_train_radius if training else None
+        if radius is not None and not float(radius) >= pair_free_radius(cert):
+            raise ValueError(f"RobotCegisConfig.pair_train_radius {radius} must be >= rho_free "
+                             f"{pair_free_radius(cert)} m (the square the pair queries are verified on), or None")
         qs = qs + build_pair_queries(cert, agnostic=cfg.pair_agnostic, inner_radius=radius)
     return qs
 

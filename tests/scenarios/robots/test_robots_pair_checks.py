@@ -131,3 +131,22 @@ def test_a2_follows_from_a3(cert):
             n_a2 += 1
             assert a["crowded_robot_steps"] > 0
     assert n_a2 > 0
+
+
+def test_training_square_holds_the_verified_one(cert):
+    """CEGIS samples the pair queries' hinge loss on pair_train_radius: the same queries (names,
+    modules) on a square that holds the verified one; a smaller one is refused, naming the field."""
+    import dataclasses as dc
+
+    from corwa_crown.scenarios.robots.cegis import RobotCegisConfig, robot_queries
+    cfg = RobotCegisConfig()
+    ver = [q for q in robot_queries(cert, cfg) if q.kind == "pair_barrier"]
+    tr = [q for q in robot_queries(cert, cfg, training=True) if q.kind == "pair_barrier"]
+    assert [q.name for q in ver] == [q.name for q in tr]
+    for v, t in zip(ver, tr):
+        assert type(v.module) is type(t.module)
+        vr = max(float(np.abs(hi[:2]).max()) for _, hi in v.boxes)
+        trr = max(float(np.abs(hi[:2]).max()) for _, hi in t.boxes)
+        assert vr == pytest.approx(pair_free_radius(cert)) and trr == pytest.approx(cfg.pair_train_radius)
+    with pytest.raises(ValueError, match="pair_train_radius"):
+        robot_queries(cert, dc.replace(cfg, pair_train_radius=0.35), training=True)
