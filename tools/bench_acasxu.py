@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--subset", type=int, default=0, help="run only this many instances (half sat)")
     ap.add_argument("--timeout", type=float, default=None, help="override every instance's timeout")
     ap.add_argument("--branching", default="smart")
+    ap.add_argument("--lp-depth", default=None,
+                    help="passed to corwa batch (a depth or 'off'; default: corwa's)")
     ap.add_argument("--json-out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
 
@@ -85,6 +87,8 @@ def main(argv=None) -> int:
            "--branching", args.branching, "--summary-json", str(tmp / "summary.json")]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
+    if args.lp_depth is not None:
+        cmd += ["--lp-depth", str(args.lp_depth)]
     proc = subprocess.run(cmd, cwd=str(REPO), stdout=subprocess.PIPE, stderr=sys.stderr, text=True)
     if proc.returncode != 0:
         print(json.dumps({"error": f"corwa batch exited {proc.returncode}", "stdout": proc.stdout[-2000:]}))
@@ -111,9 +115,13 @@ def main(argv=None) -> int:
         "total_time_s": round(sum(times), 2),
         "median_time_s": round(statistics.median(times), 3) if times else None,
         "max_time_s": round(max(times), 2) if times else None,
+        "slowest": [[r["onnx"].split("/")[-1], r["vnnlib"].split("/")[-1], r["result"],
+                     round(float(r["time_s"]), 2)]
+                    for r in sorted(got, key=lambda r: -float(r["time_s"]))[:5]],
         "wall_s": batch_summary.get("wall_s_this_run"),
         "workers": batch_summary.get("workers"), "threads_per_worker": batch_summary.get("threads_per_worker"),
-        "branching": args.branching, "cpu_count": os.cpu_count(), "results_csv": str(results),
+        "branching": args.branching, "lp_depth": args.lp_depth or "default",
+        "cpu_count": os.cpu_count(), "results_csv": str(results),
     }
     text = json.dumps(out, indent=2)
     print(text)

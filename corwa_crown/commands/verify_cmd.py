@@ -36,6 +36,25 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
                    help="alpha-CROWN optimisation steps per box (default 5)")
     p.add_argument("--alpha-gap", type=float, default=None, metavar="G",
                    help="with --alpha-depth: only boxes whose CROWN bound is >= -G (default: any)")
+    p.add_argument("--lp-depth", type=_depth_or_off, default=18, metavar="D|off",
+                   help="ReLU chains only: bound open boxes at split depth >= D again with a "
+                        "linear program over the whole net (triangle relaxation, one variable for "
+                        "the max over a term's rows) with a weak-duality certificate; each LP "
+                        "costs --lp-cost boxes of --max-boxes (default 18; 'off' disables it)")
+    p.add_argument("--lp-cost", type=positive_int, default=20,
+                   help="boxes of the budget one LP costs (default 20, about its time in CROWN boxes)")
+
+
+def _depth_or_off(text: str):
+    if text.strip().lower() in ("off", "none"):
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a depth >= 0 or 'off', got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a depth >= 0 or 'off', got {text!r}")
+    return v
 
 
 #: probe samples of the command line's falsification.  ACAS Xu (one thread, load 5-7):
@@ -50,7 +69,7 @@ def bab_options(args) -> dict:
     return {"batch_size": args.batch_size, "branching": args.branching, "method": args.method,
             "max_boxes": args.max_boxes, "search_float64": bool(args.float64_search),
             "alpha_depth": args.alpha_depth, "alpha_iters": args.alpha_iters,
-            "alpha_gap": args.alpha_gap}
+            "alpha_gap": args.alpha_gap, "lp_depth": args.lp_depth, "lp_cost": args.lp_cost}
 
 
 def config_from_args(args):

@@ -48,10 +48,16 @@ class _Lazy:
     def __init__(self, make: Callable[[], object]):
         self._make, self._obj = make, None
 
-    def bound(self, *a, **k):
+    def _get(self):
         if self._obj is None:
             self._obj = self._make()
-        return self._obj.bound(*a, **k)
+        return self._obj
+
+    def bound(self, *a, **k):
+        return self._get().bound(*a, **k)
+
+    def relu_chain(self):
+        return self._get().relu_chain()
 
 
 class Verifier:
@@ -248,6 +254,11 @@ class Verifier:
                               stopped_by=BUDGET)
             search = CaseSearch(case, m32, b32, b64, conf, cfg.bab, dl, prog, box_budget=left)
             out = search.run()
+            if cfg.bab.lp_depth is not None:
+                lp = settings.setdefault("lp_finisher", {"boxes": 0, "certified": 0, "note": ""})
+                lp["boxes"] += out.lp_boxes
+                lp["certified"] += out.lp_certified
+                lp["note"] = lp["note"] or out.lp_note
             boxes += out.boxes
             search_boxes += out.search_boxes
             certified += out.certified_volume * vols[k] / total_vol

@@ -114,6 +114,19 @@ class BabConfig:
     # BarrierInvariance.enable_split, asks for it).  Each such bound costs one box of the
     # budget and of ``boxes``; float64 re-checks use it too (not charged, like alpha's).
     flip_slopes: bool = False
+    # LP finisher (relu_lp.ReluChainLP; None = off): an open box at split depth >= lp_depth
+    # is bounded again by a linear program over the triangle relaxation of the whole ReLU
+    # chain with one epigraph variable for the max over a term's rows, in float64, with a
+    # weak-duality certificate (sound whatever the LP solver's tolerances).  A box it
+    # proves is certified as it stands (no float64 re-check).  Each LP costs ``lp_cost``
+    # boxes of the budget and of ``boxes`` (one LP took 4-5 ms, about 18 CROWN box
+    # bounds, on ACAS Xu here).  Only for models that are a chain of affine maps and ReLUs
+    # (CrownBounder.relu_chain); otherwise the search runs without it and says why.
+    # Depth 18 was the best of 14-22 on the two hard ACAS Xu instances (boxes to unsat,
+    # 4_2 / 3_3 prop_2: 152k/328k at 14, 135k/295k at 16, 121k/246k at 18,
+    # 206k/- at 22, 136k/240k at 20; plain CROWN: 275k / open after 900 s).
+    lp_depth: Optional[int] = 18
+    lp_cost: int = 20
 
     def __post_init__(self) -> None:
         if self.max_boxes is not None and int(self.max_boxes) < 1:
@@ -124,6 +137,10 @@ class BabConfig:
             raise ValueError(f"alpha_iters must be >= 1, got {self.alpha_iters}")
         if self.alpha_gap is not None and not float(self.alpha_gap) >= 0:
             raise ValueError(f"alpha_gap must be >= 0 (or None), got {self.alpha_gap}")
+        if self.lp_depth is not None and int(self.lp_depth) < 0:
+            raise ValueError(f"lp_depth must be >= 0 (or None), got {self.lp_depth}")
+        if int(self.lp_cost) < 1:
+            raise ValueError(f"lp_cost must be >= 1, got {self.lp_cost}")
 
 
 @dataclass
@@ -138,6 +155,9 @@ class CaseOutcome:
     stopped_by: Optional[str] = None       # see result.VerifyResult.stopped_by
     alpha_boxes: int = 0                   # alpha-CROWN box bounds (search and float64 re-check)
     alpha_certified: int = 0               # of those, boxes whose certificate needed alpha
+    lp_boxes: int = 0                      # boxes bounded by the LP finisher
+    lp_certified: int = 0                  # of those, boxes the LP certified
+    lp_note: str = ""                      # why the LP finisher was off, where it was asked for
 
 
 class CaseSearch:
@@ -180,6 +200,23 @@ class CaseSearch:
         self._batches = 0
         self._gen = torch.Generator().manual_seed(cfg.seed)
         self._chunk = sample_chunk(model32)  # points per objective call (deadline checks between)
+        self.lp_boxes = self.lp_certified = 0
+        # built on first need: most searches never go that deep, and the float64 bounder
+        # it reads the chain from is itself built lazily
+        self.lp, self.lp_note = None, ""
+        self._lp_wanted = cfg.lp_depth is not None
+
+    def _make_lp(self, bounder64):
+        """The LP finisher for this case, or (None, why not)."""
+        chain_of = getattr(bounder64, "relu_chain", None)
+        if chain_of is None:
+            return None, "LP finisher off: the float64 bounder cannot list a ReLU chain"
+        chain, why = chain_of()
+        if chain is None:
+            return None, f"LP finisher off: not a ReLU chain ({why})"
+        from .relu_lp import ReluChainLP
+        r = self.rows
+        return ReluChainLP(chain, r.C, r.d, r.term_of_row, r.n_terms), ""
 
     # -- probes ------------------------------------------------------------
     def objective32(self, x: torch.Tensor) -> torch.Tensor:
@@ -311,6 +348,27 @@ class CaseSearch:
         # both are sound lower bounds of the same rows, so their max is one too
         row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
         return (row_lb, self.rows.reduce(row_lb), A)
+
+    def _lp_pass(self, lo, hi, vol, depth) -> torch.Tensor:
+        """LP-bound the open boxes at depth >= lp_depth while the budget pays; book the ones
+        it certifies.  lo, hi: (N, n); vol, depth: (N,).  Returns the (N,) certified mask."""
+        cfg = self.cfg
+        done = torch.zeros(lo.shape[0], dtype=torch.bool)
+        idx = (depth >= cfg.lp_depth).nonzero().flatten().tolist()
+        lo64, hi64 = lo.double().numpy(), hi.double().numpy()
+        for i in idx:
+            if self._budget_left() < cfg.lp_cost + 2 * self._k():
+                break
+            self.deadline.check()
+            res = self.lp.bound(lo64[i], hi64[i])
+            self.lp_boxes += 1
+            self.boxes += cfg.lp_cost
+            self.search_boxes += cfg.lp_cost
+            if res.value > cfg.float64_margin:
+                done[i] = True
+                self.lp_certified += 1
+                self.certified += float(vol[i])
+        return done
 
     def _rank_dims(self, lo, hi, row_lb, A) -> torch.Tensor:
         """(N, n) preference for splitting each dimension of each box (higher first)."""
@@ -452,7 +510,8 @@ class CaseSearch:
         boxes whose bounds include alpha-CROWN), book the certified ones, probe the open
         ones for counterexamples and push them.  depth: (N,) split depth of each box.
         True on a confirmed SAT."""
-        margin = 0.0 if dtype == torch.float32 else self.cfg.float64_margin
+        cfg = self.cfg
+        margin = 0.0 if dtype == torch.float32 else cfg.float64_margin
         if bounds is None:
             # only the case box comes here (its count was charged by the caller)
             bounds = self._bound(bounder, lo, hi, dtype, self.need_A)
@@ -473,6 +532,17 @@ class CaseSearch:
         if bool(op.any()):
             lo, hi, vol, row_lb, val, depth = lo[op], hi[op], vol[op], row_lb[op], val[op], depth[op]
             A = A[op] if A is not None else None
+            if self._lp_wanted and bool((depth >= cfg.lp_depth).any()):
+                if self.lp is None and not self.lp_note:
+                    self.lp, self.lp_note = self._make_lp(self.b64)
+                    self._lp_wanted = self.lp is not None
+            if self.lp is not None:
+                keep = ~self._lp_pass(lo, hi, vol, depth)
+                if not bool(keep.any()):
+                    self._report()
+                    return False
+                lo, hi, vol, row_lb, val, depth = lo[keep], hi[keep], vol[keep], row_lb[keep], val[keep], depth[keep]
+                A = A[keep] if A is not None else None
             vmin = float(val.min())
             self.min_lb = vmin if self.min_lb is None else min(self.min_lb, vmin)
             if self._try_candidates(self._minimiser_points(lo.float(), hi.float(), row_lb, A)):
@@ -591,4 +661,6 @@ class CaseSearch:
                            certified_volume=1.0 if verdict == UNSAT else min(self.certified, 1.0),
                            counterexamples=self.cex, min_lower_bound=self.min_lb, message=message,
                            search_boxes=self.search_boxes, stopped_by=stopped_by,
-                           alpha_boxes=self.alpha_boxes, alpha_certified=self.alpha_certified)
+                           alpha_boxes=self.alpha_boxes, alpha_certified=self.alpha_certified,
+                           lp_boxes=self.lp_boxes, lp_certified=self.lp_certified,
+                           lp_note=self.lp_note)

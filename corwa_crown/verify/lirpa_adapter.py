@@ -606,6 +606,82 @@ class CrownBounder:
             for n, o in zip(nodes, saved):
                 n.relu_options = o
 
+    def relu_chain(self) -> Tuple[Optional[list], str]:
+        """The model as affine maps between ReLUs, [(W_k, b_k)] in float64 numpy (the last
+        one has no ReLU after it), or (None, why not).
+
+        Walks the BoundedModule graph: every node that depends on the input must take it
+        from the node before (a chain, no skips) and be a ReLU or one of the affine
+        operators below.  Each affine node's map is read numerically (the node applied to
+        0 and to the unit vectors), so Gemm's transposes, broadcasting and reshapes need no
+        rules of their own; consecutive maps are folded.  The result is checked against
+        the model on random points (relative error <= 1e-9) before it is returned.
+        """
+        if getattr(self, "_chain", None) is None:
+            self._chain = self._relu_chain()
+        return self._chain
+
+    def _relu_chain(self) -> Tuple[Optional[list], str]:
+        affine = {"BoundReshape", "BoundFlatten", "BoundUnsqueeze", "BoundSqueeze", "BoundSub",
+                  "BoundAdd", "BoundMul", "BoundDiv", "BoundMatMul", "BoundLinear", "BoundNeg"}
+        L = self.lirpa
+        example = torch.zeros(1, self.n_in, device=self.device, dtype=self.dtype)
+        try:
+            with torch.no_grad(), default_dtype(self.dtype):
+                L(example)
+                nodes = [n for n in L._modules.values() if getattr(n, "from_input", False)]
+                layers, prev = [], None
+                M = torch.eye(self.n_in, dtype=torch.float64)
+                c = torch.zeros(self.n_in, dtype=torch.float64)
+                for n in nodes:
+                    kind = type(n).__name__
+                    if kind == "BoundInput":
+                        if prev is not None:
+                            return None, "more than one input"
+                        prev = n
+                        continue
+                    pin = [i for i in n.inputs if getattr(i, "from_input", False)]
+                    if len(pin) != 1 or pin[0] is not prev:
+                        return None, f"{n.name} ({kind}) is not a chain step"
+                    if kind == "BoundRelu":
+                        layers.append((M, c))
+                        k = M.shape[0]
+                        M, c = torch.eye(k, dtype=torch.float64), torch.zeros(k, dtype=torch.float64)
+                    elif kind in affine:
+                        x0 = pin[0].forward_value
+                        k = x0[0].numel()
+                        basis = torch.cat([torch.zeros(1, k), torch.eye(k)]).to(x0.dtype)
+                        args = [basis.reshape(k + 1, *x0.shape[1:]) if i is pin[0] else i.forward_value
+                                for i in n.inputs]
+                        out = n.forward(*args).reshape(k + 1, -1).to(torch.float64)
+                        J = (out[1:] - out[0]).T          # (m, k)
+                        M, c = J @ M, J @ c + out[0]
+                    else:
+                        return None, f"{n.name} ({kind}) is neither affine nor ReLU"
+                    prev = n
+                if prev is None or prev.name != L.final_name:
+                    return None, "the output is not the end of the chain"
+                layers.append((M, c))
+                L(example)   # the numeric probes above changed nodes' stored shapes
+        except Exception as exc:  # noqa: BLE001 - any surprise means: no chain, not a crash
+            return None, f"{type(exc).__name__}: {exc}"
+        # the check: the chain must be the model
+        g = torch.Generator().manual_seed(0)
+        x = torch.rand(64, self.n_in, generator=g, dtype=torch.float64) * 4 - 2
+        with torch.no_grad():
+            want = self.model.to(torch.float64)(x) if self.dtype != torch.float64 else self.model(x)
+            if self.dtype != torch.float64:
+                self.model.to(self.dtype)
+        h = x
+        for k, (W, b) in enumerate(layers):
+            h = h @ W.T + b
+            if k < len(layers) - 1:
+                h = torch.relu(h)
+        err = float((h - want).abs().max() / (1.0 + want.abs().max()))
+        if not err <= 1e-9:
+            return None, f"folded chain differs from the model (relative error {err:.2g})"
+        return [(W.numpy(), b.numpy()) for W, b in layers], ""
+
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """Interval bounds (lower, upper) of the raw outputs, each (N, n_out)."""
