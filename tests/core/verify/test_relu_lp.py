@@ -242,3 +242,69 @@ def test_bab_without_a_chain_says_why_and_runs_plain():
     assert with_lp.verdict == plain.verdict == "unsat" and with_lp.boxes == plain.boxes
     note = with_lp.settings["lp_finisher"]["note"]
     assert "not a ReLU chain" in note and "Tanh" in note
+
+
+# --- ACAS Xu (the shared VNN-COMP benchmark) ------------------------------------------------
+import os  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+_REPO = Path(__file__).resolve().parents[3]
+_CAND = [Path(os.environ["CORWA_SHARED"]) / "benchmarks" / "acasxu"] if os.environ.get("CORWA_SHARED") else []
+_CAND += [_REPO.parent / "shared" / "benchmarks" / "acasxu", _REPO / "shared" / "benchmarks" / "acasxu"]
+_ACAS = next((c for c in _CAND if (c / "expected.csv").is_file()), None)
+_needs_acas = pytest.mark.skipif(_ACAS is None, reason=f"ACAS Xu benchmark not found in {[str(c) for c in _CAND]}")
+
+
+def _acas(net="3_3"):
+    from corwa_crown.spec.onnx_load import load_onnx
+    from corwa_crown.spec.vnnlib import read_vnnlib
+    path = _ACAS / "onnx" / f"ACASXU_run2a_{net}_batch_2000.onnx"
+    model = load_onnx(str(path), check=False, dtype=torch.float64)
+    spec = read_vnnlib(str(_ACAS / "vnnlib" / "prop_2.vnnlib"), n_in=5, n_out=5)
+    return path, model, spec
+
+
+@_needs_acas
+def test_acas_chain_matches_onnxruntime():
+    from corwa_crown.spec.ort import run_onnx
+    path, model, spec = _acas()
+    chain, why = CrownBounder(model, 5, dtype=torch.float64).relu_chain()
+    assert chain is not None, why
+    case = spec.cases[0]
+    x = case.lower + np.random.default_rng(0).random((256, 5)) * (case.upper - case.lower)
+    y = run_onnx(str(path), x.astype(np.float32))
+    np.testing.assert_allclose(_chain_forward(chain, x.astype(np.float32).astype(np.float64)), y,
+                               rtol=1e-4, atol=1e-4)
+
+
+@_needs_acas
+def test_acas_lp_bounds_below_dense_samples():
+    """Boxes on the strip around X_1 = 0 where prop_2's margin is small (the boxes the LP
+    finisher gets), float64 samples of the case objective against the LP bound."""
+    path, model, spec = _acas()
+    case = spec.cases[0]
+    r = CaseRows.from_case(case)
+    lp = _lp_for(model, 5, r.C, r.d, r.term_of_row, r.n_terms)
+    rng = np.random.default_rng(3)
+    w = (case.upper - case.lower) / np.array([16, 512, 64, 4, 4])
+    proven = 0
+    for _ in range(30):
+        c = case.lower + w / 2 + rng.random(5) * (case.upper - case.lower - w)
+        c[1] = rng.uniform(-0.01, 0.01)
+        lo, hi = c - w / 2, c + w / 2
+        res = lp.bound(lo, hi)
+        x = lo + rng.random((4000, 5)) * (hi - lo)
+        f = _objective(model, x, r.C, r.d, r.term_of_row, r.n_terms)
+        assert res.value <= f.min() + 1e-12
+        proven += res.value > 0
+    assert proven >= 1     # the strip is where the LP is meant to help
+
+
+@pytest.mark.slow
+@_needs_acas
+def test_acas_3_3_prop_2_is_proven_with_the_lp_finisher():
+    path, _, spec = _acas()
+    res = verify(str(path), spec, timeout=900,
+                 config=VerifyConfig(bab=BabConfig(max_boxes=600_000), probe_samples=16384, threads=1))
+    assert res.verdict == "unsat"
+    assert res.settings["lp_finisher"]["certified"] > 0
