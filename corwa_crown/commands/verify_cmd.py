@@ -5,7 +5,7 @@ import argparse
 import sys
 
 from . import register
-from ..verify.executor_options import positive_int
+from ..verify.executor_options import depth_or_off, positive_int
 
 EXIT_ERROR = 2
 
@@ -36,25 +36,13 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
                    help="alpha-CROWN optimisation steps per box (default 5)")
     p.add_argument("--alpha-gap", type=float, default=None, metavar="G",
                    help="with --alpha-depth: only boxes whose CROWN bound is >= -G (default: any)")
-    p.add_argument("--lp-depth", type=_depth_or_off, default=18, metavar="D|off",
+    p.add_argument("--lp-depth", type=depth_or_off, default=18, metavar="D|off",
                    help="ReLU chains only: bound open boxes at split depth >= D again with a "
                         "linear program over the whole net (triangle relaxation, one variable for "
                         "the max over a term's rows) with a weak-duality certificate; each LP "
                         "costs --lp-cost boxes of --max-boxes (default 18; 'off' disables it)")
     p.add_argument("--lp-cost", type=positive_int, default=20,
                    help="boxes of the budget one LP costs (default 20, about its time in CROWN boxes)")
-
-
-def _depth_or_off(text: str):
-    if text.strip().lower() in ("off", "none"):
-        return None
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a depth >= 0 or 'off', got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a depth >= 0 or 'off', got {text!r}")
-    return v
 
 
 #: probe samples of the command line's falsification.  ACAS Xu (one thread, load 5-7):

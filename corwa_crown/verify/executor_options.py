@@ -85,15 +85,26 @@ def _worker_setup() -> None:
     from . import api, lirpa_adapter  # noqa: F401
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an int >= 1 (0, negatives and non-integers are usage errors, exit 2)."""
+def _int_at_least(text: str, least: int, what: str) -> int:
     try:
         n = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {n}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if n < least:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {n}")
     return n
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an int >= 1 (0, negatives and non-integers are usage errors, exit 2)."""
+    return _int_at_least(text, 1, "an integer >= 1")
+
+
+def depth_or_off(text: str) -> Optional[int]:
+    """argparse type: a split depth >= 0, or 'off' / 'none' (None)."""
+    if text.strip().lower() in ("off", "none"):
+        return None
+    return _int_at_least(text, 0, "a depth >= 0 or 'off'")
 
 
 def option_specs(what: str = "the verifier calls") -> List[Tuple[Tuple[str, ...], Dict[str, Any]]]:

@@ -308,3 +308,15 @@ def test_acas_3_3_prop_2_is_proven_with_the_lp_finisher():
                  config=VerifyConfig(bab=BabConfig(max_boxes=600_000), probe_samples=16384, threads=1))
     assert res.verdict == "unsat"
     assert res.settings["lp_finisher"]["certified"] > 0
+
+
+def test_command_line_defaults_are_the_config_defaults():
+    import argparse
+    from corwa_crown.commands.verify_cmd import add_verify_options, bab_options
+    p = argparse.ArgumentParser()
+    add_verify_options(p)
+    opts = bab_options(p.parse_args([]))
+    assert (opts["lp_depth"], opts["lp_cost"]) == (BabConfig().lp_depth, BabConfig().lp_cost)
+    assert bab_options(p.parse_args(["--lp-depth", "off"]))["lp_depth"] is None
+    with pytest.raises(SystemExit):
+        p.parse_args(["--lp-depth", "-1"])
