@@ -119,8 +119,9 @@ class BabConfig:
     # chain with one epigraph variable for the max over a term's rows, in float64, with a
     # weak-duality certificate (sound whatever the LP solver's tolerances).  A box it
     # proves is certified as it stands (no float64 re-check).  Each LP costs ``lp_cost``
-    # boxes of the budget and of ``boxes`` (one LP took 4-5 ms, about 18 CROWN box
-    # bounds, on ACAS Xu here).  Only for models that are a chain of affine maps and ReLUs
+    # boxes of the budget and of ``boxes``: one LP took 2.7 ms on ACAS Xu (quiet), 4-11 CROWN
+    # boxes' time in the search (0.25-0.75 ms a box there), so 20 is a conservative charge.
+    # Only for models that are a chain of affine maps and ReLUs
     # (CrownBounder.relu_chain); otherwise the search runs without it and says why.
     # Depth 18 was the best of 14-22 on the two hard ACAS Xu instances (boxes to unsat,
     # 4_2 / 3_3 prop_2: 152k/328k at 14, 135k/295k at 16, 121k/246k at 18,

@@ -8,7 +8,7 @@ CROWN back-substitution.  Stable neurons are affine in the input and the unstabl
 neurons' outputs, so the LP has one variable per input, per unstable ReLU and t (tens,
 not hundreds).  Measured on the open boxes of ACAS Xu 3_3 prop_2 after 400,000 CROWN
 boxes: the LP certified 181 of 200 (exact MILP minima there are 0.001-0.03), at about
-4.5 ms a box.
+2.7 ms a box (quiet).
 
 Soundness does not rest on the LP solver.  HiGHS works in floating point with
 tolerances, so its optimum is only used for its dual values: for any multipliers
