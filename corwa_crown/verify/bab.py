@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, List, Optional, Union
 
+import numpy as np
 import torch
 
 from ..spec.spec import Case
@@ -158,7 +159,7 @@ class CaseOutcome:
     alpha_certified: int = 0               # of those, boxes whose certificate needed alpha
     lp_boxes: int = 0                      # boxes bounded by the LP finisher
     lp_certified: int = 0                  # of those, boxes the LP certified
-    lp_note: str = ""                      # why the LP finisher was off, where it was asked for
+    lp_note: str = ""                      # why the LP finisher was off, or its first failed LP
 
 
 class CaseSearch:
@@ -361,11 +362,17 @@ class CaseSearch:
             if self._budget_left() < cfg.lp_cost + 2 * self._k():
                 break
             self.deadline.check()
-            res = self.lp.bound(lo64[i], hi64[i])
             self.lp_boxes += 1
             self.boxes += cfg.lp_cost
             self.search_boxes += cfg.lp_cost
-            if res.value > cfg.float64_margin:
+            try:
+                value = self.lp.bound(lo64[i], hi64[i]).value
+            except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+                # an LP that cannot be set up or solved certifies nothing (sound); say so once
+                if not self.lp_note:
+                    self.lp_note = f"LP failed on a box ({type(exc).__name__}: {exc})"
+                continue
+            if value > cfg.float64_margin:
                 done[i] = True
                 self.lp_certified += 1
                 self.certified += float(vol[i])

@@ -320,3 +320,15 @@ def test_command_line_defaults_are_the_config_defaults():
     assert bab_options(p.parse_args(["--lp-depth", "off"]))["lp_depth"] is None
     with pytest.raises(SystemExit):
         p.parse_args(["--lp-depth", "-1"])
+
+
+def test_an_lp_that_raises_certifies_nothing_and_is_reported(monkeypatch):
+    def broken(self, lo, hi):
+        raise ValueError("no LP today")
+    monkeypatch.setattr(ReluChainLP, "bound", broken)
+    net = _two_rows_net(shift=0.0)
+    res = verify(net, _two_rows_spec(), timeout=60,
+                 config=VerifyConfig(bab=BabConfig(lp_depth=0, max_boxes=5000), probe_samples=64))
+    assert res.verdict == "unsat"                       # CROWN splitting still proves it
+    lp = res.settings["lp_finisher"]
+    assert lp["certified"] == 0 and lp["boxes"] > 0 and "no LP today" in lp["note"]
