@@ -332,3 +332,70 @@ def test_an_lp_that_raises_certifies_nothing_and_is_reported(monkeypatch):
     assert res.verdict == "unsat"                       # CROWN splitting still proves it
     lp = res.settings["lp_finisher"]
     assert lp["certified"] == 0 and lp["boxes"] > 0 and "no LP today" in lp["note"]
+
+
+def _milp_min(layers, pre, lo, hi, R, rb):
+    """Exact min over [lo, hi] of max_j (R_j h_last + rb_j) for the ReLU chain (big-M MILP on the
+    given pre-activation bounds, HiGHS through scipy): an independent reference for the LP."""
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    n0 = len(lo)
+    sizes = [W.shape[0] for W, _ in layers[:-1]]
+    nv = n0 + 3 * sum(sizes) + 1          # x | per layer: z, a, delta | t
+    off, cols = n0, []
+    for n in sizes:
+        cols.append((np.arange(off, off + n), np.arange(off + n, off + 2 * n),
+                     np.arange(off + 2 * n, off + 3 * n)))
+        off += 3 * n
+    t = nv - 1
+    A, lb_r, ub_r = [], [], []
+    vlb, vub = np.zeros(nv), np.zeros(nv)
+    vlb[:n0], vub[:n0] = lo, hi
+    integ = np.zeros(nv)
+    prev = np.arange(n0)
+    for (W, b), (l, u), (z, a, dl) in zip(layers[:-1], pre, cols):
+        n = W.shape[0]
+        vlb[z], vub[z] = l, u
+        vlb[a], vub[a] = 0.0, np.maximum(u, 0.0)
+        vlb[dl], vub[dl] = 0.0, 1.0
+        integ[dl] = 1
+        for i in range(n):
+            row = np.zeros(nv); row[z[i]] = 1.0; row[prev] = -W[i]
+            A.append(row); lb_r.append(b[i]); ub_r.append(b[i])          # z = W a_prev + b
+            row = np.zeros(nv); row[a[i]] = 1.0; row[z[i]] = -1.0
+            A.append(row); lb_r.append(0.0); ub_r.append(np.inf)         # a >= z
+            row = np.zeros(nv); row[a[i]] = 1.0; row[z[i]] = -1.0; row[dl[i]] = -l[i]
+            A.append(row); lb_r.append(-np.inf); ub_r.append(-l[i])      # a <= z - l (1 - d)
+            row = np.zeros(nv); row[a[i]] = 1.0; row[dl[i]] = -max(u[i], 0.0)
+            A.append(row); lb_r.append(-np.inf); ub_r.append(0.0)        # a <= u d
+        prev = a
+    for j in range(R.shape[0]):
+        row = np.zeros(nv); row[t] = 1.0; row[prev] = -R[j]
+        A.append(row); lb_r.append(rb[j]); ub_r.append(np.inf)           # t >= row j
+    vlb[t], vub[t] = -1e3, 1e3
+    c = np.zeros(nv); c[t] = 1.0
+    res = milp(c, constraints=LinearConstraint(np.array(A), lb_r, ub_r), integrality=integ,
+               bounds=Bounds(vlb, vub))
+    assert res.status == 0, res.message
+    return res.fun
+
+
+@_needs_acas
+def test_acas_lp_bounds_below_exact_milp_minima():
+    """On small strip boxes, the LP bound is <= the exact minimum (MILP), and close to it."""
+    _, model, spec = _acas()
+    case = spec.cases[0]
+    r = CaseRows.from_case(case)
+    lp = _lp_for(model, 5, r.C, r.d, r.term_of_row, r.n_terms)
+    layers = list(zip(lp.W, lp.b))
+    rng = np.random.default_rng(7)
+    w = (case.upper - case.lower) / np.array([8, 256, 32, 2, 2])
+    gaps = []
+    for _ in range(4):      # 16-31 unstable ReLUs each; LP 0.0001-0.06 below the exact minima
+        c = case.lower + w / 2 + rng.random(5) * (case.upper - case.lower - w)
+        c[1] = rng.uniform(-0.003, 0.003)
+        lo, hi = c - w / 2, c + w / 2
+        res = lp.bound(lo, hi)
+        exact = _milp_min(layers, lp.preactivation_bounds(lo, hi), lo, hi, lp.rowW, lp.rowb)
+        assert res.value <= exact + 1e-9, (res.value, exact)
+        gaps.append(exact - res.value)
+    assert min(gaps) < 0.05        # the LP is a useful bound there, not just a sound one
