@@ -390,7 +390,7 @@ def test_acas_lp_bounds_below_exact_milp_minima():
     rng = np.random.default_rng(7)
     w = (case.upper - case.lower) / np.array([8, 256, 32, 2, 2])
     gaps = []
-    for _ in range(4):      # 16-31 unstable ReLUs each; LP 0.0001-0.06 below the exact minima
+    for _ in range(4):      # 16-31 unstable ReLUs each; the LP lies 0.003-0.065 below the minima
         c = case.lower + w / 2 + rng.random(5) * (case.upper - case.lower - w)
         c[1] = rng.uniform(-0.003, 0.003)
         lo, hi = c - w / 2, c + w / 2
