@@ -8,9 +8,9 @@ CROWN back-substitution.  Stable neurons are affine in the input and the unstabl
 neurons' outputs, so the LP has one variable per input, per unstable ReLU and t (tens,
 not hundreds).  Measured on the open boxes of ACAS Xu 3_3 prop_2 after 400,000 CROWN
 boxes: the LP certified 181 of 200 (exact MILP minima there are 0.001-0.03), at about
-2.7 ms a box (quiet).
+1.7 ms a box (quiet).
 
-Soundness does not rest on the LP solver.  HiGHS works in floating point with
+Soundness does not rest on the LP solver.  HiGHS (``highspy``) works in floating point with
 tolerances, so its optimum is only used for its dual values: for any multipliers
 lambda >= 0 of the inequalities A v <= b, weak duality gives
 
@@ -35,8 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import List, Optional, Sequence, Tuple
 
+import highspy
 import numpy as np
-from scipy.optimize import linprog
 
 _WIDEN = 1e-9      # relative widening of the pre-activation bounds (see module doc)
 _ROUND = 1e-12     # relative rounding allowance of the dual bound's evaluation
@@ -189,12 +189,41 @@ class ReluChainLP:
         A_ub, b_ub = np.concatenate(rows_A), np.concatenate(rows_b)
         c = np.zeros(nv)
         c[tcol] = 1.0
-        res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=np.stack([lb, ub], axis=1), method="highs")
-        if res.status != 0 or res.ineqlin is None:
+        lam = self._solve_duals(c, A_ub, b_ub, lb, ub)
+        if lam is None:
             return -np.inf
-        lam = np.maximum(-np.asarray(res.ineqlin.marginals, np.float64), 0.0)
         return safe_dual_bound(c, A_ub, b_ub, np.zeros((0, nv)), np.zeros(0), lb, ub, lam,
                                np.zeros(0))
+
+    def _solve_duals(self, c, A, b, lb, ub) -> Optional[np.ndarray]:
+        """Multipliers (>= 0) of the rows A v <= b from HiGHS's dual simplex, or None when it
+        does not reach an optimum.  One Highs object per LP bounder, reused: through scipy's
+        linprog the same LP took 2.7 ms against 1.7 ms here, most of it option checking."""
+        h = getattr(self, "_highs", None)
+        if h is None:
+            h = self._highs = highspy.Highs()
+            h.setOptionValue("output_flag", False)
+            h.setOptionValue("threads", 1)
+        m, nv = A.shape
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = nv, m
+        lp.col_cost_, lp.col_lower_, lp.col_upper_ = c, lb, ub
+        lp.row_lower_ = np.full(m, -highspy.kHighsInf)
+        lp.row_upper_ = b
+        rows, cols = np.nonzero(A)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kRowwise
+        lp.a_matrix_.start_ = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=m))]).astype(np.int32)
+        lp.a_matrix_.index_ = cols.astype(np.int32)
+        lp.a_matrix_.value_ = A[rows, cols]
+        h.clearModel()
+        h.passModel(lp)
+        h.run()
+        if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return None
+        # HiGHS's row duals are d(objective)/d(row bound): <= 0 for an active upper bound of
+        # a minimisation, so the multipliers are their negatives (clipped; any lambda >= 0
+        # gives a valid bound, these just give the tight one)
+        return np.maximum(-np.asarray(h.getSolution().row_dual, np.float64), 0.0)
 
 
 def safe_dual_bound(c, A_ub, b_ub, A_eq, b_eq, lb, ub, lam, mu) -> float:
