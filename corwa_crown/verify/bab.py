@@ -120,7 +120,7 @@ class BabConfig:
     # chain with one epigraph variable for the max over a term's rows, in float64, with a
     # weak-duality certificate (sound whatever the LP solver's tolerances).  A box it
     # proves is certified as it stands (no float64 re-check).  Each LP costs ``lp_cost``
-    # boxes of the budget and of ``boxes``: one LP took 2.7 ms on ACAS Xu (quiet), 4-11 CROWN
+    # boxes of the budget and of ``boxes``: one LP took 1.7-2.2 ms on ACAS Xu (quiet), 3-9 CROWN
     # boxes' time in the search (0.25-0.75 ms a box there), so 20 is a conservative charge.
     # Only for models that are a chain of affine maps and ReLUs
     # (CrownBounder.relu_chain); otherwise the search runs without it and says why.
