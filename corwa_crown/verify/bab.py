@@ -121,12 +121,13 @@ class BabConfig:
     # weak-duality certificate (sound whatever the LP solver's tolerances).  A box it
     # proves is certified as it stands (no float64 re-check).  Each LP costs ``lp_cost``
     # boxes of the budget and of ``boxes``: one LP took 1.7-2.2 ms on ACAS Xu (quiet), 3-9 CROWN
-    # boxes' time in the search (0.25-0.75 ms a box there), so 20 is a conservative charge.
+    # boxes' time in the search (0.25-0.75 ms a box there, estimated), so 20 is conservative.
     # Only for models that are a chain of affine maps and ReLUs
     # (CrownBounder.relu_chain); otherwise the search runs without it and says why.
     # Depth 18 was the best of 14-22 on the two hard ACAS Xu instances (boxes to unsat,
     # 4_2 / 3_3 prop_2: 152k/328k at 14, 135k/295k at 16, 121k/246k at 18,
-    # 206k/- at 22, 136k/240k at 20; plain CROWN: 275k / open after 900 s).
+    # 206k/- at 22, 136k/240k at 20; plain CROWN: 275k / open after 900 s with
+    # another job on the other core).
     lp_depth: Optional[int] = 18
     lp_cost: int = 20
 
@@ -206,7 +207,6 @@ class CaseSearch:
         # built on first need: most searches never go that deep, and the float64 bounder
         # it reads the chain from is itself built lazily
         self.lp, self.lp_note = None, ""
-        self._lp_wanted = cfg.lp_depth is not None
 
     def _make_lp(self, bounder64):
         """The LP finisher for this case, or (None, why not)."""
@@ -540,10 +540,9 @@ class CaseSearch:
         if bool(op.any()):
             lo, hi, vol, row_lb, val, depth = lo[op], hi[op], vol[op], row_lb[op], val[op], depth[op]
             A = A[op] if A is not None else None
-            if self._lp_wanted and bool((depth >= cfg.lp_depth).any()):
-                if self.lp is None and not self.lp_note:
-                    self.lp, self.lp_note = self._make_lp(self.b64)
-                    self._lp_wanted = self.lp is not None
+            if (self.lp is None and not self.lp_note and cfg.lp_depth is not None
+                    and bool((depth >= cfg.lp_depth).any())):
+                self.lp, self.lp_note = self._make_lp(self.b64)
             if self.lp is not None:
                 keep = ~self._lp_pass(lo, hi, vol, depth)
                 if not bool(keep.any()):

@@ -521,6 +521,7 @@ class CrownBounder:
         self._output_name = self.lirpa.output_name[0]
         # G/H: alpha-CROWN only has something to optimise with ReLU/Tanh/Sigmoid-like nodes.
         self.has_optimizable = ("H" in _skipped) or len(self.lirpa.optimizable_activations) > 0
+        self._chain: Optional[Tuple[Optional[list], str]] = None   # relu_chain(), once
 
     # ---------------------------------------------------------------- helpers
     def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -615,9 +616,9 @@ class CrownBounder:
         operators below.  Each affine node's map is read numerically (the node applied to
         0 and to the unit vectors), so Gemm's transposes, broadcasting and reshapes need no
         rules of their own; consecutive maps are folded.  The result is checked against
-        the model on random points (relative error <= 1e-9) before it is returned.
+        the model on random points (relative error <= 1e-12) before it is returned.
         """
-        if getattr(self, "_chain", None) is None:
+        if self._chain is None:
             self._chain = self._relu_chain()
         return self._chain
 
@@ -647,6 +648,8 @@ class CrownBounder:
                         layers.append((M, c))
                         k = M.shape[0]
                         M, c = torch.eye(k, dtype=torch.float64), torch.zeros(k, dtype=torch.float64)
+                    elif kind == "BoundDiv" and n.inputs[0] is not pin[0]:
+                        return None, f"{n.name} (BoundDiv) divides by the input: not affine"
                     elif kind in affine:
                         x0 = pin[0].forward_value
                         k = x0[0].numel()
@@ -677,8 +680,10 @@ class CrownBounder:
             h = h @ W.T + b
             if k < len(layers) - 1:
                 h = torch.relu(h)
+        # float64 folding leaves about 1e-16 here (ACAS Xu: 5e-16); anything larger means the
+        # chain is another function, and the LP would certify that one
         err = float((h - want).abs().max() / (1.0 + want.abs().max()))
-        if not err <= 1e-9:
+        if not err <= 1e-12:
             return None, f"folded chain differs from the model (relative error {err:.2g})"
         return [(W.numpy(), b.numpy()) for W, b in layers], ""
 

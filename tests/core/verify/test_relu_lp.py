@@ -52,6 +52,18 @@ class Normalised(torch.nn.Module):
         return self.net((x - self.mean) / self.std)
 
 
+class DividedBy(torch.nn.Module):
+    """2 / (a x + 5): a Div node whose denominator is the input (not affine)."""
+
+    def __init__(self):
+        super().__init__()
+        self.a = torch.nn.Linear(2, 2).double()
+        self.two = torch.tensor([2.0, 2.0], dtype=torch.float64)
+
+    def forward(self, x):
+        return torch.div(self.two, self.a(x) + 5.0)
+
+
 class Skip(torch.nn.Module):
     def __init__(self):
         super().__init__()
@@ -84,6 +96,7 @@ def test_relu_chain_is_the_model():
 @pytest.mark.parametrize("model,n,word", [
     (torch.nn.Sequential(torch.nn.Linear(2, 4), torch.nn.Tanh(), torch.nn.Linear(4, 1)), 2, "Tanh"),
     (Skip(), 2, "chain step"),
+    (DividedBy(), 2, "not affine"),
 ])
 def test_relu_chain_refuses_other_graphs(model, n, word):
     chain, why = CrownBounder(model.double(), n, dtype=torch.float64).relu_chain()
