@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import inspect
+import math
 import os
 import sys
 import types
@@ -50,7 +51,7 @@ from corwa_crown.verify import lirpa_ops as rules
 from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsupported,
                                           MaxBoundMixin, MinBoundMixin, default_dtype, no_nan)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRST")
+ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRSTU")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -406,10 +407,53 @@ def _patch_T() -> bool:
     return True
 
 
+_SIN_TABLES: dict = {}
+
+
+def _patch_U() -> bool:
+    """U (soundness): 0.3's Sin/Cos relaxation (BoundSin.bound_relax_impl, which BoundCos
+    calls on x + pi/2) interpolates tangent lines between the entries of a lookup table, and
+    the interpolated lines cut the curve: measured on 200,000 random intervals in float64,
+    23 % of the lines were violated, by up to 5.2e-6.  Each line is now shifted until it
+    bounds sin exactly (lirpa_ops.sin_line_shift).  The tables are also class attributes
+    built in the dtype of the first Sin node of the process, so a float32 bounder built
+    after a float64 one failed with a dtype error; they are now kept per dtype."""
+    from auto_LiRPA.operators.nonlinear import BoundSin
+    if getattr(BoundSin, "_corwa_patched", False):
+        return False
+    orig = BoundSin.bound_relax_impl
+    names = ("xl_lower_tb", "xl_upper_tb", "xu_lower_tb", "xu_upper_tb")
+    makers = (BoundSin.get_lower_left_bound, BoundSin.get_upper_left_bound,
+              BoundSin.get_lower_right_bound, BoundSin.get_upper_right_bound)
+
+    def use_tables(self, like: torch.Tensor) -> None:
+        key = (like.dtype, str(like.device))
+        if key not in _SIN_TABLES:
+            x = torch.linspace(0, 2 * math.pi, BoundSin.n_table_entries, dtype=like.dtype,
+                               device=like.device)
+            _SIN_TABLES[key] = (x, tuple([t.to(like.device) for t in f(x)] for f in makers))
+        x, tabs = _SIN_TABLES[key]
+        self.all_table_x = x
+        for name, tab in zip(names, tabs):
+            setattr(BoundSin, name, tab)
+
+    def bound_relax_impl(self, lb, ub):
+        use_tables(self, lb)
+        lw, lbias, uw, ubias = orig(self, lb, ub)
+        lw, lbias = rules.sin_line_shift(lw, lbias, lb, ub, lower=True)
+        uw, ubias = rules.sin_line_shift(uw, ubias, lb, ub, lower=False)
+        return lw, lbias, uw, ubias
+
+    BoundSin.bound_relax_impl = bound_relax_impl
+    BoundSin._corwa_patched = True
+    BoundSin._corwa_unpatched_relax_impl = orig  # for the test that shows the violation
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
 _POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "K": _patch_K, "L": _patch_L, "N": _patch_N, "O": _patch_O,
          "P": _patch_P, "Q": _patch_Q,
-         "R": _patch_R, "S": _patch_S, "T": _patch_T}
+         "R": _patch_R, "S": _patch_S, "T": _patch_T, "U": _patch_U}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:
@@ -522,6 +566,7 @@ class CrownBounder:
         # G/H: alpha-CROWN only has something to optimise with ReLU/Tanh/Sigmoid-like nodes.
         self.has_optimizable = ("H" in _skipped) or len(self.lirpa.optimizable_activations) > 0
         self._chain: Optional[Tuple[Optional[list], str]] = None   # relu_chain(), once
+        self._head: Optional[tuple] = None                         # quad_head(), once
 
     # ---------------------------------------------------------------- helpers
     def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -686,6 +731,71 @@ class CrownBounder:
         if not err <= 1e-12:
             return None, f"folded chain differs from the model (relative error {err:.2g})"
         return [(W.numpy(), b.numpy()) for W, b in layers], ""
+
+    def quad_head(self):
+        """(QuadHead, "") when the output is affine in products of two perturbed tensors
+        (quad_head.find_head), else (None, why not); computed once."""
+        if self._head is None:
+            from .quad_head import find_head
+            with torch.no_grad(), default_dtype(self.dtype):
+                self.lirpa(torch.zeros(1, self.n_in, device=self.device, dtype=self.dtype))
+                self._head = find_head(self.lirpa, self.n_in, self.dtype)
+        return self._head
+
+    def _leaf_planes(self, lo: torch.Tensor, hi: torch.Tensor, names) -> list:
+        """CROWN planes (lA (N, k, n), lb (N, k), uA, ub) of each named node over the boxes."""
+        N = lo.shape[0]
+        x = self._bounded_input(lo, hi)
+        kwargs: Dict = {}
+        if self.intersect_ibp:
+            try:
+                _, refs = self._ibp_pass(x, None)
+                kwargs["reference_bounds"] = refs
+            except LirpaUnsupported:
+                pass
+        out = []
+        for name in names:
+            node = self.lirpa[name]
+            k = int(torch.tensor(node.output_shape[1:]).prod())
+            if name == self._input_name:   # the input itself: exact planes
+                eye = torch.eye(self.n_in, dtype=self.dtype, device=self.device).expand(N, k, k)
+                zero = lo.new_zeros((N, k))
+                out.append((eye, zero, eye, zero))
+                continue
+            with torch.no_grad():
+                ret = self.lirpa.compute_bounds(
+                    x=(x,), method="CROWN", final_node_name=name, bound_lower=True,
+                    bound_upper=True, return_A=True, needed_A_dict={name: [self._input_name]},
+                    **kwargs)
+            rec = ret[2][name][self._input_name]
+            planes = []
+            for side, bias in (("lA", "lbias"), ("uA", "ubias")):
+                A = rec[side].reshape(N, k, self.n_in).detach()
+                b = rec[bias]
+                b = lo.new_zeros((N, k)) if b is None else b.reshape(N, k).detach()
+                b = b + rules.constant_root_terms(self.lirpa, self._input_name, N, k, side=side)
+                planes += [A, b]
+            if any(bool(torch.isnan(t).any()) for t in planes):
+                raise LirpaUnsupported(f"quad_bound: NaN in the CROWN planes of {name}")
+            out.append(tuple(planes))
+        return out
+
+    def quad_bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None):
+        """quad_head.QuadBound: sound lower bounds (N, m) of C @ f(x) over the boxes from
+        the quadratic head (C as in bound(); computed in float64 whatever the bounder's
+        dtype).  Raises ValueError where the model has no quadratic head."""
+        head, why = self.quad_head()
+        if head is None:
+            raise ValueError(f"CrownBounder.quad_bound: {why}")
+        from .quad_head import quad_lower
+        lo, hi = self._check_box(lo, hi)
+        N = lo.shape[0]
+        Cm = self._check_C(C, N)
+        if Cm is None:
+            Cm = torch.eye(self.n_out, dtype=self.dtype, device=self.device).expand(N, self.n_out, self.n_out)
+        with default_dtype(self.dtype):
+            planes = self._leaf_planes(lo, hi, head.leaves)
+        return quad_lower(head, planes, lo, hi, Cm)
 
     # ---------------------------------------------------------------- public
     def ibp_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

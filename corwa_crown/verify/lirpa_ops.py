@@ -239,6 +239,41 @@ def min_relaxation(xl: torch.Tensor, xu: torch.Tensor, yl: torch.Tensor, yu: tor
 # lirpa_adapter assigns them to the auto_LiRPA classes.  They only use torch and the node's
 # own attributes (add_linear_relaxation, get_bias, axis, indices, ...).
 
+def sin_line_shift(w: torch.Tensor, b: torch.Tensor, l: torch.Tensor, u: torch.Tensor,
+                   lower: bool) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Make the line w t + b a true lower (``lower``) or upper bound of sin on [l, u].
+
+    The gap phi(t) = +-(sin t - w t - b) is smallest at l, u or a critical point
+    cos t = w, t = +-acos(w) + 2 k pi (none when |w| > 1); all of them in [l, u] are
+    evaluated (at most 3 per sign for u - l <= 4 pi) and the bias moves by the most negative
+    gap, lowered by a rounding allowance of 8 eps (2 + |w| max|t| + |b|).  Intervals wider
+    than 4 pi get the constant lines -1 / +1.  Returns (w, b); both (N,) like l, u."""
+    sgn = 1.0 if lower else -1.0
+    eps = torch.finfo(l.dtype).eps
+    two_pi = 2 * math.pi
+    cand = [l, u]
+    wc = w.clamp(-1.0, 1.0)
+    has = w.abs() <= 1.0
+    a = torch.acos(wc)
+    for base in (a, -a):
+        k0 = torch.ceil((l - base) / two_pi)
+        for j in range(3):
+            t = base + (k0 + j) * two_pi
+            ok = has & (t >= l) & (t <= u)
+            cand.append(torch.where(ok, t, l))   # l stands in where there is no point
+    t = torch.stack(cand)
+    gap = sgn * (torch.sin(t) - w * t - b)
+    shift = gap.min(dim=0).values.clamp_max(0.0)
+    tmax = torch.maximum(l.abs(), u.abs())
+    allow = 8 * eps * (2.0 + w.abs() * tmax + b.abs())
+    b = b + sgn * (shift - allow)
+    wide = (u - l) > 2 * two_pi
+    if bool(wide.any()):
+        w = torch.where(wide, torch.zeros_like(w), w)
+        b = torch.where(wide, torch.full_like(b, -sgn), b)
+    return w, b
+
+
 def div_interval(self, *v):
     """BoundDiv IBP (patch I): corner quotients, sound for any sign of x."""
     (xl, xu), (yl, yu) = v[0], v[1]
@@ -346,21 +381,24 @@ def const_row_backward(A: torch.Tensor, S) -> Optional[torch.Tensor]:
     return A.unsqueeze(2)
 
 
-def constant_root_terms(lirpa, input_name: str, N: int, m: int) -> Union[torch.Tensor, float]:
+def constant_root_terms(lirpa, input_name: str, N: int, m: int,
+                        side: str = "lA") -> Union[torch.Tensor, float]:
     """Part of the CROWN bias that auto_LiRPA adds only at concretisation: the terms of the
     non-perturbed roots (e.g. a Linear bias feeding a product), which the 'lbias' recorded
     with return_A leaves out.  Mirrors 0.3's backward_bound.concretize.  lirpa: the
-    BoundedModule right after compute_bounds.  Returns (N, m), or 0.0 if there are none."""
+    BoundedModule right after compute_bounds.  side: "lA" (lower plane) or "uA" (upper).
+    Returns (N, m), or 0.0 if there are none."""
     total = None
     for name in lirpa.root_name:
         r = lirpa[name]
-        if name == input_name or getattr(r, "lA", None) is None:
+        if name == input_name or getattr(r, side, None) is None:
             continue
         if getattr(r, "perturbation", None) is not None:
             raise LirpaUnsupported(f"need_A: perturbed parameter root {name} is not supported")
-        if not isinstance(r.lA, torch.Tensor):
-            raise LirpaUnsupported(f"need_A: root {name} has a non-dense A ({type(r.lA).__name__})")
-        lA = r.lA.reshape(m, N, -1).transpose(0, 1)
+        rA = getattr(r, side)
+        if not isinstance(rA, torch.Tensor):
+            raise LirpaUnsupported(f"need_A: root {name} has a non-dense A ({type(rA).__name__})")
+        lA = rA.reshape(m, N, -1).transpose(0, 1)
         term = lA.matmul(r.forward_value.reshape(-1, 1).to(lA.dtype)).squeeze(-1)
         total = term if total is None else total + term
     return 0.0 if total is None else total.detach()

@@ -278,11 +278,32 @@ def scenario_S() -> dict:
     return {"sound": bool(torch.all(lb <= true + 1e-6)), "lb": lb.tolist(), "true": true.tolist()}
 
 
+class _SinPair(torch.nn.Module):
+    def forward(self, x):
+        return torch.cat([torch.sin(x[:, :1]), -torch.cos(x[:, :1])], dim=1)
+
+
+def scenario_U() -> dict:
+    # CROWN's lower planes of sin(x) and -cos(x) (the upper side of cos) over 4,000 random
+    # intervals, float64, checked on 2,001 points each: 0.3's table interpolation cuts the curve.
+    import math
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    g = torch.Generator().manual_seed(0)
+    lo = (torch.rand(4000, 1, generator=g, dtype=torch.float64) * 4 - 2) * math.pi
+    hi = lo + torch.rand(4000, 1, generator=g, dtype=torch.float64) ** 2 * 3
+    res = CrownBounder(_SinPair(), 1, dtype=torch.float64).bound(lo, hi, need_A=True)
+    t = lo + torch.linspace(0, 1, 2001, dtype=torch.float64).unsqueeze(0) * (hi - lo)  # (N, 2001)
+    true = torch.stack([torch.sin(t), -torch.cos(t)], dim=1)                          # (N, 2, 2001)
+    plane = res.A[:, :, :1] * t.unsqueeze(1) + res.bias.unsqueeze(2)
+    worst = float((plane - true).max())
+    return {"sound": worst <= 0.0, "worst_excess": worst}
+
+
 SCENARIOS = {"A": scenario_mixed, "B": scenario_mixed, "C": scenario_mixed, "D": scenario_D,
              "E": scenario_mixed, "F": scenario_mixed, "G": scenario_G, "H": scenario_H,
              "I": scenario_I, "J": scenario_J, "K": scenario_K, "L": scenario_L, "M": scenario_mixed, "N": scenario_N,
              "O": scenario_O, "P": scenario_P,
-             "Q": scenario_Q, "R": scenario_R, "S": scenario_S}
+             "Q": scenario_Q, "R": scenario_R, "S": scenario_S, "U": scenario_U}
 
 
 def _run_unpatched(pid: str) -> dict:
@@ -341,6 +362,7 @@ EXPECTED = {
     "Q": "RuntimeError",
     "R": "AssertionError",
     "S": "UNSOUND",
+    "U": "UNSOUND",
 }
 
 
@@ -414,3 +436,15 @@ def test_const_over_perturbed_division_is_refused_in_crown():
         b.bound(lo, hi, method="crown")
     lb = b.bound(lo, hi, method="ibp").lower
     assert torch.allclose(lb, torch.tensor([[1.0]]))  # min of 3/(x+2) on [0,1] is 3/3
+
+
+def test_sin_bounders_of_both_dtypes_in_one_process():
+    """0.3 keeps the Sin tables on the class, in the dtype of the first Sin node built; a
+    float32 bounder built after a float64 one then failed with a dtype error (patch U)."""
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+    lo, hi = _box(1, -0.3, 0.9, torch.float64)
+    b64 = CrownBounder(_SinPair(), 1, dtype=torch.float64).bound(lo, hi).lower
+    b32 = CrownBounder(_SinPair(), 1, dtype=torch.float32).bound(lo.float(), hi.float()).lower
+    assert torch.allclose(b64.float(), b32, atol=1e-5)
+    true = _sampled_min(_SinPair().double(), lo, hi)
+    assert bool(torch.all(b64[0] <= true))
