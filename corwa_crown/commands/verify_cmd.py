@@ -43,6 +43,10 @@ def add_verify_options(p: argparse.ArgumentParser) -> None:
                         "costs --lp-cost boxes of --max-boxes (default 18; 'off' disables it)")
     p.add_argument("--lp-cost", type=positive_int, default=20,
                    help="boxes of the budget one LP costs (default 20, about its time in CROWN boxes)")
+    p.add_argument("--quad-head", choices=["on", "off"], default="on",
+                   help="where the output is affine in products of two tensors (sums of squares, "
+                        "e.g. (1 - k) V(s) - V(s')): bound open boxes again by the exact quadratic "
+                        "over CROWN planes of the factors, one box of --max-boxes each (default on)")
 
 
 #: probe samples of the command line's falsification.  ACAS Xu (one thread, load 5-7):
@@ -57,7 +61,8 @@ def bab_options(args) -> dict:
     return {"batch_size": args.batch_size, "branching": args.branching, "method": args.method,
             "max_boxes": args.max_boxes, "search_float64": bool(args.float64_search),
             "alpha_depth": args.alpha_depth, "alpha_iters": args.alpha_iters,
-            "alpha_gap": args.alpha_gap, "lp_depth": args.lp_depth, "lp_cost": args.lp_cost}
+            "alpha_gap": args.alpha_gap, "lp_depth": args.lp_depth, "lp_cost": args.lp_cost,
+            "quad_head": args.quad_head == "on"}
 
 
 def config_from_args(args):

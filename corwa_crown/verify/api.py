@@ -59,6 +59,12 @@ class _Lazy:
     def relu_chain(self):
         return self._get().relu_chain()
 
+    def quad_head(self):
+        return self._get().quad_head()
+
+    def quad_bound(self, *a, **k):
+        return self._get().quad_bound(*a, **k)
+
 
 class Verifier:
     """Holds loaded models and their bounders so that a batch job reuses them.
@@ -259,6 +265,11 @@ class Verifier:
                 lp["boxes"] += out.lp_boxes
                 lp["certified"] += out.lp_certified
                 lp["note"] = lp["note"] or out.lp_note
+            if cfg.bab.quad_head:
+                qh = settings.setdefault("quad_head", {"boxes": 0, "certified": 0, "note": ""})
+                qh["boxes"] += out.quad_boxes
+                qh["certified"] += out.quad_certified
+                qh["note"] = qh["note"] or out.quad_note
             boxes += out.boxes
             search_boxes += out.search_boxes
             certified += out.certified_volume * vols[k] / total_vol

@@ -130,6 +130,15 @@ class BabConfig:
     # another job on the other core).
     lp_depth: Optional[int] = 18
     lp_cost: int = 20
+    # Quadratic head (quad_head.py; False = off): where the output is affine in products of
+    # two perturbed tensors (sums of squares: Lyapunov decrease (1 - kappa) V(s) - V(s'),
+    # barrier h(x') with h a squared distance), every box CROWN leaves open is bounded again
+    # by the exact quadratic over the leaves' CROWN planes, minimised over the box with a
+    # tangent-plane certificate; rowwise max of both (each is sound).  Each such bound costs
+    # one box of the budget and of ``boxes`` (it is one CROWN pass over the leaves, both
+    # planes, and a 6-D box QP; measured 0.8x one whole-graph CROWN pass on the 6-D closed
+    # loop).  Graphs without such a head run the plain search; settings say why.
+    quad_head: bool = True
 
     def __post_init__(self) -> None:
         if self.max_boxes is not None and int(self.max_boxes) < 1:
@@ -161,6 +170,9 @@ class CaseOutcome:
     lp_boxes: int = 0                      # boxes bounded by the LP finisher
     lp_certified: int = 0                  # of those, boxes the LP certified
     lp_note: str = ""                      # why the LP finisher was off, or its first failed LP
+    quad_boxes: int = 0                    # boxes bounded again with the quadratic head
+    quad_certified: int = 0                # of those, boxes only the quadratic bound certified
+    quad_note: str = ""                    # why the quadratic head was off
 
 
 class CaseSearch:
@@ -207,6 +219,16 @@ class CaseSearch:
         # built on first need: most searches never go that deep, and the float64 bounder
         # it reads the chain from is itself built lazily
         self.lp, self.lp_note = None, ""
+        self.quad_boxes = self.quad_certified = 0
+        self.quad_on, self.quad_note = self._head_available(bounder32) if cfg.quad_head else (False, "")
+
+    @staticmethod
+    def _head_available(bounder):
+        head_of = getattr(bounder, "quad_head", None)
+        if head_of is None:
+            return False, "quadratic head off: the bounder has none"
+        head, why = head_of()
+        return (True, "") if head is not None else (False, f"quadratic head off: {why}")
 
     def _make_lp(self, bounder64):
         """The LP finisher for this case, or (None, why not)."""
@@ -350,6 +372,47 @@ class CaseSearch:
         # both are sound lower bounds of the same rows, so their max is one too
         row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
         return (row_lb, self.rows.reduce(row_lb), A)
+
+    def _quad_pass(self, lo, hi, bounds, bounder, dtype, margin, pay: bool):
+        """Bound the open boxes again with the quadratic head (BabConfig.quad_head) and keep
+        the rowwise max.  bounds: (row_lb (N, m), val (N,), A or None); A stays CROWN's
+        plane for the split choice (the quadratic's tangent plane at its minimiser is flat
+        where the minimum is inside the box: on the 6-D closed loop, roa_small, smart
+        branching took 103,536 boxes with it against 19,952 with CROWN's).  pay: charge
+        the budget."""
+        row_lb, val, A = bounds
+        if not self.quad_on or val.shape[0] == 0:
+            return bounds
+        idx = (val <= margin).nonzero().flatten()
+        if pay:
+            room = self._budget_left()
+            if room < float(idx.numel()):
+                keep = int(max(0.0, room))
+                order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
+                idx = idx[order].sort().values
+        if idx.numel() == 0:
+            return bounds
+        C = self.C32 if dtype == torch.float32 else self.C64
+        d = self.d32 if dtype == torch.float32 else self.d64
+        try:
+            q = bounder.quad_bound(lo[idx].to(dtype), hi[idx].to(dtype), C, rows=idx)
+        except (ValueError, NotImplementedError) as exc:
+            # no quadratic bound for these boxes (e.g. a leaf CROWN refuses): the CROWN
+            # bounds stand, which is sound; say so once
+            if not self.quad_note:
+                self.quad_note = f"quadratic bound failed on a batch ({type(exc).__name__}: {exc})"
+            return bounds
+        r2 = q.lower.to(row_lb.dtype) - d
+        k = int(idx.numel())
+        self.quad_boxes += k
+        self.boxes += k
+        if pay:
+            self.search_boxes += k
+        row_lb = row_lb.clone()
+        row_lb[idx] = torch.maximum(row_lb[idx], r2)
+        val2 = self.rows.reduce(row_lb)
+        self.quad_certified += int(((val2[idx] > margin) & ~(val[idx] > margin)).sum())
+        return (row_lb, val2, A)
 
     def _lp_pass(self, lo, hi, vol, depth) -> torch.Tensor:
         """LP-bound the open boxes at depth >= lp_depth while the budget pays; book the ones
@@ -525,6 +588,7 @@ class CaseSearch:
             bounds = self._bound(bounder, lo, hi, dtype, self.need_A)
             self.boxes += lo.shape[0]
             bounds = self._flip_pass(lo, hi, bounds, bounder, dtype, margin, pay=True)
+            bounds = self._quad_pass(lo, hi, bounds, bounder, dtype, margin, pay=True)
             bounds, alpha_used = self._alpha_pass(lo, hi, depth, bounds, bounder, dtype, margin, pay=True)
         row_lb, val, A = bounds
         cert = val > margin
@@ -614,6 +678,7 @@ class CaseSearch:
         cdepth = torch.cat([depth + 1, depth + 1])
         margin = 0.0 if dtype == torch.float32 else cfg.float64_margin
         bounds = self._flip_pass(clo, chi, (row_lb, val, A), bounder, dtype, margin, pay=True)
+        bounds = self._quad_pass(clo, chi, bounds, bounder, dtype, margin, pay=True)
         bounds, used = self._alpha_pass(clo, chi, cdepth, bounds, bounder, dtype, margin, pay=True)
         return self._classify(clo, chi, cvol, cdepth, bounder, dtype, frontier, sink,
                               bounds=bounds, alpha_used=used)
@@ -631,6 +696,8 @@ class CaseSearch:
         self.boxes += lo.shape[0]
         # float32 may have needed the flipped slopes for these (not charged, as below)
         bounds = self._flip_pass(lo, hi, bounds, self.b64, torch.float64, self.cfg.float64_margin, pay=False)
+        # float32 may have needed the quadratic head (not charged either)
+        bounds = self._quad_pass(lo, hi, bounds, self.b64, torch.float64, self.cfg.float64_margin, pay=False)
         used = torch.zeros_like(by_alpha)
         if bool(by_alpha.any()):
             # float32 needed alpha-CROWN for these: plain CROWN in float64 would almost
@@ -670,4 +737,5 @@ class CaseSearch:
                            search_boxes=self.search_boxes, stopped_by=stopped_by,
                            alpha_boxes=self.alpha_boxes, alpha_certified=self.alpha_certified,
                            lp_boxes=self.lp_boxes, lp_certified=self.lp_certified,
-                           lp_note=self.lp_note)
+                           lp_note=self.lp_note, quad_boxes=self.quad_boxes,
+                           quad_certified=self.quad_certified, quad_note=self.quad_note)

@@ -567,6 +567,7 @@ class CrownBounder:
         self.has_optimizable = ("H" in _skipped) or len(self.lirpa.optimizable_activations) > 0
         self._chain: Optional[Tuple[Optional[list], str]] = None   # relu_chain(), once
         self._head: Optional[tuple] = None                         # quad_head(), once
+        self._last: Optional[tuple] = None    # (lo, hi, intermediate bounds) of the last CROWN pass
 
     # ---------------------------------------------------------------- helpers
     def _check_box(self, lo: torch.Tensor, hi: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -742,12 +743,43 @@ class CrownBounder:
                 self._head = find_head(self.lirpa, self.n_in, self.dtype)
         return self._head
 
-    def _leaf_planes(self, lo: torch.Tensor, hi: torch.Tensor, names) -> list:
-        """CROWN planes (lA (N, k, n), lb (N, k), uA, ub) of each named node over the boxes."""
+    def _keep_intermediates(self, lo: torch.Tensor, hi: torch.Tensor) -> None:
+        """Remember the intermediate node bounds of the CROWN pass just made (sound bounds
+        over these boxes), so that quad_bound on some of the same boxes need not recompute
+        them (they are most of a leaf's CROWN cost)."""
+        roots, final = set(self.lirpa.root_name), self.lirpa.final_name
+        inter = {}
+        for name, node in self.lirpa._modules.items():
+            if name in roots or name == final or not getattr(node, "perturbed", False):
+                continue
+            l, u = getattr(node, "lower", None), getattr(node, "upper", None)
+            if isinstance(l, torch.Tensor) and isinstance(u, torch.Tensor) and l.shape[:1] == lo.shape[:1]:
+                inter[name] = (l.detach(), u.detach())
+        self._last = (lo, hi, inter)
+
+    def _reusable(self, lo: torch.Tensor, hi: torch.Tensor, rows, skip) -> Optional[dict]:
+        """The kept intermediate bounds for boxes ``rows`` of the last CROWN pass, if those
+        are exactly the boxes lo, hi; else None."""
+        if rows is None or self._last is None:
+            return None
+        llo, lhi, inter = self._last
+        rows = torch.as_tensor(rows, dtype=torch.long)
+        if rows.numel() != lo.shape[0] or (rows.numel() and int(rows.max()) >= llo.shape[0]):
+            return None
+        if not (torch.equal(llo[rows], lo) and torch.equal(lhi[rows], hi)):
+            return None
+        return {k: (l[rows], u[rows]) for k, (l, u) in inter.items() if k not in skip}
+
+    def _leaf_planes(self, lo: torch.Tensor, hi: torch.Tensor, names, rows=None) -> list:
+        """CROWN planes (lA (N, k, n), lb (N, k), uA, ub) of each named node over the boxes.
+        rows: these boxes are boxes ``rows`` of the last CROWN pass (see _reusable)."""
         N = lo.shape[0]
         x = self._bounded_input(lo, hi)
         kwargs: Dict = {}
-        if self.intersect_ibp:
+        inter = self._reusable(lo, hi, rows, skip=set(names))
+        if inter is not None:
+            kwargs["intermediate_layer_bounds"] = inter
+        elif self.intersect_ibp:
             try:
                 _, refs = self._ibp_pass(x, None)
                 kwargs["reference_bounds"] = refs
@@ -780,10 +812,13 @@ class CrownBounder:
             out.append(tuple(planes))
         return out
 
-    def quad_bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None):
+    def quad_bound(self, lo: torch.Tensor, hi: torch.Tensor, C: torch.Tensor | None = None,
+                   rows=None):
         """quad_head.QuadBound: sound lower bounds (N, m) of C @ f(x) over the boxes from
         the quadratic head (C as in bound(); computed in float64 whatever the bounder's
-        dtype).  Raises ValueError where the model has no quadratic head."""
+        dtype).  rows: optional (N,) indices saying these are boxes ``rows`` of the last
+        bound() call; its intermediate bounds are then reused (checked: the boxes must be
+        identical).  Raises ValueError where the model has no quadratic head."""
         head, why = self.quad_head()
         if head is None:
             raise ValueError(f"CrownBounder.quad_bound: {why}")
@@ -794,7 +829,7 @@ class CrownBounder:
         if Cm is None:
             Cm = torch.eye(self.n_out, dtype=self.dtype, device=self.device).expand(N, self.n_out, self.n_out)
         with default_dtype(self.dtype):
-            planes = self._leaf_planes(lo, hi, head.leaves)
+            planes = self._leaf_planes(lo, hi, head.leaves, rows)
         return quad_lower(head, planes, lo, hi, Cm)
 
     # ---------------------------------------------------------------- public
@@ -877,6 +912,8 @@ class CrownBounder:
                 ret = self.lirpa.compute_bounds(**kwargs)
         else:  # alpha-CROWN optimises with autograd
             ret = self._alpha_bounds(kwargs, alpha_iters)
+        if self._head is not None and self._head[0] is not None:
+            self._keep_intermediates(lo, hi)
         lb = ret[0].detach()
         A = bias = None
         if need_A:

@@ -1,0 +1,289 @@
+"""Quadratic lower bounds for networks whose last part is affine in products of two tensors.
+
+Lyapunov and barrier conditions often end in squares: (1 - kappa) |N(s)|^2 - |N(s')|^2,
+a difference of two nearly equal sums of squares.  CROWN relaxes each square on its own
+with an error of order (width of its input)^2, and the decrease it must resolve is much
+smaller, so it needs tiny boxes.  Here the output is written as
+
+    out(x) = sum_p W_p . (a_p(x) * b_p(x)) + sum_z V_z . z(x) + c0
+
+(the *head*: affine in the elementwise products a_p * b_p and in the linear leaves z),
+and every leaf tensor gets CROWN's two linear planes over the box, lower(x) <= leaf(x) <=
+upper(x).  With the midline m(x) = (lower + upper) / 2 (affine) and the half gap
+delta(x) = (upper - lower) / 2 <= dbar on the box,
+
+    a b = m_a m_b + m_a e_b + e_a m_b + e_a e_b,  |e_a| <= dbar_a, |e_b| <= dbar_b,
+
+so g a b >= g m_a m_b - |g| (|m_a|max dbar_b + |m_b|max dbar_a + dbar_a dbar_b) (for a
+square with g > 0 the last term drops: e^2 >= 0), and each row of C out is bounded below
+by a quadratic Q(x) = x^T H x + q^T x + k.  The cancellation between the two sums of
+squares now happens inside H, exactly, instead of in two separate relaxations.
+
+min over the box of Q: each negative eigen-direction v of H (eigenvalue lam < 0) is
+replaced by its chord over the box, lam (v.x)^2 >= lam ((p_lo + p_hi) v.x - p_lo p_hi) for
+v.x in [p_lo, p_hi]; what is left, Q+, is convex, and for any point x^ of the box
+
+    Q+(x) = Q+(x^) + grad Q+(x^).(x - x^) + (x - x^)^T H+ (x - x^)
+          >= Q+(x^) + min_box grad Q+(x^).(x - x^),
+
+which is sound whatever x^ is; x^ is found by projected gradient steps, and where H is
+positive semidefinite and x^ is the box minimiser the bound is exact.  Everything is
+evaluated in float64, like the search's other certifying bounds (no directed rounding),
+and lowered by ``_ROUND`` x the magnitude of the terms summed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Sequence, Tuple
+
+import torch
+
+_ROUND = 1e-10     # relative allowance for the float64 evaluation (see module doc)
+_EIG = 1e-12       # relative allowance on lambda_min from eigvalsh (error about n eps |H|)
+_STEPS = 100       # projected gradient steps for x^
+
+
+@dataclass(frozen=True)
+class HeadTerm:
+    """One block of the head's variables: ``size`` entries starting at ``offset``.
+    kind "product": elementwise a * b of leaves ``a``, ``b`` (indices into the head's
+    leaves; a == b for a square); kind "linear": leaf ``a`` itself (b is -1)."""
+
+    kind: str
+    a: int
+    b: int
+    offset: int
+    size: int
+
+
+@dataclass
+class QuadHead:
+    """out = W^T v + c0 (exactly, for the float64 model), v the terms' values flattened.
+
+    leaves: names of the tensors whose CROWN planes are needed, with their flat sizes;
+    W: (K, n_out) float64, K = sum of the terms' sizes; c0: (n_out,) float64."""
+
+    leaves: List[str]
+    leaf_sizes: List[int]
+    terms: List[HeadTerm]
+    W: torch.Tensor
+    c0: torch.Tensor
+
+    def describe(self) -> str:
+        n_prod = sum(t.kind == "product" for t in self.terms)
+        n_sq = sum(t.kind == "product" and t.a == t.b for t in self.terms)
+        return (f"{n_prod} product term(s) ({n_sq} square(s)), "
+                f"{len(self.terms) - n_prod} linear leaf term(s), leaves {self.leaves}")
+
+
+@dataclass
+class QuadBound:
+    """Lower bounds (N, m) of C out over N boxes, and the tangent plane at x^ (A (N, m, n),
+    bias (N, m)): Q's linearisation, a guide for branching, not itself a bound."""
+
+    lower: torch.Tensor
+    A: torch.Tensor
+    bias: torch.Tensor
+
+
+def _box_max_abs(M: torch.Tensor, mu: torch.Tensor, c: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """max over the box |M x + mu| for M (N, k, n), mu (N, k), centre c, radius r (N, n)."""
+    return (torch.einsum("nki,ni->nk", M, c) + mu).abs() + torch.einsum("nki,ni->nk", M.abs(), r)
+
+
+def quad_lower(head: QuadHead, planes: Sequence[Tuple[torch.Tensor, ...]], lo: torch.Tensor,
+               hi: torch.Tensor, C: torch.Tensor) -> QuadBound:
+    """Sound lower bounds of C out(x) over the boxes [lo, hi] (N, n).
+
+    planes[i] = (lA (N, k_i, n), lb (N, k_i), uA, ub): leaf i's CROWN planes over each box,
+    lA x + lb <= leaf_i(x) <= uA x + ub.  C: (m, n_out) or (N, m, n_out).  Computed in float64.
+    """
+    f64 = torch.float64
+    lo, hi = lo.to(f64), hi.to(f64)
+    N, n = lo.shape
+    C = C.to(f64)
+    if C.dim() == 2:
+        C = C.unsqueeze(0).expand(N, *C.shape)
+    m = C.shape[1]
+    c, r = (lo + hi) / 2, (hi - lo) / 2
+    mids = []
+    for lA, lb, uA, ub in planes:
+        lA, lb, uA, ub = lA.to(f64), lb.to(f64), uA.to(f64), ub.to(f64)
+        M, mu = (lA + uA) / 2, (lb + ub) / 2
+        dA, db = (uA - lA) / 2, (ub - lb) / 2
+        # the planes are ordered (lower <= upper) at every point of the box, so the half
+        # gap's maximum over the box is >= 0; clamp only the rounding
+        dbar = (torch.einsum("nki,ni->nk", dA, c) + db
+                + torch.einsum("nki,ni->nk", dA.abs(), r)).clamp_min(0.0)
+        mids.append((M, mu, dbar, _box_max_abs(M, mu, c, r), (lA, lb, uA, ub)))
+    G = torch.einsum("nmo,ko->nmk", C, head.W.to(f64))          # (N, m, K)
+    H = lo.new_zeros((N, m, n, n))
+    q = lo.new_zeros((N, m, n))
+    k0 = torch.einsum("nmo,o->nm", C, head.c0.to(f64))
+    mag = k0.abs()
+    for t in head.terms:
+        g = G[:, :, t.offset:t.offset + t.size]                      # (N, m, size)
+        if t.kind == "linear":
+            lA, lb, uA, ub = mids[t.a][4]
+            gp, gn = g.clamp_min(0.0), g.clamp_max(0.0)
+            q += torch.einsum("nme,nei->nmi", gp, lA) + torch.einsum("nme,nei->nmi", gn, uA)
+            k0 += torch.einsum("nme,ne->nm", gp, lb) + torch.einsum("nme,ne->nm", gn, ub)
+            zmax = torch.maximum(_box_max_abs(lA, lb, c, r), _box_max_abs(uA, ub, c, r))
+            mag += torch.einsum("nme,ne->nm", g.abs(), zmax)
+            continue
+        Ma, mua, da, Aa, _ = mids[t.a]
+        Mb, mub, db, Ab, _ = mids[t.b]
+        H += torch.einsum("nme,nei,nej->nmij", g, Ma, Mb)
+        q += torch.einsum("nme,nei,ne->nmi", g, Ma, mub) + torch.einsum("nme,nej,ne->nmj", g, Mb, mua)
+        k0 += torch.einsum("nme,ne,ne->nm", g, mua, mub)
+        if t.a == t.b:
+            # g a^2 >= g (m^2 - 2 |m| dbar) for g > 0; for g < 0 the upper side adds dbar^2
+            k0 -= (torch.einsum("nme,ne->nm", g.clamp_min(0.0), 2 * Aa * da)
+                   + torch.einsum("nme,ne->nm", (-g).clamp_min(0.0), 2 * Aa * da + da * da))
+        else:
+            k0 -= torch.einsum("nme,ne->nm", g.abs(), Aa * db + Ab * da + da * db)
+        mag += torch.einsum("nme,ne->nm", g.abs(), (Aa + da) * (Ab + db))
+    H = (H + H.transpose(2, 3)) / 2
+    hnorm = torch.linalg.matrix_norm(H)                               # Frobenius, (N, m)
+    # H = V diag(lam) V^T.  Each negative eigen-direction p = v.x (p in [p_lo, p_hi] on the
+    # box) is bounded by its chord, lam p^2 >= lam ((p_lo + p_hi) p - p_lo p_hi), which is
+    # linear; what is left, H+ = V diag(max(lam, 0)) V^T, is convex.
+    lam, V = torch.linalg.eigh(H)                                     # (N, m, n), (N, m, n, n)
+    neg = lam.clamp_max(0.0)
+    pc = torch.einsum("nmij,ni->nmj", V, c)
+    pr = torch.einsum("nmij,ni->nmj", V.abs(), r)
+    plo, phi = pc - pr, pc + pr
+    q = q + torch.einsum("nmij,nmj->nmi", V, neg * (plo + phi))
+    k0 = k0 - (neg * plo * phi).sum(-1)
+    Hp = torch.einsum("nmij,nmj,nmkj->nmik", V, lam.clamp_min(0.0), V)
+    lo_, hi_ = lo.unsqueeze(1), hi.unsqueeze(1)
+    x = c.unsqueeze(1).expand(N, m, n).clone()
+    step = 1.0 / (2.0 * lam[..., -1].clamp_min(0.0) + 1e-300).unsqueeze(-1)
+    for _ in range(_STEPS):
+        grad = 2.0 * torch.einsum("nmij,nmj->nmi", Hp, x) + q
+        x = torch.minimum(torch.maximum(x - step * grad, lo_), hi_)
+    grad = 2.0 * torch.einsum("nmij,nmj->nmi", Hp, x) + q
+    Qx = torch.einsum("nmi,nmij,nmj->nm", x, Hp, x) + torch.einsum("nmi,nmi->nm", q, x) + k0
+    corner = torch.where(grad > 0, lo_, hi_)
+    lin = torch.einsum("nmi,nmi->nm", grad, corner - x)
+    far = torch.maximum(x - lo_, hi_ - x).pow(2).sum(-1)
+    # H+ is positive semidefinite up to the eigendecomposition's rounding (about n eps |H|)
+    lmin = -_EIG * hnorm
+    xmax = torch.maximum(lo.abs(), hi.abs()).unsqueeze(1)            # (N, 1, n)
+    scale = (mag + Qx.abs() + (neg.abs() * plo.abs() * phi.abs()).sum(-1)
+             + hnorm * xmax.pow(2).sum(-1)
+             + torch.einsum("nmi,nmi->nm", (grad.abs() + q.abs()), xmax))
+    lower = Qx + lin + lmin * far - _ROUND * scale
+    bias = Qx - torch.einsum("nmi,nmi->nm", grad, x)
+    bad = ~torch.isfinite(lower)
+    if bool(bad.any()):
+        lower = torch.where(bad, torch.full_like(lower, -float("inf")), lower)
+    return QuadBound(lower=lower, A=grad, bias=bias)
+
+
+# ------------------------------------------------------------------ finding the head
+# Node kinds that are affine in their perturbed inputs jointly (with the conditions in
+# _affine_node); a Mul of two perturbed inputs is a product term, anything else a leaf.
+_AFFINE = {"BoundReshape", "BoundFlatten", "BoundUnsqueeze", "BoundSqueeze", "BoundSub",
+           "BoundAdd", "BoundMul", "BoundDiv", "BoundMatMul", "BoundLinear", "BoundNeg",
+           "BoundReduceSum", "BoundConcat", "BoundSlice", "BoundGather", "BoundTranspose"}
+
+
+def _perturbed(node) -> list:
+    return [i for i in node.inputs if getattr(i, "from_input", False)]
+
+
+def _affine_node(node) -> bool:
+    kind, pin = type(node).__name__, _perturbed(node)
+    if kind not in _AFFINE or not pin:
+        return False
+    if kind in ("BoundMul", "BoundMatMul", "BoundLinear"):
+        # one perturbed factor (Linear: the data, not its weights); two is a product
+        return len(pin) == 1 and (kind != "BoundLinear" or node.inputs[0] is pin[0])
+    if kind in ("BoundDiv", "BoundSlice", "BoundGather"):
+        return len(pin) == 1 and node.inputs[0] is pin[0]   # the data, constant divisor / indices
+    return True
+
+
+def find_head(lirpa, n_in: int, dtype: torch.dtype) -> Tuple[object, str]:
+    """(QuadHead, "") for a BoundedModule whose output is affine in products of two
+    perturbed tensors, or (None, why not).
+
+    Walks back from the output through affine nodes; a Mul of two perturbed tensors ends
+    the walk as a product term (its inputs become leaves), any other node as a linear
+    leaf.  The head's map is read numerically (its nodes applied to 0 and to unit vectors
+    of the terms' values), then checked against ``model`` (float64) on random inputs.
+    The BoundedModule must have run a forward pass on a (1, n_in) input."""
+    final = lirpa[lirpa.final_name]
+    head, prods, lins, stack = {}, {}, {}, [final]
+    while stack:
+        node = stack.pop()
+        if node.name in head or node.name in prods or node.name in lins:
+            continue
+        pin = _perturbed(node)
+        if type(node).__name__ == "BoundMul" and len(pin) == 2:
+            prods[node.name] = node
+        elif _affine_node(node):
+            head[node.name] = node
+            stack.extend(pin)
+        else:
+            lins[node.name] = node
+    if not prods:
+        return None, "the output is not affine in a product of two perturbed tensors"
+    for p in prods.values():
+        shapes = {tuple(i.output_shape[1:]) for i in p.inputs} | {tuple(p.output_shape[1:])}
+        if len(shapes) != 1:
+            return None, f"product {p.name} broadcasts (shapes {sorted(shapes)})"
+    leaves: List[str] = []
+    nodes_of = {}
+    for p in prods.values():
+        for i in p.inputs:
+            if i.name not in nodes_of:
+                nodes_of[i.name] = i
+                leaves.append(i.name)
+    for z in lins.values():
+        if z.name not in nodes_of:
+            nodes_of[z.name] = z
+            leaves.append(z.name)
+    var_nodes = list(prods.values()) + list(lins.values())
+    sizes = [int(torch.tensor(v.output_shape[1:]).prod()) for v in var_nodes]
+    terms, off = [], 0
+    for v, k in zip(var_nodes, sizes):
+        if v.name in prods:
+            a, b = v.inputs[0].name, v.inputs[1].name
+            terms.append(HeadTerm("product", leaves.index(a), leaves.index(b), off, k))
+        else:
+            terms.append(HeadTerm("linear", leaves.index(v.name), -1, off, k))
+        off += k
+    K = off
+    order = [n for n in lirpa._modules.values() if n.name in head]
+    try:
+        with torch.no_grad():
+            basis = torch.cat([torch.zeros(1, K), torch.eye(K)]).to(torch.float64)
+            val = {}
+            for v, t in zip(var_nodes, terms):
+                val[v.name] = basis[:, t.offset:t.offset + t.size].reshape(K + 1, *v.output_shape[1:])
+            for node in order:
+                args = [val[i.name].to(i.forward_value.dtype) if i.name in val else i.forward_value
+                        for i in node.inputs]
+                val[node.name] = node.forward(*args)
+            out = val[final.name].reshape(K + 1, -1).to(torch.float64)
+            W, c0 = out[1:] - out[0], out[0]
+            # the check: at random inputs, the head applied to the terms' values is the model
+            g = torch.Generator().manual_seed(0)
+            x = (torch.rand(32, n_in, generator=g, dtype=torch.float64) * 2 - 1).to(dtype)
+            want = lirpa(x).reshape(32, -1).to(torch.float64)
+            vals = []
+            for v in var_nodes:
+                vals.append(v.forward_value.reshape(32, -1).to(torch.float64))
+            got = torch.cat(vals, dim=1) @ W + c0
+            lirpa(torch.zeros(1, n_in, dtype=dtype))   # restore batch-1 stored values
+    except Exception as exc:  # noqa: BLE001 - any surprise means: no head, not a crash
+        return None, f"head map not readable ({type(exc).__name__}: {exc})"
+    err = float((got - want).abs().max() / (1.0 + want.abs().max()))
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    if not err <= tol:
+        return None, f"head map differs from the model (relative error {err:.2g})"
+    return QuadHead(leaves=leaves, leaf_sizes=[int(torch.tensor(nodes_of[n].output_shape[1:]).prod())
+                                               for n in leaves],
+                    terms=terms, W=W, c0=c0), ""
