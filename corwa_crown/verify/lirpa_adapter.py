@@ -794,9 +794,13 @@ class CrownBounder:
                 zero = lo.new_zeros((N, k))
                 out.append((eye, zero, eye, zero))
                 continue
+            # an explicit identity in the node's own shape: 0.3's implicit one is flat, and
+            # e.g. Concat's backward on a 3-D node then splits the wrong axis
+            shape = tuple(node.output_shape[1:])
+            eye_c = torch.eye(k, dtype=self.dtype, device=self.device).reshape(1, k, *shape).expand(N, k, *shape)
             with torch.no_grad():
                 ret = self.lirpa.compute_bounds(
-                    x=(x,), method="CROWN", final_node_name=name, bound_lower=True,
+                    x=(x,), C=eye_c, method="CROWN", final_node_name=name, bound_lower=True,
                     bound_upper=True, return_A=True, needed_A_dict={name: [self._input_name]},
                     **kwargs)
             rec = ret[2][name][self._input_name]

@@ -15,8 +15,9 @@ delta(x) = (upper - lower) / 2 <= dbar on the box,
     a b = m_a m_b + m_a e_b + e_a m_b + e_a e_b,  |e_a| <= dbar_a, |e_b| <= dbar_b,
 
 so g a b >= g m_a m_b - |g| (|m_a|max dbar_b + |m_b|max dbar_a + dbar_a dbar_b) (for a
-square with g > 0 the last term drops: e^2 >= 0), and each row of C out is bounded below
-by a quadratic Q(x) = x^T H x + q^T x + k.  The cancellation between the two sums of
+square with g > 0 the last term drops: e^2 >= 0).  A square whose factor keeps one sign
+on the box needs no error term: 0 <= l(x) <= a <= u(x) gives l(x)^2 <= a^2 <= u(x)^2.
+So each row of C out is bounded below by a quadratic Q(x) = x^T H x + q^T x + k.  The cancellation between the two sums of
 squares now happens inside H, exactly, instead of in two separate relaxations.
 
 min over the box of Q: each negative eigen-direction v of H (eigenvalue lam < 0) is
@@ -133,16 +134,38 @@ def quad_lower(head: QuadHead, planes: Sequence[Tuple[torch.Tensor, ...]], lo: t
             continue
         Ma, mua, da, Aa, _ = mids[t.a]
         Mb, mub, db, Ab, _ = mids[t.b]
+        mag += torch.einsum("nme,ne->nm", g.abs(), (Aa + da) * (Ab + db))
+        if t.a == t.b:
+            # A square whose factor keeps one sign on the box, 0 <= l(x) <= a <= u(x) (or
+            # the mirror image), is bounded by a plane squared with no error term:
+            # a^2 >= l(x)^2 (for g > 0) and a^2 <= u(x)^2 (for g < 0).  Elsewhere
+            # g a^2 >= g (m^2 - 2 |m|max dbar), and for g < 0 the upper side adds dbar^2.
+            lA, lb, uA, ub = mids[t.a][4]
+            l_min = torch.einsum("nki,ni->nk", lA, c) + lb - torch.einsum("nki,ni->nk", lA.abs(), r)
+            u_max = torch.einsum("nki,ni->nk", uA, c) + ub + torch.einsum("nki,ni->nk", uA.abs(), r)
+            pos, negv = l_min >= 0, u_max <= 0                        # (N, k)
+            gpos = (g > 0)                                            # (N, m, k)
+            # the plane to square where the sign is fixed: the one nearer 0 for g > 0 (a lower
+            # bound of a^2), the farther one for g < 0
+            use_l = (pos.unsqueeze(1) & gpos) | (negv.unsqueeze(1) & ~gpos)
+            fixed = (pos | negv).unsqueeze(1).expand_as(g)
+            PA = torch.where(use_l.unsqueeze(-1), lA.unsqueeze(1), uA.unsqueeze(1))  # (N, m, k, n)
+            Pb = torch.where(use_l, lb.unsqueeze(1), ub.unsqueeze(1))                # (N, m, k)
+            gf = torch.where(fixed, g, torch.zeros_like(g))
+            gm = g - gf
+            H += torch.einsum("nme,nmei,nmej->nmij", gf, PA, PA)
+            q += 2.0 * torch.einsum("nme,nmei,nme->nmi", gf, PA, Pb)
+            k0 += torch.einsum("nme,nme->nm", gf, Pb * Pb)
+            H += torch.einsum("nme,nei,nej->nmij", gm, Ma, Ma)
+            q += 2.0 * torch.einsum("nme,nei,ne->nmi", gm, Ma, mua)
+            k0 += torch.einsum("nme,ne->nm", gm, mua * mua)
+            k0 -= (torch.einsum("nme,ne->nm", gm.clamp_min(0.0), 2 * Aa * da)
+                   + torch.einsum("nme,ne->nm", (-gm).clamp_min(0.0), 2 * Aa * da + da * da))
+            continue
         H += torch.einsum("nme,nei,nej->nmij", g, Ma, Mb)
         q += torch.einsum("nme,nei,ne->nmi", g, Ma, mub) + torch.einsum("nme,nej,ne->nmj", g, Mb, mua)
         k0 += torch.einsum("nme,ne,ne->nm", g, mua, mub)
-        if t.a == t.b:
-            # g a^2 >= g (m^2 - 2 |m| dbar) for g > 0; for g < 0 the upper side adds dbar^2
-            k0 -= (torch.einsum("nme,ne->nm", g.clamp_min(0.0), 2 * Aa * da)
-                   + torch.einsum("nme,ne->nm", (-g).clamp_min(0.0), 2 * Aa * da + da * da))
-        else:
-            k0 -= torch.einsum("nme,ne->nm", g.abs(), Aa * db + Ab * da + da * db)
-        mag += torch.einsum("nme,ne->nm", g.abs(), (Aa + da) * (Ab + db))
+        k0 -= torch.einsum("nme,ne->nm", g.abs(), Aa * db + Ab * da + da * db)
     H = (H + H.transpose(2, 3)) / 2
     hnorm = torch.linalg.matrix_norm(H)                               # Frobenius, (N, m)
     # H = V diag(lam) V^T.  Each negative eigen-direction p = v.x (p in [p_lo, p_hi] on the

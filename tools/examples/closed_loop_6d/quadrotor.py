@@ -122,6 +122,92 @@ def train_controller(plant: Plant, box: np.ndarray, seed: int = 0, steps: int = 
     return net, rms
 
 
+class LyapunovNet(nn.Module):
+    """A learned Lyapunov function V(s) = |N(s)|^2 with features N(s) = (L s, psi(s)):
+    (N, 6) -> (N, 6 + k).  L (6 x 6, no bias) starts at the LQR Cholesky factor; psi is a
+    6-hidden-k tanh net with psi(0) = 0 (its output bias is centred after training,
+    as the controller's is), so V(0) = 0 and V(s) >= |L s|^2 > 0 elsewhere while L is
+    nonsingular.  tanh, not LeakyReLU: a smooth V's relaxation error shrinks with the
+    square of a box's width, a kinked one's only linearly (measured: roa at kappa 0.1,
+    LeakyReLU psi 80.8 % certified in 400k boxes)."""
+
+    def __init__(self, p: np.ndarray, hidden: int = 16, k: int = 6, psi_scale: float = 0.3,
+                 act: str = "tanh"):
+        super().__init__()
+        if act not in ("tanh", "leaky_relu"):
+            raise ValueError(f"act must be 'tanh' or 'leaky_relu', got {act!r}")
+        self.act = act
+        self.L = nn.Linear(6, 6, bias=False)
+        with torch.no_grad():
+            self.L.weight.copy_(torch.as_tensor(np.linalg.cholesky(p).T, dtype=torch.float32))
+        self.l1, self.l2 = nn.Linear(6, hidden), nn.Linear(hidden, k)
+        with torch.no_grad():
+            self.l2.weight.mul_(psi_scale)
+
+    def psi(self, s: torch.Tensor) -> torch.Tensor:
+        h = self.l1(s)
+        return self.l2(torch.tanh(h) if self.act == "tanh" else nn.functional.leaky_relu(h, 0.1))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """(..., 6) -> (..., 6 + k)."""
+        return torch.cat([self.L(s), self.psi(s)], dim=-1)
+
+    @torch.no_grad()
+    def centre(self) -> None:
+        """Fold -psi(0) into the output bias (psi(0) = 0)."""
+        self.l2.bias -= self.psi(torch.zeros(1, 6, dtype=self.l2.bias.dtype))[0]
+
+    @torch.no_grad()
+    def zero_psi(self) -> None:
+        """The ablation: psi = 0, V(s) = |L s|^2 (the learned quadratic part alone)."""
+        self.l2.weight.zero_()
+        self.l2.bias.zero_()
+
+
+def train_lyapunov(plant: Plant, controller: Controller, p: np.ndarray, box: np.ndarray,
+                   inner: float, kappa: float, seed: int = 0, steps: int = 3000,
+                   lr: float = 3e-3, margin: float = 0.02, act: str = "tanh") -> Tuple[LyapunovNet, dict]:
+    """Train V = |N(s)|^2 (LyapunovNet, from the LQR V) so that the closed loop decreases it,
+    (1 - kappa) V(s) - V(s') >= margin V(s), for s uniform in [-box, box] (box: (6,) half
+    widths) outside the inner box inner x box; the controller stays fixed.  Loss: the mean
+    hinge of that ratio.  Returns the centred net and the minimum ratio on fresh samples
+    (with psi and with psi zeroed)."""
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    lyap = LyapunovNet(p, act=act)
+    for q in controller.parameters():
+        q.requires_grad_(False)
+    half = torch.as_tensor(box, dtype=torch.float32)
+    probe = ClosedLoopCondition(plant, controller, p, kappa, form="plain")
+
+    def sample(n):
+        s = (torch.rand(n, 6, generator=gen) * 2 - 1) * half
+        return s[~(s.abs() <= half * inner).all(dim=1)]
+
+    def ratio(s):
+        f0 = lyap(s) - lyap(torch.zeros(1, 6))
+        f1 = lyap(probe.step(s)) - lyap(torch.zeros(1, 6))
+        v0, v1 = (f0 * f0).sum(1), (f1 * f1).sum(1)
+        return ((1 - kappa) * v0 - v1) / v0
+
+    opt = torch.optim.Adam(lyap.parameters(), lr=lr)
+    for _ in range(steps):
+        loss = torch.relu(margin - ratio(sample(4096))).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    lyap.centre()
+    with torch.no_grad():
+        s = sample(200000)
+        stats = {"min_ratio": float(ratio(s).min())}
+        keep = [t.clone() for t in (lyap.l2.weight, lyap.l2.bias)]
+        lyap.zero_psi()
+        stats["min_ratio_psi_zeroed"] = float(ratio(s).min())
+        lyap.l2.weight.copy_(keep[0])
+        lyap.l2.bias.copy_(keep[1])
+    return lyap, stats
+
+
 GRAM_SLACK = 1e-5  # fraction of V given up in the reference form's designed quadratic
 
 
@@ -133,6 +219,8 @@ class ClosedLoopCondition(nn.Module):
 
     ``form`` says how the two values of V are combined; all three give the same function
     (the reference form up to GRAM_SLACK x V(s), on the safe side, see gram_gap):
+    * "network": the plain form with a learned V(s) = |N(s)|^2 (``lyapunov``, a
+      LyapunovNet) in place of the LQR quadratic;
     * "plain": (1 - kappa) |y|^2 - |y'|^2, with y = L s and y' = L s' (one square per
       coordinate of each; CROWN relaxes each square with an error of order width^2,
       while the decrease it must resolve is of order dt |s|^2);
@@ -149,15 +237,19 @@ class ClosedLoopCondition(nn.Module):
       products; of order dt) enters products, so relaxation errors shrink with e.
     """
 
-    FORMS = ("plain", "difference", "reference")
+    FORMS = ("plain", "difference", "reference", "network")
 
     def __init__(self, plant: Plant, controller: Controller, p: np.ndarray, kappa: float,
-                 controller_gain: float = 1.0, form: str = "reference"):
+                 controller_gain: float = 1.0, form: str = "reference",
+                 lyapunov: "LyapunovNet | None" = None):
         super().__init__()
         if form not in self.FORMS:
             raise ValueError(f"form must be one of {self.FORMS}, got {form!r}")
+        if (form == "network") != (lyapunov is not None):
+            raise ValueError("form 'network' takes a LyapunovNet (lyapunov=...), the others none")
         self.plant, self.controller, self.kappa = plant, controller, float(kappa)
         self.gain, self.form = float(controller_gain), form
+        self.lyapunov = lyapunov
         chol = np.linalg.cholesky(p).T  # upper: P = chol^T chol, so V(s) = |chol s|^2
         self.v_layer = nn.Linear(6, 6, bias=False)
         with torch.no_grad():
@@ -202,14 +294,17 @@ class ClosedLoopCondition(nn.Module):
         return torch.cat([pos + pl.dt * vel, vel + pl.dt * acc], dim=1)
 
     def lyapunov_layer(self, s: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
-        """(N, 6), (N, 6) -> (N, 2, 6): (L s, L s'), one Lyapunov layer on both states."""
+        """(N, 6), (N, 6) -> (N, 2, F): the Lyapunov features of both states, (L s, L s')
+        (F = 6), or for the "network" form N(s), N(s') of the LyapunovNet."""
         n = s.shape[0]
         pair = torch.cat([s, s_next], dim=1).reshape(n, 2, 6)  # batch-sized reshape
+        if self.form == "network":
+            return self.lyapunov(pair)          # one net on both states, (N, 2, 6 + k)
         return self.v_layer(pair)
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         y = self.lyapunov_layer(s, self.step(s))
-        if self.form == "plain":
+        if self.form in ("plain", "network"):
             return self.mix((y * y).sum(dim=2))                # ReduceSum: (V(s), V(s'))
         y0, y1 = y[:, 0], y[:, 1]                              # Gather
         if self.form == "reference":
