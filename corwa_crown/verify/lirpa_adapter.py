@@ -51,7 +51,7 @@ from corwa_crown.verify import lirpa_ops as rules
 from corwa_crown.verify.lirpa_ops import (BoundResult, ClipBoundMixin, LirpaUnsupported,
                                           MaxBoundMixin, MinBoundMixin, default_dtype, no_nan)
 
-ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRSTU")
+ALL_PATCHES = frozenset("ABCDEFGHIJKLMNOPQRSTUV")
 SKIP_ENV = "CORWA_LIRPA_SKIP_PATCHES"
 
 _applied: set[str] = set()
@@ -450,10 +450,40 @@ def _patch_U() -> bool:
     return True
 
 
+# Attributes auto_LiRPA sets on every node in every backward pass (lA, uA, bounded ... for
+# all nodes, each call); never parameters, buffers or submodules.
+_FAST_ATTRS = frozenset({"bounded", "lA", "uA", "zero_lA_mtx", "zero_uA_mtx", "perturbed",
+                         "zero_backward_coeffs_l", "zero_backward_coeffs_u", "used",
+                         "prior_checked", "interval", "lower", "upper"})
+
+
+def _patch_V() -> bool:
+    """V (speed, not soundness): nn.Module.__setattr__ checks every value against Parameter,
+    Module and the buffer dict; 0.3 sets the attributes above on every node of the graph in
+    every backward pass (about 9,000 calls per CROWN bound of the 6-D closed loop; 23 % of
+    a profiled search).  Values that are None, bool, tuples or plain tensors go straight to
+    the instance dict for those names; anything else takes the normal path."""
+    from auto_LiRPA.operators.base import Bound
+    if getattr(Bound, "_corwa_fast_setattr", False):
+        return False
+    slow = torch.nn.Module.__setattr__
+    plain = (type(None), bool, tuple, torch.Tensor)
+
+    def __setattr__(self, name, value):
+        if name in _FAST_ATTRS and type(value) in plain:
+            self.__dict__[name] = value
+        else:
+            slow(self, name, value)
+
+    Bound.__setattr__ = __setattr__
+    Bound._corwa_fast_setattr = True
+    return True
+
+
 _PRE = {"A": _patch_A, "B": _patch_B, "C": _patch_C, "D": _patch_D, "M": _patch_M}
 _POST = {"E": _patch_E, "I": _patch_I, "J": _patch_J, "K": _patch_K, "L": _patch_L, "N": _patch_N, "O": _patch_O,
          "P": _patch_P, "Q": _patch_Q,
-         "R": _patch_R, "S": _patch_S, "T": _patch_T, "U": _patch_U}
+         "R": _patch_R, "S": _patch_S, "T": _patch_T, "U": _patch_U, "V": _patch_V}
 
 
 def apply_patches(skip: Iterable[str] | None = None) -> frozenset[str]:

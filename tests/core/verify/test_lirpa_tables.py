@@ -57,3 +57,45 @@ def test_cached_tables_equal_fresh_ones(act2, dtype):
             torch.set_default_dtype(prev)
         assert node.d_lower.dtype == dtype
         assert torch.equal(node.d_lower, cached[0]) and torch.equal(node.d_upper, cached[1])
+
+
+def test_fast_setattr_names_are_never_parameters_buffers_or_modules():
+    """Patch V writes these attributes straight to the node's __dict__; that is only the
+    same as nn.Module.__setattr__ if no node ever registers them as anything else."""
+    from auto_LiRPA.operators.base import Bound
+    assert getattr(Bound, "_corwa_fast_setattr", False)
+    b = la.CrownBounder(_mlp(torch.nn.Tanh), 3, dtype=torch.float64)
+    lo = torch.zeros(4, 3, dtype=torch.float64)
+    b.bound(lo, lo + 0.5, need_A=True)
+    for node in b.lirpa._modules.values():
+        for d in (node._parameters, node._buffers, node._modules):
+            assert not (set(d) & la._FAST_ATTRS), (node.name, set(d) & la._FAST_ATTRS)
+
+
+def test_fast_setattr_gives_the_same_bounds_as_without_it():
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    code = ("import json, torch\n"
+            "from corwa_crown.verify import lirpa_adapter as la\n"
+            "torch.manual_seed(0)\n"
+            "m = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 8),"
+            " torch.nn.ReLU(), torch.nn.Linear(8, 1))\n"
+            "g = torch.Generator().manual_seed(1)\n"
+            "lo = torch.rand(16, 3, generator=g, dtype=torch.float64)\n"
+            "r = la.CrownBounder(m, 3, dtype=torch.float64).bound(lo, lo + 0.3, need_A=True)\n"
+            "print('RESULT' + json.dumps([r.lower.tolist(), r.A.tolist(), sorted(la.applied_patches())]))\n")
+    root = Path(__file__).resolve().parents[3]
+    out = {}
+    for skip in ("", "V"):
+        env = dict(os.environ, CORWA_LIRPA_SKIP_PATCHES=skip, OMP_NUM_THREADS="1",
+                   PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        p = subprocess.run([sys.executable, "-W", "ignore", "-c", code], cwd=root, env=env,
+                           capture_output=True, text=True, timeout=300)
+        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT")]
+        assert line, p.stderr[-500:]
+        out[skip] = json.loads(line[-1][len("RESULT"):])
+    assert "V" in out[""][2] and "V" not in out["V"][2]
+    assert out[""][:2] == out["V"][:2]
