@@ -1,7 +1,9 @@
 """The 6-D closed-loop Lyapunov example (tools/examples/closed_loop_6d): the exported graphs
 contain the closed-loop operators and load; torch, onnxruntime and our converter agree;
-CROWN bounds lie below dense samples; the known-sat variants are refuted with
-counterexamples onnxruntime reproduces; an unsat query is certified within a box budget.
+CROWN and quadratic-head bounds lie below dense samples; the known-sat variants, and the
+ablations of the learned Lyapunov network (LQR V, psi zeroed), are refuted with
+counterexamples onnxruntime reproduces; unsat queries are certified within a box budget,
+the plain graph only with the quadratic head.
 """
 from __future__ import annotations
 
@@ -24,7 +26,8 @@ from corwa_crown.spec.ort import run_onnx  # noqa: E402
 from corwa_crown.spec.vnnlib import read_vnnlib  # noqa: E402
 
 ONNX_FILES = ("closed_loop.onnx", "closed_loop_difference.onnx", "closed_loop_plain.onnx",
-              "closed_loop_sat.onnx")
+              "closed_loop_sat.onnx", "closed_loop_net.onnx", "closed_loop_net_lqr.onnx",
+              "closed_loop_net_nopsi.onnx")
 FORM_FILES = {"reference": "closed_loop.onnx", "difference": "closed_loop_difference.onnx",
               "plain": "closed_loop_plain.onnx"}
 
@@ -139,8 +142,31 @@ def _cases(spec, keep):
     return dataclasses.replace(spec, cases=[spec.cases[k] for k in keep])
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["closed_loop_plain.onnx", "closed_loop_net.onnx"])
+def test_quad_head_bounds_lie_below_samples(example, dtype, name):
+    from corwa_crown.verify.lirpa_adapter import CrownBounder
+
+    m64 = load_onnx(example / name, check=False, dtype=torch.float64)
+    bounder = CrownBounder(load_onnx(example / name, check=False, dtype=dtype), 6, dtype=dtype)
+    head, why = bounder.quad_head()
+    assert head is not None, why
+    boxes = _sub_boxes()
+    lo = torch.as_tensor(np.stack([b[0] for b in boxes]), dtype=dtype)
+    hi = torch.as_tensor(np.stack([b[1] for b in boxes]), dtype=dtype)
+    lb = bounder.quad_bound(lo, hi).lower[:, 0]
+    for k, (blo, bhi) in enumerate(boxes):
+        x = _uniform(blo, bhi, 100_000, seed=20 + k)
+        with torch.no_grad():
+            ymin = float(m64(torch.as_tensor(x))[:, 0].min())
+        slack = (1e-5 if dtype == torch.float32 else 0.0) * (1 + abs(ymin))
+        assert float(lb[k]) <= ymin + slack, (k, float(lb[k]), ymin)
+
+
 @pytest.mark.parametrize("onnx_name,query", [("closed_loop_sat.onnx", "weak.vnnlib"),
-                                             ("closed_loop.onnx", "beyond.vnnlib")])
+                                             ("closed_loop.onnx", "beyond.vnnlib"),
+                                             ("closed_loop_net_lqr.onnx", "roa_net.vnnlib"),
+                                             ("closed_loop_net_nopsi.onnx", "roa_net.vnnlib")])
 def test_known_sat_variants_are_refuted_not_certified(example, onnx_name, query):
     from corwa_crown.verify.api import Verifier, VerifyConfig
     from corwa_crown.verify.bab import BabConfig
@@ -159,8 +185,9 @@ def test_known_sat_variants_are_refuted_not_certified(example, onnx_name, query)
 
 def test_unsat_query_certified_within_budget(example):
     """Four of the twelve shell boxes of roa_small: vz or omega outside the inner box and
-    the coordinates before them inside (cases 8-11).  Measured: 1,434 search boxes; the
-    plain form of the same condition certifies 3.9 % of them within this budget."""
+    the coordinates before them inside (cases 8-11).  Measured: 1,434 search boxes; plain
+    CROWN on the plain form of the same condition certified 3.9 % of them within this
+    budget (test_plain_graph_needs_the_quadratic_head)."""
     from corwa_crown.verify.api import Verifier, VerifyConfig
     from corwa_crown.verify.bab import BabConfig
 
@@ -168,6 +195,35 @@ def test_unsat_query_certified_within_budget(example):
     r = Verifier(VerifyConfig(bab=BabConfig(branching="widest", max_boxes=30_000), threads=1)).verify(
         example / "closed_loop.onnx", spec, timeout=600)
     assert r.verdict == "unsat", r.summary()
+
+
+def test_plain_graph_needs_the_quadratic_head(example):
+    """The same four shell boxes on the plain graph (V(s), V(s') squared separately).
+    Measured: 432 search boxes with the quadratic head; plain CROWN 25 % certified after
+    200,000."""
+    from corwa_crown.verify.api import Verifier, VerifyConfig
+    from corwa_crown.verify.bab import BabConfig
+
+    spec = _cases(read_vnnlib(example / "roa_small.vnnlib"), range(8, 12))
+    for quad, budget, want in ((True, 5_000, "unsat"), (False, 5_000, "unknown")):
+        r = Verifier(VerifyConfig(bab=BabConfig(branching="widest", max_boxes=budget, quad_head=quad),
+                                  probe_samples=4096, threads=1)).verify(
+            example / "closed_loop_plain.onnx", spec, timeout=600)
+        assert r.verdict == want, (quad, r.summary())
+
+
+def test_learned_lyapunov_network_query_certified(example):
+    """Four of the twelve shell boxes of roa_net (cases 8-11) for the learned V at
+    kappa_net: measured 4,280 search boxes.  The LQR V and the learned V with psi zeroed
+    are refuted on the same boxes (test_known_sat_variants_are_refuted_not_certified)."""
+    from corwa_crown.verify.api import Verifier, VerifyConfig
+    from corwa_crown.verify.bab import BabConfig
+
+    spec = _cases(read_vnnlib(example / "roa_net.vnnlib"), range(8, 12))
+    r = Verifier(VerifyConfig(bab=BabConfig(max_boxes=40_000), probe_samples=4096, threads=1)).verify(
+        example / "closed_loop_net.onnx", spec, timeout=600)
+    assert r.verdict == "unsat", r.summary()
+    assert r.settings["quad_head"]["certified"] > 0
 
 
 @pytest.mark.slow
@@ -179,4 +235,16 @@ def test_full_roa_query_certified_within_budget(example):
     cfg = BabConfig(branching="mixed", batch_size=8192, max_boxes=250_000)
     r = Verifier(VerifyConfig(bab=cfg, threads=1)).verify(
         example / "closed_loop.onnx", read_vnnlib(example / "roa.vnnlib"), timeout=3600)
+    assert r.verdict == "unsat", r.summary()
+
+
+@pytest.mark.slow
+def test_full_roa_net_query_certified_within_budget(example):
+    """The learned Lyapunov network on the whole roa_net query: measured 131,134 search
+    boxes (default search options)."""
+    from corwa_crown.verify.api import Verifier, VerifyConfig
+    from corwa_crown.verify.bab import BabConfig
+
+    r = Verifier(VerifyConfig(bab=BabConfig(max_boxes=200_000), threads=1)).verify(
+        example / "closed_loop_net.onnx", read_vnnlib(example / "roa_net.vnnlib"), timeout=3600)
     assert r.verdict == "unsat", r.summary()

@@ -7,11 +7,17 @@ Writes to DIR:
   closed_loop_plain.onnx, closed_loop_difference.onnx
                         the same function written as plain V(s), V(s') or as a difference
   closed_loop_sat.onnx  the same with the controller's output scaled (a known-sat variant)
+  closed_loop_net.onnx  the plain condition with a learned Lyapunov network V = |(L s, psi(s))|^2
+                        (quadrotor.LyapunovNet, trained here) at kappa_net = 0.08
+  closed_loop_net_lqr.onnx, closed_loop_net_nopsi.onnx
+                        the ablations at the same kappa_net: the LQR V, and the learned V
+                        with psi zeroed (both sat)
   roa.vnnlib            the decrease query on the sub-box minus the inner box (unsat)
   roa_small.vnnlib      the same on a sub-box half as wide (the fast test)
   beyond.vnnlib         closed_loop.onnx on the whole training box, where the clipped
                         teacher saturates and decrease fails (sat)
   weak.vnnlib           closed_loop_sat.onnx on the roa box (sat)
+  roa_net.vnnlib        the roa boxes for the three closed_loop_net*.onnx files
   instances.csv, meta.json (constants, K, P, seed, imitation error), nets.pt, README.md
 Run `corwa verify DIR/closed_loop.onnx DIR/roa.vnnlib` afterwards.  See quadrotor.py for
 the model and what is designed / learned.
@@ -19,6 +25,7 @@ the model and what is designed / learned.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 import time
@@ -32,7 +39,8 @@ sys.path.insert(0, str(HERE))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from quadrotor import GRAM_SLACK, ClosedLoopCondition, Plant, gram_gap, lqr, train_controller  # noqa: E402
+from quadrotor import (GRAM_SLACK, ClosedLoopCondition, Plant, gram_gap, lqr,  # noqa: E402
+                       train_controller, train_lyapunov)
 
 # Half widths of the training box, (x, z, theta, vx, vz, omega) in m, m, rad, m/s, m/s, rad/s.
 TRAIN_BOX = (0.5, 0.5, 0.3, 0.5, 0.5, 1.0)
@@ -41,6 +49,9 @@ SMALL_SCALE = 0.2   # the fast test's sub-box
 INNER = 0.1         # the excluded neighbourhood of hover: INNER x the verified box
 KAPPA = 0.01        # required decrease per step: V(s') <= (1 - KAPPA) V(s)
 SAT_GAIN = 0.3      # the known-sat variant's controller output scale (too weak)
+KAPPA_NET = 0.08    # decrease per step claimed with the learned V; the LQR V gives about 5 %
+NET_MARGIN = 0.06   # training target for the decrease ratio ((1 - k) V(s) - V(s')) / V(s)
+NET_STEPS = 3000    # Adam steps for the learned V
 
 #: operator types the exported condition graph must contain (checked by build and tests)
 REQUIRED_OPS = ("Sin", "Cos", "Div", "LeakyRelu", "ConstantOfShape", "Unsqueeze", "ReduceSum",
@@ -132,11 +143,22 @@ def main(argv=None) -> int:
     for form in ("plain", "difference"):
         export(ClosedLoopCondition(plant, net, p, a.kappa, form=form), out / f"closed_loop_{form}.onnx")
     export(weak, out / "closed_loop_sat.onnx")
-    torch.save({"controller": net.state_dict(), "P": torch.as_tensor(p), "K": torch.as_tensor(k)},
-               out / "nets.pt")
 
     train_box = np.asarray(TRAIN_BOX)
     roa, small = train_box * ROA_SCALE, train_box * SMALL_SCALE
+    t1 = time.monotonic()
+    lyap, lyap_stats = train_lyapunov(plant, net, p, roa, a.inner, KAPPA_NET, seed=a.seed,
+                                      steps=NET_STEPS, margin=NET_MARGIN)
+    lyap_s = time.monotonic() - t1
+    export(ClosedLoopCondition(plant, net, p, KAPPA_NET, form="network", lyapunov=lyap),
+           out / "closed_loop_net.onnx")
+    export(ClosedLoopCondition(plant, net, p, KAPPA_NET, form="plain"), out / "closed_loop_net_lqr.onnx")
+    nopsi = copy.deepcopy(lyap)
+    nopsi.zero_psi()
+    export(ClosedLoopCondition(plant, net, p, KAPPA_NET, form="network", lyapunov=nopsi),
+           out / "closed_loop_net_nopsi.onnx")
+    torch.save({"controller": net.state_dict(), "P": torch.as_tensor(p), "K": torch.as_tensor(k),
+                "lyapunov": lyap.state_dict()}, out / "nets.pt")
     queries = {
         "roa.vnnlib": ("closed_loop.onnx", shell_boxes(roa, roa * a.inner), "unsat",
                        f"decrease on {ROA_SCALE} x the training box minus {a.inner} x it"),
@@ -154,12 +176,27 @@ def main(argv=None) -> int:
                    f"{len(boxes)} boxes.\nExpected: {expect}.")
         (out / name).write_text(vnnlib_text(boxes, comment))
         rows.append((onnx_name, name, expect))
+    boxes = shell_boxes(roa, roa * a.inner)
+    (out / "roa_net.vnnlib").write_text(vnnlib_text(boxes, (
+        f"closed_loop_6d (planar quadrotor, tools/examples/closed_loop_6d): decrease by "
+        f"{KAPPA_NET} per step on {ROA_SCALE} x the training box minus {a.inner} x it.\n"
+        f"Y_0 = (1 - {KAPPA_NET}) V(s) - V(s') with V the network's own Lyapunov function "
+        f"(closed_loop_net*.onnx); this file asserts Y_0 <= 0 somewhere in {len(boxes)} boxes.\n"
+        "Expected: unsat for closed_loop_net.onnx (learned V), sat for closed_loop_net_lqr.onnx "
+        "(LQR V) and closed_loop_net_nopsi.onnx (learned V, psi zeroed).")))
+    rows += [("closed_loop_net.onnx", "roa_net.vnnlib", "unsat"),
+             ("closed_loop_net_lqr.onnx", "roa_net.vnnlib", "sat"),
+             ("closed_loop_net_nopsi.onnx", "roa_net.vnnlib", "sat")]
     (out / "instances.csv").write_text("".join(f"{o},{v},120\n" for o, v, _ in rows))
     meta = {"plant": asdict(plant), "K": k.tolist(), "P": p.tolist(), "kappa": a.kappa,
+            "kappa_net": KAPPA_NET, "net_margin": NET_MARGIN, "net_steps": NET_STEPS,
+            "net_train_s": round(lyap_s, 2), "net_sampled_min_ratio": lyap_stats["min_ratio"],
+            "net_sampled_min_ratio_psi_zeroed": lyap_stats["min_ratio_psi_zeroed"],
             "train_box": list(TRAIN_BOX), "roa_scale": ROA_SCALE, "small_scale": SMALL_SCALE,
             "inner": a.inner, "sat_gain": SAT_GAIN, "seed": a.seed, "adam_steps": a.steps,
             "imitation_rms_N": rms, "reference_minus_plain_max_eig": gap, "train_s": round(train_s, 2), "onnx_ops": ops,
-            "expected": {v: e for _, v, e in rows}}
+            "expected": {v: e for _, v, e in rows if not v.startswith("roa_net")},
+            "expected_net": {o: e for o, v, e in rows if v.startswith("roa_net")}}
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     (out / "README.md").write_text(readme(meta))
     print(json.dumps({"out": str(out), "imitation_rms_N": round(rms, 5), "train_s": round(train_s, 2),
@@ -204,10 +241,30 @@ remainder e = L s' - L A_cl s enters products:
 |G s|^2 - 2 (L A_cl s) . e - |e|^2 with G^T G = (1 - kappa - {GRAM_SLACK}) P - A_cl^T P A_cl.
 For the stored float32 weights, reference(s) - plain(s) = s^T D s with D negative definite
 (largest eigenvalue {meta['reference_minus_plain_max_eig']:.3g}, checked by build.py), so a
-proof for closed_loop.onnx is one for the plain condition too.  CROWN needs far fewer boxes
-on it (tools/bench_closed_loop.py):
+proof for closed_loop.onnx is one for the plain condition too.  Plain CROWN needs far
+fewer boxes on the reference form; with the verifier's quadratic head bound (on by
+default, `--quad-head`), which keeps the two sums of squares together, the plain graph is
+the cheaper one (tools/bench_closed_loop.py):
 
-    corwa verify closed_loop.onnx roa.vnnlib --branching mixed --batch-size 8192
+    corwa verify closed_loop_plain.onnx roa.vnnlib
+
+## A learned Lyapunov network
+
+`closed_loop_net.onnx` is the plain condition with V(s) = |N(s)|^2, N(s) = (L s, psi(s)):
+L a learned 6 x 6 layer (started at the LQR factor) and psi a 6-16-6 tanh net with
+psi(0) = 0, trained here ({meta['net_steps']} Adam steps, {meta['net_train_s']} s) on the
+hinge of the decrease ratio ((1 - k) V(s) - V(s')) / V(s) >= {meta['net_margin']} over the
+roa shell, with the controller fixed, for k = kappa_net = {meta['kappa_net']}: a faster
+decrease than the LQR V gives (about 5 % per step).  Sampled minimum ratio
+{meta['net_sampled_min_ratio']:.4f}; with psi zeroed {meta['net_sampled_min_ratio_psi_zeroed']:.4f}.
+
+| network (all on roa_net.vnnlib) | V | expected |
+|---|---|---|
+""" + "".join(f"| {o} | {d} | {meta['expected_net'][o]} |\n" for o, d in (
+        ("closed_loop_net.onnx", "learned LyapunovNet"),
+        ("closed_loop_net_lqr.onnx", "LQR quadratic (the ablation)"),
+        ("closed_loop_net_nopsi.onnx", "learned, psi zeroed (the ablation)"))) + f"""
+    corwa verify closed_loop_net.onnx roa_net.vnnlib
 """
 
 

@@ -13,10 +13,12 @@ m g / 2 each, in N.  One forward-Euler step of dt seconds (the plant step):
 What is designed and what is learned:
 * designed: the plant constants, the LQR gain K of the linearised discrete plant (the
   teacher), the Lyapunov function V(s) = |L s|^2 with L^T L = P, the discrete Riccati
-  matrix of that LQR problem (no learned residual), and the controller's output offset
-  (its value at the origin is subtracted so that hover is an equilibrium);
+  matrix of that LQR problem (forms plain / difference / reference), and the controller's
+  output offset (its value at the origin is subtracted so that hover is an equilibrium);
 * learned: the controller's weights, a 6-16-16-2 LeakyReLU network trained with Adam to
-  imitate the clipped LQR law clip(-K s, -U_MAX, U_MAX) on the state box.
+  imitate the clipped LQR law clip(-K s, -U_MAX, U_MAX) on the state box; and, for the
+  "network" form, the Lyapunov network V(s) = |(L s, psi(s))|^2 (LyapunovNet: L and a
+  6-16-6 tanh psi, trained on the decrease condition with the controller fixed).
 
 The condition module maps s (N, 6) to (N, 1): (1 - kappa) V(s) - V(s'), which must be
 > 0 wherever the certificate claims decrease (the VNN-LIB asserts the violation <= 0).
@@ -217,8 +219,9 @@ class ClosedLoopCondition(nn.Module):
     ``controller_gain`` scales the controller's output (1 for the deployed controller;
     other values give the perturbed variants used as known-sat checks).
 
-    ``form`` says how the two values of V are combined; all three give the same function
-    (the reference form up to GRAM_SLACK x V(s), on the safe side, see gram_gap):
+    ``form`` says how the two values of V are combined; the first three give the same
+    function (the reference form up to GRAM_SLACK x V(s), on the safe side, see gram_gap),
+    "network" another V:
     * "network": the plain form with a learned V(s) = |N(s)|^2 (``lyapunov``, a
       LyapunovNet) in place of the LQR quadratic;
     * "plain": (1 - kappa) |y|^2 - |y'|^2, with y = L s and y' = L s' (one square per
