@@ -843,6 +843,16 @@ class CrownBounder:
                 planes += [A, b]
             if any(bool(torch.isnan(t).any()) for t in planes):
                 raise LirpaUnsupported(f"quad_bound: NaN in the CROWN planes of {name}")
+            # the planes must reproduce CROWN's own concretised bounds: a bias term left out
+            # (e.g. a constant root the record does not carry) would shift them unsoundly
+            c, r = (lo + hi) / 2, (hi - lo) / 2
+            for A, b, want, sgn in ((planes[0], planes[1], ret[0], -1.0), (planes[2], planes[3], ret[1], 1.0)):
+                got = torch.einsum("nki,ni->nk", A, c) + b + sgn * torch.einsum("nki,ni->nk", A.abs(), r)
+                want = want.reshape(N, k)
+                tol = (1e-8 if self.dtype == torch.float64 else 1e-4) * (1.0 + want.abs())
+                if not bool(((got - want).abs() <= tol).all()):
+                    raise LirpaUnsupported(f"quad_bound: the CROWN planes of {name} do not match "
+                                           f"its bounds (max gap {float((got - want).abs().max()):.3g})")
             out.append(tuple(planes))
         return out
 

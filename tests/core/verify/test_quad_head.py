@@ -263,3 +263,22 @@ def test_command_line_quad_head_option():
     add_verify_options(p)
     assert bab_options(p.parse_args([]))["quad_head"] is BabConfig().quad_head is True
     assert bab_options(p.parse_args(["--quad-head", "off"]))["quad_head"] is False
+
+
+def test_planes_that_miss_a_bias_term_are_refused(monkeypatch):
+    """The leaf planes are checked against CROWN's own concretised bounds; a plane shifted
+    by a forgotten bias term is refused (no quadratic bound), and the search says so."""
+    from corwa_crown.verify import lirpa_ops
+    from corwa_crown.verify.lirpa_ops import LirpaUnsupported
+    model = Decrease(kappa=0.3)
+    orig = lirpa_ops.constant_root_terms
+    monkeypatch.setattr(lirpa_ops, "constant_root_terms",
+                        lambda *a, **k: orig(*a, **k) + 0.01)
+    b = CrownBounder(model, 3, dtype=torch.float64)
+    lo, hi = _boxes(3, 4, 0.2, seed=1)
+    with pytest.raises(LirpaUnsupported, match="do not match"):
+        b.quad_bound(lo, hi)
+    res = verify(model, _decrease_spec(model, 3), timeout=300,
+                 config=VerifyConfig(bab=BabConfig(max_boxes=2000), probe_samples=256))
+    assert "quadratic bound failed" in res.settings["quad_head"]["note"]
+    assert res.settings["quad_head"]["boxes"] == 0
