@@ -316,12 +316,7 @@ class CaseSearch:
             cand &= val >= -float(cfg.alpha_gap)
         idx = cand.nonzero().flatten()
         if pay:
-            room = self._budget_left()
-            if room < float(idx.numel() * cfg.alpha_iters):
-                # the budget pays for only some: those closest to certification
-                keep = int(max(0.0, room) // cfg.alpha_iters)
-                order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
-                idx = idx[order].sort().values
+            idx = self._afford(idx, val, cfg.alpha_iters)
         if idx.numel() == 0:
             return bounds, used
         # need_A=False: alpha-CROWN's plane is its last iterate's and, measured on a
@@ -345,6 +340,17 @@ class CaseSearch:
         used[idx] = True
         return (row_lb, self.rows.reduce(row_lb), A), used
 
+    def _afford(self, idx: torch.Tensor, val: torch.Tensor, cost: int) -> torch.Tensor:
+        """Of the boxes ``idx`` (into val (N,)), those the budget left can pay ``cost`` boxes
+        each for: all of them, or the ones closest to certification (highest bound;
+        deterministic, ties by index)."""
+        room = self._budget_left()
+        if room < float(idx.numel() * cost):
+            keep = int(max(0.0, room) // cost)
+            order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
+            idx = idx[order].sort().values
+        return idx
+
     def _flip_pass(self, lo, hi, bounds, bounder, dtype, margin, pay: bool):
         """Bound the open boxes again with the flipped ReLU lower slopes (BabConfig.flip_slopes)
         and keep the rowwise max.  bounds: (row_lb (N, m), val (N,), A or None); the plane A
@@ -354,12 +360,7 @@ class CaseSearch:
             return bounds
         idx = (val <= margin).nonzero().flatten()
         if pay:
-            room = self._budget_left()
-            if room < float(idx.numel()):
-                # the budget pays for only some: those closest to certification
-                keep = int(max(0.0, room))
-                order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
-                idx = idx[order].sort().values
+            idx = self._afford(idx, val, 1)
         if idx.numel() == 0:
             return bounds
         r2, _, _ = self._bound(bounder, lo[idx], hi[idx], dtype, False, method="crown-flip")
@@ -385,11 +386,7 @@ class CaseSearch:
             return bounds
         idx = (val <= margin).nonzero().flatten()
         if pay:
-            room = self._budget_left()
-            if room < float(idx.numel()):
-                keep = int(max(0.0, room))
-                order = torch.argsort(val[idx], descending=True, stable=True)[:keep]
-                idx = idx[order].sort().values
+            idx = self._afford(idx, val, 1)
         if idx.numel() == 0:
             return bounds
         C = self.C32 if dtype == torch.float32 else self.C64
