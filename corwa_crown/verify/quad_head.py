@@ -79,12 +79,11 @@ class QuadHead:
 
 @dataclass
 class QuadBound:
-    """Lower bounds (N, m) of C out over N boxes, and the tangent plane at x^ (A (N, m, n),
-    bias (N, m)): Q's linearisation, a guide for branching, not itself a bound."""
+    """Sound lower bounds (N, m) of C out over N boxes, and the point x^ (N, m, n) whose
+    tangent plane certified each (for diagnostics: a box minimiser where Q is convex)."""
 
     lower: torch.Tensor
-    A: torch.Tensor
-    bias: torch.Tensor
+    x: torch.Tensor
 
 
 def _box_max_abs(M: torch.Tensor, mu: torch.Tensor, c: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
@@ -197,11 +196,10 @@ def quad_lower(head: QuadHead, planes: Sequence[Tuple[torch.Tensor, ...]], lo: t
              + hnorm * xmax.pow(2).sum(-1)
              + torch.einsum("nmi,nmi->nm", (grad.abs() + q.abs()), xmax))
     lower = Qx + lin + lmin * far - _ROUND * scale
-    bias = Qx - torch.einsum("nmi,nmi->nm", grad, x)
     bad = ~torch.isfinite(lower)
     if bool(bad.any()):
         lower = torch.where(bad, torch.full_like(lower, -float("inf")), lower)
-    return QuadBound(lower=lower, A=grad, bias=bias)
+    return QuadBound(lower=lower, x=x)
 
 
 # ------------------------------------------------------------------ finding the head
