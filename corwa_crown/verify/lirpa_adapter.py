@@ -784,6 +784,8 @@ class CrownBounder:
                 continue
             l, u = getattr(node, "lower", None), getattr(node, "upper", None)
             if isinstance(l, torch.Tensor) and isinstance(u, torch.Tensor) and l.shape[:1] == lo.shape[:1]:
+                # no copy needed: the next compute_bounds sets every node's bounds to None
+                # before making new tensors, and _reusable hands out indexed copies
                 inter[name] = (l.detach(), u.detach())
         self._last = (lo, hi, inter)
 
