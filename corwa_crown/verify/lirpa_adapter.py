@@ -642,7 +642,9 @@ class CrownBounder:
         On some graphs (the platoon condition modules) 0.3 fails mid-optimisation: it
         asks for the alpha of a start node it never created (KeyError; its set-up pass
         runs without our IBP reference bounds, so the two passes disagree on which
-        neurons are unstable), or multiplies tensors of two batch sizes (RuntimeError).
+        neurons are unstable), multiplies tensors of two batch sizes (RuntimeError), or
+        indexes an alpha of batch size 1 with a box index (IndexError in
+        _update_optimizable_activations: the learned platoon demo's barrier_3 query).
         Then this retries without reference bounds, and where that fails too it raises
         AlphaUnavailable (the caller keeps its CROWN bound).  Nothing is remembered
         between calls, so one call's result does not depend on earlier calls.
@@ -657,7 +659,7 @@ class CrownBounder:
             for i, kw in enumerate(tries):
                 try:
                     return self.lirpa.compute_bounds(**kw)
-                except (KeyError, RuntimeError) as exc:  # (DeadlineExceeded is a BaseException)
+                except (KeyError, RuntimeError, IndexError) as exc:  # (DeadlineExceeded is a BaseException)
                     # leave no node in the 'opt'/'init' stage: later CROWN calls would
                     # otherwise try to use the half-built alphas
                     for node in self.lirpa.optimizable_activations:

@@ -230,3 +230,27 @@ def test_alpha_on_a_platoon_condition_network_falls_back_and_stays_sound():
         tol = 1e-5 if dt == torch.float32 else 1e-9
         assert bool((alpha <= true_min + tol).all())
         assert bool((alpha >= crown - tol).all())
+
+
+@pytest.mark.parametrize("error", [IndexError, KeyError, RuntimeError])
+def test_alpha_failure_inside_auto_lirpa_is_alpha_unavailable(monkeypatch, error):
+    """Where 0.3's alpha-CROWN breaks (IndexError in _update_optimizable_activations on the
+    learned platoon demo's barrier_3 graph; KeyError / RuntimeError elsewhere), the bounder
+    raises AlphaUnavailable, which the search turns into plain CROWN, and CROWN still works."""
+    from corwa_crown.verify.lirpa_adapter import AlphaUnavailable
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1))
+    b = CrownBounder(net, 2)
+    lo, hi = torch.zeros(3, 2), torch.full((3, 2), 0.5)
+    before = b.bound(lo, hi).lower
+    orig = b.lirpa.compute_bounds
+
+    def broken(*a, **k):
+        if k.get("method") == "alpha-CROWN":
+            raise error("index 1 is out of bounds for dimension 0 with size 1")
+        return orig(*a, **k)
+
+    monkeypatch.setattr(b.lirpa, "compute_bounds", broken)
+    with pytest.raises(AlphaUnavailable):
+        b.bound(lo, hi, method="alpha-crown")
+    assert torch.equal(b.bound(lo, hi).lower, before)
