@@ -17,13 +17,14 @@ depend on load, so read them with ``loadavg``.  The default runs: `corwa verify`
 defaults (crown, smart, 512, quadratic head on) on each form, the plain form without
 the quadratic head, and the learned network with its ablations.
 
-Measured 2026-12-25 (seed 0, one thread, quiet 2-core machine, load about 1 from this
-process alone; `corwa verify` defaults):
+Measured 2026-12-25 (seed 0, one thread, `corwa verify` defaults; the plain runs on a
+quiet machine, some learned-net runs with other jobs beside them, so read the seconds as
+a range):
 
 | run | query | verdict | search boxes | all boxes | s |
 |---|---|---|---|---|---|
 | plain:crown:smart:512 | roa | unsat | 58,208 | 87,324 | 15.7-18.2 |
-| plain:crown:smart:512:noquad | roa | unknown, 21.7 % certified | 400,000 (budget) | 466,161 | (below) |
+| plain:crown:smart:512:noquad | roa | not re-run; before the quadratic head existed: unknown, 21.7 % certified | 400,000 (budget) | 466,161 | (below) |
 | net:crown:smart:512 | roa_net | unsat | 131,134 | 196,712 | 43.8-58.6 |
 | net_lqr, net_nopsi | roa_net | sat (falsification) | 0 | 0 | about 1 |
 

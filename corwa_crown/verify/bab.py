@@ -135,9 +135,10 @@ class BabConfig:
     # barrier h(x') with h a squared distance), every box CROWN leaves open is bounded again
     # by the exact quadratic over the leaves' CROWN planes, minimised over the box with a
     # tangent-plane certificate; rowwise max of both (each is sound).  Each such bound costs
-    # one box of the budget and of ``boxes`` (it is one CROWN pass over the leaves, both
-    # planes, and a 6-D box QP; measured 0.8x one whole-graph CROWN pass on the 6-D closed
-    # loop).  Graphs without such a head run the plain search; settings say why.
+    # one box of the budget and of ``boxes`` (one CROWN pass over the leaves, both planes,
+    # reusing the CROWN pass's intermediate bounds, and a small box QP; in a profile of the
+    # learned-V 6-D closed loop the quadratic passes took 11.5 s against 40.9 s of CROWN).
+    # Graphs without such a head run the plain search; settings say why.
     quad_head: bool = True
 
     def __post_init__(self) -> None:
@@ -351,6 +352,23 @@ class CaseSearch:
             idx = idx[order].sort().values
         return idx
 
+    def _open_rows(self, val: torch.Tensor, margin: float, pay: bool) -> torch.Tensor:
+        """Indices of the open boxes (val <= margin) a second bound pass takes: all of
+        them, or when it charges the budget (pay) those the budget left pays for."""
+        idx = (val <= margin).nonzero().flatten()
+        return self._afford(idx, val, 1) if pay else idx
+
+    def _merge(self, row_lb: torch.Tensor, idx: torch.Tensor, r2: torch.Tensor, pay: bool) -> torch.Tensor:
+        """Charge a second pass over boxes idx (one box each) and return the rowwise max of
+        both bounds: each is a sound lower bound of the same rows, so their max is one too."""
+        k = int(idx.numel())
+        self.boxes += k
+        if pay:
+            self.search_boxes += k
+        row_lb = row_lb.clone()
+        row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
+        return row_lb
+
     def _flip_pass(self, lo, hi, bounds, bounder, dtype, margin, pay: bool):
         """Bound the open boxes again with the flipped ReLU lower slopes (BabConfig.flip_slopes)
         and keep the rowwise max.  bounds: (row_lb (N, m), val (N,), A or None); the plane A
@@ -358,20 +376,12 @@ class CaseSearch:
         row_lb, val, A = bounds
         if not self.cfg.flip_slopes or self.cfg.method == "ibp" or val.shape[0] == 0:
             return bounds
-        idx = (val <= margin).nonzero().flatten()
-        if pay:
-            idx = self._afford(idx, val, 1)
+        idx = self._open_rows(val, margin, pay)
         if idx.numel() == 0:
             return bounds
         r2, _, _ = self._bound(bounder, lo[idx], hi[idx], dtype, False, method="crown-flip")
-        k = int(idx.numel())
-        self.flip_boxes += k
-        self.boxes += k
-        if pay:
-            self.search_boxes += k
-        row_lb = row_lb.clone()
-        # both are sound lower bounds of the same rows, so their max is one too
-        row_lb[idx] = torch.maximum(row_lb[idx], r2.to(row_lb.dtype))
+        self.flip_boxes += int(idx.numel())
+        row_lb = self._merge(row_lb, idx, r2, pay)
         return (row_lb, self.rows.reduce(row_lb), A)
 
     def _quad_pass(self, lo, hi, bounds, bounder, dtype, margin, pay: bool):
@@ -384,9 +394,7 @@ class CaseSearch:
         row_lb, val, A = bounds
         if not self.quad_on or val.shape[0] == 0:
             return bounds
-        idx = (val <= margin).nonzero().flatten()
-        if pay:
-            idx = self._afford(idx, val, 1)
+        idx = self._open_rows(val, margin, pay)
         if idx.numel() == 0:
             return bounds
         C = self.C32 if dtype == torch.float32 else self.C64
@@ -399,14 +407,8 @@ class CaseSearch:
             if not self.quad_note:
                 self.quad_note = f"quadratic bound failed on a batch ({type(exc).__name__}: {exc})"
             return bounds
-        r2 = q.lower.to(row_lb.dtype) - d
-        k = int(idx.numel())
-        self.quad_boxes += k
-        self.boxes += k
-        if pay:
-            self.search_boxes += k
-        row_lb = row_lb.clone()
-        row_lb[idx] = torch.maximum(row_lb[idx], r2)
+        self.quad_boxes += int(idx.numel())
+        row_lb = self._merge(row_lb, idx, q.lower - d.to(q.lower.dtype), pay)
         val2 = self.rows.reduce(row_lb)
         self.quad_certified += int(((val2[idx] > margin) & ~(val[idx] > margin)).sum())
         return (row_lb, val2, A)

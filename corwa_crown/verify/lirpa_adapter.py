@@ -414,7 +414,8 @@ def _patch_U() -> bool:
     """U (soundness): 0.3's Sin/Cos relaxation (BoundSin.bound_relax_impl, which BoundCos
     calls on x + pi/2) interpolates tangent lines between the entries of a lookup table, and
     the interpolated lines cut the curve: measured on 200,000 random intervals in float64,
-    23 % of the lines were violated, by up to 5.2e-6.  Each line is now shifted until it
+    23 % of the lines violated by up to 5.2e-6 (widths up to 3 rad), 38 % by up to 8.8e-6
+    (widths up to 14 rad).  Each line is now shifted until it
     bounds sin exactly (lirpa_ops.sin_line_shift).  The tables are also class attributes
     built in the dtype of the first Sin node of the process, so a float32 bounder built
     after a float64 one failed with a dtype error; they are now kept per dtype."""
@@ -767,9 +768,9 @@ class CrownBounder:
 
     def quad_head(self):
         """(QuadHead, "") when the output is affine in products of two perturbed tensors
-        (quad_head.find_head), else (None, why not); computed once."""
+        (quad_graph.find_head), else (None, why not); computed once."""
         if self._head is None:
-            from .quad_head import find_head
+            from .quad_graph import find_head
             with torch.no_grad(), default_dtype(self.dtype):
                 self.lirpa(torch.zeros(1, self.n_in, device=self.device, dtype=self.dtype))
                 self._head = find_head(self.lirpa, self.n_in, self.dtype)
